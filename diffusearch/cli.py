@@ -1,0 +1,40 @@
+"""Command-line entry point ``diffusearch <command> ...``.
+
+Each command lives in the module that owns its step of the data flow; the module defines
+``add_arguments(parser)`` and ``run(args) -> int``. This file only dispatches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    # name: (module, one-line help)
+    "render-synthetic": ("diffusearch.synthetic.render", "render synthetic scenarios to PNG"),
+    "data-stats": ("diffusearch.data.stats", "summarise the CommonRoad recordings (docs/DATA.md)"),
+    "train": ("diffusearch.model.train", "train the joint diffusion model on the CPU"),
+    "eval-openloop": ("diffusearch.model.evaluate", "open-loop ADE/FDE and safety of the model"),
+    "benchmark": ("diffusearch.sim.benchmark", "closed-loop nuPlan-style benchmark"),
+    "render": ("diffusearch.sim.render", "PNG and animation of a closed-loop run"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="diffusearch", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    argv = sys.argv[1:] if argv is None else argv
+    wanted = argv[0] if argv and argv[0] in COMMANDS else None
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text)
+        if name == wanted:  # import only the module of the command being run
+            mod = importlib.import_module(module)
+            mod.add_arguments(p)
+            p.set_defaults(_run=mod.run)
+    args = parser.parse_args(argv)
+    return int(args._run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,468 @@
+"""Core data model of diffusearch: frozen dataclasses of arrays, SI units, radians.
+
+Shape legend used across the package:
+    B  batch (candidate trajectories)       N  agents (tracks)
+    T  time steps (10 Hz unless dt_s says)  S  state (see StateIdx)
+    P  polyline points                      A  actions
+
+Frames: every array here is in the map (world) frame unless a name says ``local``.
+Trajectory state vectors refer to the **box centre** of a vehicle: (x, y, heading, speed).
+The kinematic bicycle model in :mod:`diffusearch.dynamics` converts to and from the rear
+axle internally, so callers never see rear-axle poses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+DT_S: float = 0.1  # the package's time base: 10 Hz
+HISTORY_STEPS: int = 20  # 2 s of history before the current step
+HORIZON_STEPS: int = 80  # 8 s of future after the current step
+
+
+class StateIdx(enum.IntEnum):
+    """Columns of a state vector ``[..., S]`` (S = 4)."""
+
+    X = 0  # [m]
+    Y = 1  # [m]
+    HEADING = 2  # [rad]
+    SPEED = 3  # [m/s], signed along the heading
+
+
+class AgentType(enum.IntEnum):
+    """Kinds of traffic participants (stored as int8 in :class:`Tracks`)."""
+
+    CAR = 0
+    TRUCK = 1
+    BUS = 2
+    MOTORCYCLE = 3
+    BICYCLE = 4
+    PEDESTRIAN = 5
+    STATIC = 6
+
+    @property
+    def is_vehicle(self) -> bool:
+        """Cars, trucks and buses: what can serve as an ego."""
+        return self in (AgentType.CAR, AgentType.TRUCK, AgentType.BUS)
+
+
+VEHICLE_TYPES = (AgentType.CAR, AgentType.TRUCK, AgentType.BUS)
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleParams:
+    """Geometry and limits of a vehicle (defaults: a mid-size car)."""
+
+    length_m: float = 4.7
+    width_m: float = 1.9
+    wheelbase_m: float = 2.8
+    rear_axle_to_center_m: float = 1.4  # box centre = rear axle + this along the heading
+    max_accel_mps2: float = 3.0
+    max_decel_mps2: float = 8.0  # positive number: the strongest braking
+    max_steer_rad: float = 0.6
+    max_steer_rate_radps: float = 0.7
+    max_speed_mps: float = 45.0
+
+    def validate(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"VehicleParams.{f.name} must be finite and > 0, got {v}")
+        if self.rear_axle_to_center_m >= self.length_m / 2:
+            raise ValueError("VehicleParams.rear_axle_to_center_m must be < length_m / 2")
+
+    @classmethod
+    def from_box(cls, length_m: float, width_m: float) -> "VehicleParams":
+        """Scale the default car to a recorded box (wheelbase ~ 0.6 L, as for cars and trucks)."""
+        wb = 0.6 * length_m
+        return cls(length_m=float(length_m), width_m=float(width_m), wheelbase_m=wb,
+                   rear_axle_to_center_m=0.3 * length_m)
+
+
+@dataclass(frozen=True, slots=True)
+class Tracks:
+    """Recorded or simulated agent states on a common time axis.
+
+    Attributes:
+        ids: [N] int64 track ids (unique).
+        x, y: [N, T] box-centre position [m].
+        heading: [N, T] [rad].
+        speed: [N, T] [m/s] (signed along heading; >= 0 for recorded data).
+        vx, vy: [N, T] velocity vector in the map frame [m/s].
+        length, width: [N] box size [m].
+        agent_type: [N] int8 :class:`AgentType` values.
+        valid: [N, T] bool, False where the agent is not observed.
+        dt_s: time step [s].
+        t0_s: time of column 0 [s] (relative to the start of its recording).
+    Invalid entries hold 0 (never NaN) so that vectorised code stays finite.
+    """
+
+    ids: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    agent_type: np.ndarray
+    valid: np.ndarray
+    dt_s: float = DT_S
+    t0_s: float = 0.0
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.ids.shape[0])
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.x.shape[1]) if self.x.ndim == 2 else 0
+
+    def states(self) -> np.ndarray:
+        """[N, T, 4] state array (x, y, heading, speed), see :class:`StateIdx`."""
+        return np.stack([self.x, self.y, self.heading, self.speed], axis=-1)
+
+    def boxes(self) -> np.ndarray:
+        """[N, T, 5] oriented boxes (x, y, heading, length, width)."""
+        n, t = self.x.shape
+        return np.stack([self.x, self.y, self.heading,
+                         np.broadcast_to(self.length[:, None], (n, t)),
+                         np.broadcast_to(self.width[:, None], (n, t))], axis=-1)
+
+    def select(self, rows: np.ndarray | slice | list[int]) -> "Tracks":
+        """Subset of agents (rows), same time axis."""
+        return dataclasses.replace(
+            self, **{k: getattr(self, k)[rows] for k in _TRACK_ARRAY_FIELDS})
+
+    def window(self, start: int, stop: int) -> "Tracks":
+        """Time columns [start, stop) (padded with invalid entries past the end)."""
+        t = self.num_steps
+        lo, hi = max(start, 0), min(stop, t)
+        out = {}
+        for k in _TRACK_TIME_FIELDS:
+            a = getattr(self, k)
+            pad = np.zeros((a.shape[0], stop - start), dtype=a.dtype)
+            if hi > lo:
+                pad[:, lo - start:hi - start] = a[:, lo:hi]
+            out[k] = pad
+        return dataclasses.replace(self, t0_s=self.t0_s + start * self.dt_s, **out)
+
+    def validate(self, where: str = "Tracks") -> None:
+        """Raise ValueError naming the field if shapes disagree or values are not finite."""
+        n = self.ids.shape[0]
+        t = self.x.shape[1] if self.x.ndim == 2 else -1
+        for k in _TRACK_TIME_FIELDS:
+            a = getattr(self, k)
+            if a.shape != (n, t):
+                raise ValueError(f"{where}.{k}: shape {a.shape}, expected {(n, t)}")
+            if a.dtype != bool and not np.all(np.isfinite(a)):
+                raise ValueError(f"{where}.{k}: contains NaN or inf")
+        for k in ("length", "width", "agent_type"):
+            a = getattr(self, k)
+            if a.shape != (n,):
+                raise ValueError(f"{where}.{k}: shape {a.shape}, expected {(n,)}")
+        if not (np.all(self.length > 0) and np.all(self.width > 0)):
+            raise ValueError(f"{where}: length and width must be > 0")
+        if len(np.unique(self.ids)) != n:
+            raise ValueError(f"{where}.ids: not unique")
+
+    @classmethod
+    def empty(cls, num_steps: int, dt_s: float = DT_S, t0_s: float = 0.0) -> "Tracks":
+        z = np.zeros((0, num_steps))
+        return cls(ids=np.zeros(0, np.int64), x=z, y=z, heading=z, speed=z, vx=z, vy=z,
+                   length=np.zeros(0), width=np.zeros(0), agent_type=np.zeros(0, np.int8),
+                   valid=np.zeros((0, num_steps), bool), dt_s=dt_s, t0_s=t0_s)
+
+    @classmethod
+    def concat(cls, parts: list["Tracks"]) -> "Tracks":
+        """Stack agents of tracks that share a time axis."""
+        if not parts:
+            raise ValueError("Tracks.concat: nothing to concatenate")
+        first = parts[0]
+        kw = {k: np.concatenate([getattr(p, k) for p in parts]) for k in _TRACK_ARRAY_FIELDS}
+        return dataclasses.replace(first, **kw)
+
+
+_TRACK_TIME_FIELDS = ("x", "y", "heading", "speed", "vx", "vy", "valid")
+_TRACK_ARRAY_FIELDS = ("ids", "length", "width", "agent_type") + _TRACK_TIME_FIELDS
+
+
+@dataclass(frozen=True, slots=True)
+class Lane:
+    """One lane (a CommonRoad lanelet): polylines in driving direction, graph links by lane id."""
+
+    id: int
+    centerline: np.ndarray  # [P, 2]
+    left: np.ndarray  # [P, 2] left boundary
+    right: np.ndarray  # [P, 2] right boundary
+    successors: tuple[int, ...] = ()
+    predecessors: tuple[int, ...] = ()
+    adjacent_left: int | None = None  # same driving direction only
+    adjacent_right: int | None = None
+    speed_limit_mps: float | None = None
+    in_intersection: bool = False
+
+    @property
+    def length_m(self) -> float:
+        d = np.diff(self.centerline, axis=0)
+        return float(np.hypot(d[:, 0], d[:, 1]).sum())
+
+    def polygon(self):
+        """shapely Polygon of the lane area (left boundary then reversed right)."""
+        import shapely
+
+        ring = np.concatenate([self.left, self.right[::-1]], axis=0)
+        poly = shapely.Polygon(ring)
+        return poly if poly.is_valid else shapely.make_valid(poly).buffer(0)
+
+
+@dataclass(frozen=True)
+class EsdfGrid:
+    """Signed distance to the drivable-area boundary on a regular grid.
+
+    values[i, j] is the signed distance [m] at (origin_x + j * res, origin_y + i * res):
+    negative inside the drivable area, positive outside (the cost C of eq:guidance_drivable
+    is ``max(values, 0)``).
+    """
+
+    origin_xy: np.ndarray  # [2] position of values[0, 0]
+    resolution_m: float
+    values: np.ndarray  # [H, W] float32
+
+    def lookup(self, xy: np.ndarray) -> np.ndarray:
+        """Vectorised bilinear lookup at points ``[..., 2]`` -> ``[...]`` (clamped at the border)."""
+        h, w = self.values.shape
+        g = (np.asarray(xy, dtype=np.float64) - self.origin_xy) / self.resolution_m
+        gx = np.clip(g[..., 0], 0.0, w - 1.000001)
+        gy = np.clip(g[..., 1], 0.0, h - 1.000001)
+        j0 = np.floor(gx).astype(np.int64)
+        i0 = np.floor(gy).astype(np.int64)
+        fx, fy = gx - j0, gy - i0
+        v = self.values
+        return ((1 - fy) * ((1 - fx) * v[i0, j0] + fx * v[i0, j0 + 1])
+                + fy * ((1 - fx) * v[i0 + 1, j0] + fx * v[i0 + 1, j0 + 1]))
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) of the grid [m]."""
+        h, w = self.values.shape
+        x0, y0 = self.origin_xy
+        return (x0, x0 + (w - 1) * self.resolution_m, y0, y0 + (h - 1) * self.resolution_m)
+
+
+@dataclass(frozen=True)
+class Map:
+    """Lane graph and drivable area.
+
+    ``drivable_area`` is one shapely geometry (the union of all lane polygons unless the
+    source provides more). ESDF grids are computed on demand by :meth:`esdf` and cached.
+    """
+
+    lanes: dict[int, Lane]
+    drivable_area: Any  # shapely (Multi)Polygon
+    name: str = ""
+    _cache: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def esdf(self, center_xy: np.ndarray, size_m: float = 120.0,
+             resolution_m: float = 0.25) -> EsdfGrid:
+        """Signed-distance grid of ``drivable_area`` on a square of side ``size_m`` around
+        ``center_xy`` (cached per snapped centre, size and resolution)."""
+        from diffusearch.geometry import esdf_grid
+
+        c = np.round(np.asarray(center_xy, dtype=np.float64) / (size_m / 4)) * (size_m / 4)
+        key = ("esdf", float(c[0]), float(c[1]), float(size_m), float(resolution_m))
+        if key not in self._cache:
+            self._cache[key] = esdf_grid(self.drivable_area, c, size_m, resolution_m)
+        return self._cache[key]
+
+    def lane_polygons(self) -> dict[int, Any]:
+        """Cached {lane id: shapely Polygon}."""
+        if "polys" not in self._cache:
+            self._cache["polys"] = {i: ln.polygon() for i, ln in self.lanes.items()}
+        return self._cache["polys"]
+
+    def lanes_at(self, xy: np.ndarray) -> list[int]:
+        """Ids of the lanes whose polygon contains the point ``xy`` [2]."""
+        import shapely
+
+        if "tree" not in self._cache:
+            ids = list(self.lane_polygons())
+            self._cache["tree"] = (shapely.STRtree([self.lane_polygons()[i] for i in ids]), ids)
+        tree, ids = self._cache["tree"]
+        hits = tree.query(shapely.Point(float(xy[0]), float(xy[1])), predicate="intersects")
+        return [ids[int(k)] for k in hits]
+
+    def validate(self) -> None:
+        for i, ln in self.lanes.items():
+            if i != ln.id:
+                raise ValueError(f"Map.lanes[{i}]: key differs from lane id {ln.id}")
+            for k in ("centerline", "left", "right"):
+                a = getattr(ln, k)
+                if a.ndim != 2 or a.shape[1] != 2 or a.shape[0] < 2 or not np.all(np.isfinite(a)):
+                    raise ValueError(f"lane {i}.{k}: needs a finite [P>=2, 2] polyline")
+            for j in ln.successors + ln.predecessors:
+                if j not in self.lanes:
+                    raise ValueError(f"lane {i}: links to unknown lane {j}")
+
+
+@dataclass(frozen=True, slots=True)
+class Scene:
+    """What the planner sees at one instant (nuPlan-style).
+
+    ``agents`` and ``ego`` share one time axis; column ``current`` is the present. The ego's
+    columns before it are its history, the ones after it its recorded future (the expert).
+    ``agents`` never contains the ego's own track.
+    """
+
+    map: Map
+    agents: Tracks  # [N, T]
+    ego: Tracks  # [1, T]
+    current: int
+    route: tuple[int, ...] = ()  # lane ids the ego should follow, in order
+    goal_xy: np.ndarray | None = None  # [2] optional goal position
+    vehicle: VehicleParams = VehicleParams()
+    name: str = ""
+    dataset: str = "synthetic"
+
+    @property
+    def dt_s(self) -> float:
+        return self.ego.dt_s
+
+    @property
+    def ego_state(self) -> np.ndarray:
+        """[4] current ego state (x, y, heading, speed)."""
+        return self.ego.states()[0, self.current]
+
+    def ego_history(self, steps: int = HISTORY_STEPS) -> np.ndarray:
+        """[steps + 1, 4] ego states up to and including the present (padded by repetition)."""
+        s = self.ego.states()[0]
+        idx = np.clip(np.arange(self.current - steps, self.current + 1), 0, None)
+        return s[idx]
+
+    def expert(self, steps: int = HORIZON_STEPS) -> tuple[np.ndarray, np.ndarray]:
+        """Recorded ego future: ([steps, 4] states, [steps] validity)."""
+        w = self.ego.window(self.current + 1, self.current + 1 + steps)
+        return w.states()[0], w.valid[0]
+
+    def agents_future(self, steps: int = HORIZON_STEPS) -> Tracks:
+        """Recorded agents over the next ``steps`` (ground truth; planners must not use it)."""
+        return self.agents.window(self.current + 1, self.current + 1 + steps)
+
+    def validate(self) -> None:
+        """Raise ValueError with the field and reason for malformed scenes."""
+        self.agents.validate(f"Scene({self.name}).agents")
+        self.ego.validate(f"Scene({self.name}).ego")
+        if self.ego.num_agents != 1:
+            raise ValueError(f"Scene({self.name}).ego: needs exactly 1 track")
+        if self.agents.num_agents and self.agents.num_steps != self.ego.num_steps:
+            raise ValueError(f"Scene({self.name}): agents and ego time axes differ")
+        if not 0 <= self.current < self.ego.num_steps:
+            raise ValueError(f"Scene({self.name}).current={self.current} outside the time axis")
+        if not self.ego.valid[0, self.current]:
+            raise ValueError(f"Scene({self.name}): ego not observed at the current step")
+        for lid in self.route:
+            if lid not in self.map.lanes:
+                raise ValueError(f"Scene({self.name}).route: unknown lane {lid}")
+
+
+@dataclass(frozen=True)
+class Recording:
+    """A stitched log of one drone recording, from which many scenes (ego, start) are drawn."""
+
+    id: str
+    dataset: str  # "highD" | "SinD" | "exiD" | "synthetic"
+    map: Map
+    tracks: Tracks  # [N, T] all agents at 10 Hz
+    source_files: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()  # what the loader repaired
+
+
+# Extension-point aliases (see STYLE.md, principle 3)
+TransitionFn = Callable[..., Any]
+CostFn = Callable[..., Any]
+
+
+# ----------------------------------------------------------------------------- planning I/O
+@dataclass(frozen=True)
+class Prediction:
+    """A joint prediction (the diffusion proposal): the ego plan and the agents' futures.
+
+    All in the map frame, steps 1..T after the scene's current step at ``dt_s``.
+    """
+
+    ego: np.ndarray  # [T, 4] ego centre states (x, y, heading, speed)
+    agents: np.ndarray  # [M, T, 4] predicted agent centre states
+    agent_ids: np.ndarray  # [M] track ids (from Scene.agents.ids)
+    agent_size: np.ndarray  # [M, 2] (length, width) [m]
+    agent_type: np.ndarray  # [M] int8 AgentType
+    agent_valid: np.ndarray  # [M, T] bool
+    dt_s: float = DT_S
+    source: str = ""  # "model", "expert", "constant_velocity", ...
+
+    def agent_boxes(self) -> np.ndarray:
+        """[M, T, 5] predicted agent boxes."""
+        m, t = self.agents.shape[:2]
+        size = np.broadcast_to(self.agent_size[:, None, :], (m, t, 2))
+        return np.concatenate([self.agents[..., :3], size], axis=-1)
+
+
+@dataclass(frozen=True)
+class PlanningContext:
+    """Everything an objective needs about the world, in the map frame (numpy).
+
+    Built once per planning call by :func:`diffusearch.objectives.planning_context` and
+    shared by guidance, the MCTS reward and the CasADi cost.
+    """
+
+    ego_state0: np.ndarray  # [4] current ego centre state
+    vehicle: VehicleParams
+    agent_boxes: np.ndarray  # [M, T, 5] predicted agent boxes at steps 1..T
+    agent_valid: np.ndarray  # [M, T] bool
+    esdf: EsdfGrid  # drivable-area signed distance around the ego
+    speed_limit_mps: float  # limit on the ego's route here
+    route_centerline: np.ndarray  # [P, 2] centre polyline of the ego's route lanes
+    dt_s: float = DT_S
+    scene: Scene | None = None  # the source scene (for user objectives; may be None)
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Compute budget of a refiner: a number of simulations and/or a wall-clock deadline."""
+
+    simulations: int | None = 256
+    deadline_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """What a refiner returns: the refined ego plan, its actions and diagnostics.
+
+    ``info`` keys used across refiners: ``reward`` (float), ``breakdown`` ({objective: cost}),
+    ``time_s``, ``failed`` (bool), ``message`` (str), ``emergency_brake`` (bool);
+    the MCTS adds ``visits`` and ``simulations``.
+    """
+
+    trajectory: np.ndarray  # [T, 4] refined ego centre states, steps 1..T
+    actions: np.ndarray  # [T, 2] (acceleration, steering) that produce it
+    info: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Output of a planning cycle: initial proposal, refined plan and the prediction."""
+
+    initial: np.ndarray  # [T, 4] ego proposal
+    refined: np.ndarray  # [T, 4] what the planner commits to (executed by the tracker)
+    prediction: Prediction | None = None
+    info: dict = field(default_factory=dict)
+
+    @property
+    def trajectory(self) -> np.ndarray:
+        """The trajectory to execute (= refined)."""
+        return self.refined

@@ -1,0 +1,23 @@
+"""Shared fixtures. Real-data tests use ``data_dir`` and skip visibly when it is absent."""
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", "1000000000")
+
+
+@pytest.fixture(scope="session")
+def data_dir():
+    from diffusearch.data.paths import default_data_dir
+
+    d = default_data_dir()
+    if d is None or not d.is_dir():
+        pytest.skip("real-data test: ../shared/data/commonroad not found (set DIFFUSEARCH_DATA)")
+    return d
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
