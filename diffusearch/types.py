@@ -466,3 +466,26 @@ class Plan:
     def trajectory(self) -> np.ndarray:
         """The trajectory to execute (= refined)."""
         return self.refined
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """A finished closed-loop simulation: what the metrics score and the renderer draws.
+
+    Index 0 of every time axis is the simulation start (the scene's current step).
+    """
+
+    scene_name: str
+    dataset: str
+    map: Map
+    vehicle: VehicleParams
+    ego: np.ndarray  # [T, 4] executed ego centre states
+    ego_accel: np.ndarray  # [T] executed longitudinal acceleration [m/s^2]
+    ego_steer: np.ndarray  # [T] executed steering angle [rad]
+    agents: Tracks  # [N, T] agents as simulated (log replay or IDM)
+    expert: np.ndarray  # [T, 4] logged ego over the same span
+    expert_valid: np.ndarray  # [T] bool
+    route: tuple[int, ...] = ()
+    dt_s: float = DT_S
+    plans: np.ndarray | None = None  # [T, H, 4] the planner's trajectory at each step
+    info: dict = field(default_factory=dict)  # planner, agent mode, seed, runtimes, errors
