@@ -1,0 +1,105 @@
+"""Referee (commonroad-drivability-checker) and the reactive-planner peer on hand-built roads."""
+
+import numpy as np
+import pytest
+import shapely
+
+from diffusearch.geometry import fcl_first_collision
+from diffusearch.types import Lane, Map, Rollout, Scene, Tracks, VehicleParams
+
+pytest.importorskip("commonroad_dc", reason="peers need commonroad-drivability-checker")
+
+T = 100
+TT = np.arange(T) * 0.1
+
+
+def _road() -> Map:
+    def lane(i, y, **kw):
+        xs = np.linspace(-50, 400, 46)
+        c = np.c_[xs, np.full_like(xs, y)]
+        return Lane(i, c, c + [0, 1.75], c - [0, 1.75], speed_limit_mps=20.0, **kw)
+
+    lanes = {1: lane(1, 0.0, adjacent_left=2), 2: lane(2, 3.5, adjacent_right=1)}
+    return Map(lanes, shapely.union_all([ln.polygon() for ln in lanes.values()]))
+
+
+def _tracks(ids, x, y, v, length=4.5, width=1.9) -> Tracks:
+    n = len(ids)
+    x, y, v = (np.broadcast_to(np.asarray(a, float), (n, T)).copy() for a in (x, y, v))
+    h = np.zeros((n, T))
+    return Tracks(np.array(ids), x, y, h, v, v, np.zeros((n, T)), np.full(n, length),
+                  np.full(n, width), np.zeros(n, np.int8), np.ones((n, T), bool))
+
+
+def _rollout(ego: Tracks, agents: Tracks) -> Rollout:
+    s = ego.states()[0]
+    return Rollout("hand", "synthetic", _road(), VehicleParams(), s, np.zeros(T), np.zeros(T),
+                   agents, s, np.ones(T, bool))
+
+
+def test_referee_finds_rear_end_at_the_analytic_step_and_agrees_with_fcl():
+    from diffusearch.peers.referee import referee_rollout
+
+    ego = _tracks([0], 10 * TT, 0.0, 10.0, length=4.7)
+    lead = _tracks([5], 40 + 5 * TT, 0.0, 5.0)
+    res = referee_rollout(_rollout(ego, lead))
+    # bumper gap 40 - (4.7 + 4.5)/2 closes at 5 m/s: 35.4 / 5 = 7.08 s -> first step 71
+    assert res.first_collision_step == 71
+    boxes = np.c_[ego.states()[0, :, :3], np.full(T, 4.7), np.full(T, 1.9)]
+    assert fcl_first_collision(boxes, lead.boxes()) == res.first_collision_step
+    assert res.first_offroad_step == -1
+
+
+def test_referee_enclosure_catches_leaving_the_road():
+    from diffusearch.peers.referee import referee_rollout
+
+    ego = _tracks([0], 10 * TT, np.linspace(0, 12, T)[None], 10.0)
+    res = referee_rollout(_rollout(ego, ego.select([])))
+    # road top edge at y = 5.25; ego half width 0.95 -> leaves when y > 4.30, i.e. step 36
+    assert res.first_offroad_step == 36
+    assert not res.collided
+
+
+def test_kinematic_feasibility_accepts_smooth_and_rejects_teleport():
+    from diffusearch.peers.referee import kinematic_feasibility
+
+    s = _tracks([0], 10 * TT, 0.0, 10.0).states()[0]
+    ok, _ = kinematic_feasibility(s[1:21], s[0], VehicleParams())
+    assert ok
+    bad = s[1:21].copy()
+    bad[10:, 1] += 3.0  # a 3 m sideways jump
+    ok, n = kinematic_feasibility(bad, s[0], VehicleParams())
+    assert not ok and n < 20
+
+
+def test_reactive_planner_avoids_a_stopped_vehicle_in_closed_loop():
+    pytest.importorskip("commonroad_rp", reason="install the peers extra")
+    from diffusearch.peers.reactive import ReactivePlannerPeer
+
+    road = _road()
+    stopped = _tracks([7], 60.0, 0.0, 0.0)
+    state = np.array([0.0, 0.0, 0.0, 10.0])
+    hist = [state.copy()] * 21
+    peer = ReactivePlannerPeer()
+    executed = []
+    for _ in range(40):  # 4 s of closed loop, executing the first step of each plan
+        ego = _history_tracks(np.array(hist[-21:]))
+        scene = Scene(road, stopped.window(0, 21), ego, current=20, route=(1,), name="stop")
+        plan = peer.plan(scene)
+        assert plan.refined.shape == (80, 4) and np.isfinite(plan.refined).all()
+        state = plan.refined[0]
+        hist.append(state)
+        executed.append(state)
+    ex = np.array(executed)
+    boxes = np.c_[ex[:, :3], np.full(len(ex), 4.7), np.full(len(ex), 1.9)]
+    agent = np.broadcast_to(np.array([60.0, 0, 0, 4.5, 1.9]), (1, len(ex), 5))
+    assert fcl_first_collision(boxes, agent) == -1
+
+
+def _history_tracks(states: np.ndarray) -> Tracks:
+    n = states.shape[0]
+    one = lambda a: a[None].astype(float)  # noqa: E731
+    return Tracks(np.array([0]), one(states[:, 0]), one(states[:, 1]), one(states[:, 2]),
+                  one(states[:, 3]), one(states[:, 3] * np.cos(states[:, 2])),
+                  one(states[:, 3] * np.sin(states[:, 2])), np.array([4.7]), np.array([1.9]),
+                  np.zeros(1, np.int8), np.ones((1, n), bool))
