@@ -1,0 +1,155 @@
+"""Training/validation data for the model: scenes -> cached feature tensors, statistics, augmentation.
+
+Scenes come from the real recordings (``diffusearch.data.load_scenes``, split by recording) and
+the synthetic suite (``diffusearch.synthetic.suite``); features are computed once and cached as
+``.npz`` so that epochs are cheap.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diffusearch.scene import features as ft
+
+log = logging.getLogger(__name__)
+
+
+def real_scenes(split: str, max_scenes: int | None = None, seed: int = 0,
+                datasets=None, progress: bool = False) -> list:
+    """Real scenes of ``split`` via engineer B's loader ([] if it is not available)."""
+    try:
+        from diffusearch.data import load_scenes
+    except ImportError:
+        log.warning("diffusearch.data.load_scenes not available: no real scenes")
+        return []
+    return list(load_scenes(split=split, datasets=datasets, max_scenes=max_scenes, seed=seed))
+
+
+def synthetic_scenes(n: int, seed: int = 0) -> list:
+    """``n`` synthetic scenes from ``diffusearch.synthetic.suite`` ([] if not available)."""
+    if n <= 0:
+        return []
+    try:
+        from diffusearch.synthetic import suite
+    except ImportError:
+        log.warning("diffusearch.synthetic.suite not available: no synthetic scenes")
+        return []
+    return list(suite(n, seed=seed))
+
+
+def featurize_all(scenes: list, progress: bool = False) -> dict:
+    """Features of all scenes, stacked: {field: [N, ...] array} plus ``dataset`` [N] (str)."""
+    from tqdm import tqdm
+
+    it = tqdm(scenes, desc="features", disable=not progress, mininterval=5)
+    items, names, sets = [], [], []
+    for sc in it:
+        items.append(ft.featurize(sc))
+        names.append(sc.name)
+        sets.append(sc.dataset)
+    if not items:
+        raise ValueError("featurize_all: no scenes (is the data loader or synthetic suite there?)")
+    st = ft.collate(items)
+    out = {f.name: getattr(st, f.name) for f in fields(ft.SceneTensors)}
+    out["dataset"] = np.array(sets)
+    out["name"] = np.array(names)
+    return out
+
+
+def save_cache(arrays: dict, path: str | Path) -> None:
+    np.savez(path, **arrays)
+
+
+def load_cache(path: str | Path) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def compute_stats(arr: dict) -> dict:
+    """Per-channel mean/std of targets (steps 1..T), agent history and lane features (masked)."""
+    tm = arr["target_mask"][:, :, 1:]
+    tgt = arr["target"][:, :, 1:][tm]  # [n, 4]
+    av = arr["agents"][..., -1] > 0.5
+    ag = arr["agents"][av]  # [n, 7]
+    ln = arr["lanes"][arr["lanes_mask"]].reshape(-1, ft.LANE_FEATURES)
+
+    def ms(x):
+        return x.mean(0).astype(np.float32), np.maximum(x.std(0), 0.1).astype(np.float32)
+
+    out = {}
+    for name, x in (("target", tgt), ("agent", ag), ("lane", ln)):
+        m, s = ms(x.astype(np.float64))
+        out[f"{name}_mean"], out[f"{name}_std"] = m, s
+    out["agent_mean"][-1], out["agent_std"][-1] = 0.0, 1.0  # the valid flag stays 0/1
+    return out
+
+
+_TORCH_FIELDS = [f.name for f in fields(ft.SceneTensors)]
+
+
+def batch_from(arr: dict, idx: np.ndarray) -> dict:
+    """Torch batch dict (as features.as_torch) of rows ``idx`` of a cached array dict."""
+    out = {}
+    for k in _TORCH_FIELDS:
+        v = arr[k][idx]
+        t = torch.from_numpy(np.ascontiguousarray(v))
+        out[k] = t.float() if v.dtype.kind == "f" else t
+    return out
+
+
+def _pt(xy, c, s, dx, dy):
+    """Points [B, ..., 2] into a frame at (dx, dy) rotated by h (c = cos h, s = sin h; [B])."""
+    sh = (-1,) + (1,) * (xy.dim() - 2)
+    x, y = xy[..., 0] - dx.view(sh), xy[..., 1] - dy.view(sh)
+    c, s = c.view(sh), s.view(sh)
+    return torch.stack([c * x + s * y, -s * x + c * y], -1)
+
+
+def _vec(xy, c, s):
+    z = torch.zeros_like(c)
+    return _pt(xy, c, s, z, z)
+
+
+def augment(batch: dict, gen: torch.Generator, prob: float = 0.5, pos_m: float = 0.5,
+            heading_rad: float = 0.05, blend_steps: int = 20) -> dict:
+    """Perturb the ego's current pose (Diffusion Planner style) without revealing the future.
+
+    With probability ``prob`` per sample the current ego pose is moved by uniform noise
+    (``pos_m`` [m], ``heading_rad``); the first ``blend_steps`` ego target steps blend linearly
+    from the perturbed pose back to the recorded ones, so the model learns to return to the
+    expert path. Everything is then re-expressed in the perturbed ego frame, so the present ego
+    is again at the origin, heading 0, as at inference.
+    """
+    b = batch["target"].shape[0]
+    on = (torch.rand(b, generator=gen) < prob).float()
+    d = (torch.rand(b, 3, generator=gen) * 2 - 1) * torch.tensor([pos_m, pos_m, heading_rad])
+    d = d * on[:, None]
+    dx, dy, dh = d[:, 0], d[:, 1], d[:, 2]
+    c, s = torch.cos(dh), torch.sin(dh)
+    # 1. ego future: blend from the perturbed present back to the record
+    tgt = batch["target"].clone()
+    w = torch.clamp(1.0 - torch.arange(tgt.shape[2]).float() / blend_steps, min=0.0)  # [T1]
+    m0 = batch["target_mask"][:, 0].float()
+    h0 = torch.atan2(tgt[:, 0, :, 3], tgt[:, 0, :, 2]) + dh[:, None] * w
+    tgt[:, 0, :, 0] += dx[:, None] * w * m0
+    tgt[:, 0, :, 1] += dy[:, None] * w * m0
+    tgt[:, 0, :, 2] = torch.where(m0 > 0, torch.cos(h0), tgt[:, 0, :, 2])
+    tgt[:, 0, :, 3] = torch.where(m0 > 0, torch.sin(h0), tgt[:, 0, :, 3])
+    agents = batch["agents"].clone()
+    agents[:, 0, -1, 0:4] = tgt[:, 0, 0]
+    # 2. re-express everything in the perturbed ego frame
+    tm = batch["target_mask"][..., None].float()
+    tgt = torch.cat([_pt(tgt[..., :2], c, s, dx, dy), _vec(tgt[..., 2:4], c, s)], -1) * tm
+    av = agents[..., -1:]
+    agents = torch.cat([_pt(agents[..., :2], c, s, dx, dy), _vec(agents[..., 2:4], c, s),
+                        _vec(agents[..., 4:6], c, s), av], -1) * av
+    ln = batch["lanes"]
+    lm = batch["lanes_mask"][:, :, None, None].float()
+    lanes = torch.cat([_pt(ln[..., :2], c, s, dx, dy), _vec(ln[..., 2:4], c, s),
+                       _vec(ln[..., 4:6], c, s), _vec(ln[..., 6:8], c, s)], -1) * lm
+    return dict(batch, target=tgt, agents=agents, lanes=lanes)

@@ -1,0 +1,204 @@
+"""Scene encoder and DiT denoiser (paper 3.1): ``(x_t, t, scene tokens) -> x0``.
+
+The network never knows the sampler (STYLE principle 5): it maps a noisy, normalised joint
+trajectory ``x_t [B, K, T1, 4]`` at diffusion time ``t [B]`` (in (0, 1]) and the encoded scene to a
+prediction of the clean trajectory ``x0 [B, K, T1, 4]`` (same normalised ego frame).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from diffusearch.scene import features as ft
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of the encoder and the DiT (defaults: ~1.9 M parameters)."""
+
+    d_model: int = 128
+    heads: int = 4
+    encoder_layers: int = 2
+    dit_layers: int = 4
+    mlp_ratio: float = 4.0
+    dropout: float = 0.0
+
+    def __post_init__(self):
+        for k in ("d_model", "heads", "encoder_layers", "dit_layers"):
+            if int(getattr(self, k)) <= 0:
+                raise ValueError(f"ModelConfig.{k} must be > 0")
+        if self.d_model % self.heads:
+            raise ValueError("ModelConfig.d_model must be divisible by heads")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _mlp(i: int, d: int, o: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(i, d), nn.GELU(), nn.Linear(d, o))
+
+
+class SceneEncoder(nn.Module):
+    """Per-agent and per-lane token MLPs followed by a transformer fusion.
+
+    Output: tokens ``[B, A + L, d]`` and a padding mask ``[B, A + L]`` (True = valid); the first
+    A tokens are the agent slots (slot 0 = ego).
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d = cfg.d_model
+        h1 = ft.HISTORY_STEPS + 1
+        self.agent = _mlp(h1 * ft.AGENT_FEATURES + ft.STATIC_FEATURES, 2 * d, d)
+        self.lane = _mlp(ft.LANE_POINTS * ft.LANE_FEATURES + ft.LANE_ATTRS, 2 * d, d)
+        self.kind = nn.Parameter(torch.zeros(2, d))  # 0 agent, 1 lane
+        layer = nn.TransformerEncoderLayer(d, cfg.heads, int(cfg.mlp_ratio * d), cfg.dropout,
+                                           activation="gelu", batch_first=True, norm_first=True)
+        self.fusion = nn.TransformerEncoder(layer, cfg.encoder_layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, agents, agents_static, agents_mask, lanes, lanes_attrs, lanes_mask):
+        """Shapes as in :class:`~diffusearch.scene.features.SceneTensors` with batch axis B."""
+        b = agents.shape[0]
+        a_tok = self.agent(torch.cat([agents.reshape(b, agents.shape[1], -1), agents_static], -1))
+        l_tok = self.lane(torch.cat([lanes.reshape(b, lanes.shape[1], -1), lanes_attrs], -1))
+        tok = torch.cat([a_tok + self.kind[0], l_tok + self.kind[1]], 1)
+        mask = torch.cat([agents_mask, lanes_mask], 1)
+        tok = self.fusion(tok, src_key_padding_mask=~mask)
+        return self.norm(tok) * mask[..., None], mask
+
+
+def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal embedding of diffusion time ``t [B]`` in (0, 1] -> ``[B, dim]``."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / half)
+    arg = 1000.0 * t[:, None].float() * freqs[None]
+    return torch.cat([torch.cos(arg), torch.sin(arg)], -1)
+
+
+class _Attention(nn.Module):
+    def __init__(self, d: int, heads: int, cross: bool):
+        super().__init__()
+        self.h = heads
+        self.q = nn.Linear(d, d)
+        self.kv = nn.Linear(d, 2 * d)
+        self.o = nn.Linear(d, d)
+
+    def forward(self, x, ctx, key_mask):
+        b, n, d = x.shape
+        m = ctx.shape[1]
+        q = self.q(x).view(b, n, self.h, d // self.h).transpose(1, 2)
+        k, v = self.kv(ctx).view(b, m, 2, self.h, d // self.h).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask[:, None, None, :])
+        return self.o(out.transpose(1, 2).reshape(b, n, d))
+
+
+class DiTBlock(nn.Module):
+    """adaLN-Zero block: self-attention over agent tokens, cross-attention to scene tokens, MLP."""
+
+    def __init__(self, d: int, heads: int, mlp_ratio: float):
+        super().__init__()
+        self.n1, self.n2, self.n3 = (nn.LayerNorm(d, elementwise_affine=False) for _ in range(3))
+        self.self_attn = _Attention(d, heads, cross=False)
+        self.cross_attn = _Attention(d, heads, cross=True)
+        self.mlp = _mlp(d, int(mlp_ratio * d), d)
+        self.ada = nn.Linear(d, 9 * d)
+        nn.init.zeros_(self.ada.weight)
+        nn.init.zeros_(self.ada.bias)
+
+    def forward(self, x, c, agent_mask, scene, scene_mask):
+        """x [B, K, d] agent tokens, c [B, d] time conditioning, masks True = valid."""
+        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = self.ada(F.silu(c))[:, None].chunk(9, -1)
+        h = self.n1(x) * (1 + sc1) + sh1
+        x = x + g1 * self.self_attn(h, h, agent_mask)
+        h = self.n2(x) * (1 + sc2) + sh2
+        x = x + g2 * self.cross_attn(h, scene, scene_mask)
+        h = self.n3(x) * (1 + sc3) + sh3
+        return x + g3 * self.mlp(h)
+
+
+class Denoiser(nn.Module):
+    """DiT over the K predicted agents: ``forward(x_t, t, scene, scene_mask, agent_mask) -> x0``.
+
+    Args of forward:
+        x_t: [B, K, T1, 4] noisy normalised trajectories (step 0 = current, pinned by the sampler).
+        t: [B] diffusion time in (0, 1].
+        scene: [B, A + L, d] encoder tokens (the first K are the predicted agents' own tokens).
+        scene_mask: [B, A + L] bool.
+        agent_mask: [B, K] bool, predicted slot holds an agent.
+    Returns:
+        [B, K, T1, 4] prediction of the clean normalised trajectory.
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.k = 1 + ft.PRED_NEIGHBOURS
+        self.t1 = ft.HORIZON_STEPS + 1
+        self.inp = _mlp(self.t1 * ft.TARGET_FEATURES, 2 * d, d)
+        self.agent_proj = nn.Linear(d, d)
+        self.slot = nn.Parameter(torch.zeros(2, d))  # 0 ego, 1 neighbour
+        self.time = _mlp(d, d, d)
+        self.blocks = nn.ModuleList(DiTBlock(d, cfg.heads, cfg.mlp_ratio)
+                                    for _ in range(cfg.dit_layers))
+        self.final_norm = nn.LayerNorm(d, elementwise_affine=False)
+        self.final_ada = nn.Linear(d, 2 * d)
+        self.out = nn.Linear(d, self.t1 * ft.TARGET_FEATURES)
+        nn.init.zeros_(self.final_ada.weight)
+        nn.init.zeros_(self.final_ada.bias)
+
+    def forward(self, x_t, t, scene, scene_mask, agent_mask):
+        b, k = x_t.shape[:2]
+        slot = torch.cat([self.slot[:1], self.slot[1:].expand(k - 1, -1)], 0)
+        x = self.inp(x_t.reshape(b, k, -1)) + self.agent_proj(scene[:, :k]) + slot
+        c = self.time(timestep_embedding(t, x.shape[-1]))
+        for blk in self.blocks:
+            x = blk(x, c, agent_mask, scene, scene_mask)
+        sh, sc = self.final_ada(F.silu(c))[:, None].chunk(2, -1)
+        x = self.final_norm(x) * (1 + sc) + sh
+        return self.out(x).view(b, k, self.t1, ft.TARGET_FEATURES)
+
+
+class JointModel(nn.Module):
+    """Encoder + denoiser with the normalisation statistics as buffers (saved with the weights)."""
+
+    def __init__(self, cfg: ModelConfig = ModelConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = SceneEncoder(cfg)
+        self.denoiser = Denoiser(cfg)
+        self.register_buffer("target_mean", torch.zeros(ft.TARGET_FEATURES))
+        self.register_buffer("target_std", torch.ones(ft.TARGET_FEATURES))
+        self.register_buffer("agent_mean", torch.zeros(ft.AGENT_FEATURES))
+        self.register_buffer("agent_std", torch.ones(ft.AGENT_FEATURES))
+        self.register_buffer("lane_mean", torch.zeros(ft.LANE_FEATURES))
+        self.register_buffer("lane_std", torch.ones(ft.LANE_FEATURES))
+
+    def set_stats(self, stats: dict) -> None:
+        """Copy normalisation statistics ({name: [C] array}) into the buffers."""
+        for k, v in stats.items():
+            getattr(self, k).copy_(torch.as_tensor(v, dtype=torch.float32))
+
+    def normalize_target(self, x):
+        return (x - self.target_mean) / self.target_std
+
+    def denormalize_target(self, x):
+        return x * self.target_std + self.target_mean
+
+    def encode(self, b: dict):
+        """Scene tokens from a dict of batched SceneTensors tensors (see features.as_torch)."""
+        am = b["agents"][..., -1:]  # valid flag
+        agents = torch.cat([((b["agents"][..., :-1] - self.agent_mean[:-1]) / self.agent_std[:-1]),
+                            am], -1) * am
+        lm = b["lanes_mask"][:, :, None, None]
+        lanes = (b["lanes"] - self.lane_mean) / self.lane_std * lm
+        return self.encoder(agents, b["agents_static"], b["agents_mask"], lanes,
+                            b["lanes_attrs"], b["lanes_mask"])
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())

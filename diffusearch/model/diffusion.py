@@ -1,0 +1,188 @@
+"""DiffusionModel: the trained joint model + schedule + sampler + guidance, as one object.
+
+``propose(scene)`` reads like paper 3.1:
+1. featurize the scene (ego frame), 2. encode the scene tokens once, 3. sample the joint future
+with the current states pinned, guided by the objectives' gradient inside a time window,
+4. return the ego plan and the neighbours' futures in the map frame as a ``Prediction``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diffusearch.model.denoiser import JointModel, ModelConfig
+from diffusearch.model.guidance import GuidanceConfig, guide_x0, local_to_map_states
+from diffusearch.model.sampler import SamplerConfig, sample
+from diffusearch.model.scheduler import VPSchedule
+from diffusearch.scene import features as ft
+from diffusearch.types import Prediction, Scene
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+WEIGHTS_FILE = "diffusion_model.safetensors"
+CONFIG_FILE = "config.json"
+
+
+class DiffusionModel:
+    """Joint guided diffusion proposal model (ego + up to 10 neighbours, 8 s at 10 Hz)."""
+
+    def __init__(self, net: JointModel | None = None, schedule: VPSchedule = VPSchedule(),
+                 sampler: SamplerConfig = SamplerConfig(),
+                 guidance: GuidanceConfig = GuidanceConfig(), info: dict | None = None):
+        self.net = (net or JointModel()).eval()
+        self.schedule = schedule
+        self.sampler = sampler
+        self.guidance = guidance
+        self.info = dict(info or {})
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, directory: str | Path) -> Path:
+        """Write ``diffusion_model.safetensors`` (weights + normalisation buffers) and
+        ``config.json`` into ``directory``; returns the weights path."""
+        from safetensors.torch import save_file
+
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().contiguous().clone() for k, v in self.net.state_dict().items()}
+        save_file(state, str(d / WEIGHTS_FILE), metadata={"format": "pt"})
+        cfg = {"model": self.net.cfg.to_dict(), "schedule": asdict(self.schedule),
+               "sampler": asdict(self.sampler), "guidance": asdict(self.guidance),
+               "info": self.info}
+        (d / CONFIG_FILE).write_text(json.dumps(cfg, indent=2, default=float))
+        return d / WEIGHTS_FILE
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path | None = None) -> "DiffusionModel":
+        """Load a saved model (default: the checkpoint shipped in ``diffusearch/model/weights``).
+
+        ``path`` is a directory holding ``config.json`` + ``diffusion_model.safetensors`` or the
+        safetensors file itself. Uses safetensors only (no pickle, no download).
+        """
+        from safetensors.torch import load_file
+
+        p = Path(path) if path is not None else WEIGHTS_DIR
+        d, wf = (p.parent, p) if p.suffix == ".safetensors" else (p, p / WEIGHTS_FILE)
+        if not wf.is_file():
+            raise FileNotFoundError(f"DiffusionModel.from_pretrained: no weights file {wf}")
+        cf = d / CONFIG_FILE
+        if not cf.is_file():
+            raise FileNotFoundError(f"DiffusionModel.from_pretrained: no {CONFIG_FILE} in {d}")
+        cfg = json.loads(cf.read_text())
+        net = JointModel(ModelConfig(**cfg["model"]))
+        missing, unexpected = net.load_state_dict(load_file(str(wf)), strict=False)
+        if missing or unexpected:
+            raise ValueError(f"{wf}: weights do not match config (missing {missing[:3]}, "
+                             f"unexpected {unexpected[:3]})")
+        return cls(net, VPSchedule(**cfg.get("schedule", {})),
+                   SamplerConfig(**cfg.get("sampler", {})),
+                   GuidanceConfig(**cfg.get("guidance", {})), cfg.get("info", {}))
+
+    # ------------------------------------------------------------------ sampling
+    def sample_tensors(self, batch: dict, seed: int = 0, steps: int | None = None,
+                       cost=None, guidance: GuidanceConfig | None = None) -> torch.Tensor:
+        """Joint samples in the ego frame, ``[B, K, T1, 4]`` (x, y, cos, sin), for a batch dict
+        of :func:`~diffusearch.scene.features.as_torch` tensors; ``cost`` enables guidance."""
+        net = self.net
+        gen = torch.Generator().manual_seed(int(seed))
+        cfg = self.sampler if steps is None else replace(self.sampler, steps=int(steps))
+        gcfg = guidance or self.guidance
+        with torch.inference_mode(cost is None), torch.no_grad():
+            tokens, tmask = net.encode(batch)
+            amask = batch["target_mask"][:, :, 0]
+            current = net.normalize_target(batch["target"][:, :, 0])
+
+            def x0_fn(x_t, t):
+                return net.denoiser(x_t, t, tokens, tmask, amask)
+
+            guide = None
+            if cost is not None:
+                origin = batch["origin"].float()
+                size = batch["agent_size"][:, 1: 1 + ft.PRED_NEIGHBOURS]
+
+                def guide(x0, t):
+                    if not gcfg.active(t):
+                        return x0
+                    return guide_x0(x0, net.denormalize_target, origin, size, cost, gcfg,
+                                    net.target_std)
+
+            xn = sample(x0_fn, current, self.schedule, cfg, gen, guide, ft.HORIZON_STEPS + 1)
+            return net.denormalize_target(xn)
+
+    def propose(self, scene: Scene, objectives=None, guidance: bool = True, seed: int = 0,
+                steps: int = 10, context=None) -> Prediction:
+        """Joint proposal for ``scene``: ego plan + up to 10 neighbours, map frame, 80 steps.
+
+        Args:
+            scene: the scene (only the past and present are read).
+            objectives: ``ObjectiveSet`` for guidance (default ``ObjectiveSet.default()``).
+            guidance: False samples the plain model.
+            seed: RNG seed of the initial noise.
+            steps: solver steps (<= 10 recommended).
+            context: a prebuilt ``PlanningContext`` (else built with
+                ``objectives.planning_context`` from a constant-velocity stand-in).
+        """
+        # 1. features in the ego frame
+        st = ft.featurize(scene, with_target=False)
+        batch = ft.as_torch(ft.collate([st]))
+        # 2-3. encode + sample (guided by the objectives' gradient when asked)
+        cost = None
+        if guidance and self.guidance.weight > 0:
+            cost = self._cost_fn(scene, st, objectives, context)
+        local = self.sample_tensors(batch, seed=seed, steps=steps, cost=cost)
+        # 4. back to the map frame
+        return _to_prediction(local, batch["origin"], st, scene)
+
+    def _cost_fn(self, scene: Scene, st: ft.SceneTensors, objectives, context):
+        from diffusearch import objectives as ob
+
+        objs = objectives if objectives is not None else ob.ObjectiveSet.default()
+        if context is None:
+            context = ob.planning_context(scene, _cv_stand_in(scene, st))
+        loss = ob.guidance_loss(objs, context)
+        k = int(st.target_mask[1:, 0].sum())
+
+        def cost(ego, boxes):
+            return loss(ego.double(), agent_boxes=boxes[:, :k].double())
+
+        return cost
+
+
+def _slots(st: ft.SceneTensors) -> np.ndarray:
+    """Indices (1..K-1) of the predicted neighbour slots that hold an agent."""
+    return np.flatnonzero(st.target_mask[1:, 0]) + 1
+
+
+def _cv_stand_in(scene: Scene, st: ft.SceneTensors) -> Prediction:
+    """Constant-velocity prediction of the model's predicted neighbours (for the context)."""
+    t = ft.HORIZON_STEPS
+    ego = scene.ego_state
+    steps = np.arange(1, t + 1) * scene.dt_s
+    idx = _slots(st)
+    order = np.argsort(scene.agents.ids)
+    rows = order[np.searchsorted(scene.agents.ids[order], st.agent_ids[idx])]
+    s = scene.agents.states()[rows, scene.current].reshape(-1, 4)
+    ag = np.repeat(s[:, None], t, 1)
+    ag[..., 0] += np.cos(s[:, None, 2]) * s[:, None, 3] * steps
+    ag[..., 1] += np.sin(s[:, None, 2]) * s[:, None, 3] * steps
+    eg = np.repeat(ego[None], t, 0)
+    eg[:, 0] += np.cos(ego[2]) * ego[3] * steps
+    eg[:, 1] += np.sin(ego[2]) * ego[3] * steps
+    return Prediction(ego=eg, agents=ag, agent_ids=st.agent_ids[idx], agent_size=st.agent_size[idx],
+                      agent_type=st.agent_type[idx], agent_valid=np.ones((len(idx), t), bool),
+                      source="constant_velocity")
+
+
+def _to_prediction(local: torch.Tensor, origin: torch.Tensor, st: ft.SceneTensors,
+                   scene: Scene) -> Prediction:
+    """[1, K, T1, 4] ego-frame sample -> map-frame Prediction (ego + present neighbours)."""
+    states = local_to_map_states(local.double(), origin.double(), scene.dt_s)[0].numpy()
+    idx = _slots(st)
+    return Prediction(ego=states[0], agents=states[idx], agent_ids=st.agent_ids[idx],
+                      agent_size=st.agent_size[idx].astype(np.float64),
+                      agent_type=st.agent_type[idx],
+                      agent_valid=np.ones((len(idx), ft.HORIZON_STEPS), bool),
+                      dt_s=scene.dt_s, source="model")

@@ -1,0 +1,65 @@
+"""The sampling loop, written out (STYLE principle 5): noise -> joint x0 with the current states pinned.
+
+The loop knows the denoiser only as a function ``(x_t, t) -> x0``, the scheduler only through
+``timesteps`` and ``step``, and guidance only as a function ``(x0, t) -> x0``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+import torch
+
+from diffusearch.model.scheduler import SolverState, VPSchedule, step
+
+X0Fn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (x_t [B,K,T1,4], t [B]) -> x0
+GuideFn = Callable[[torch.Tensor, float], torch.Tensor]  # (x0 [B,K,T1,4], t) -> guided x0
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    """Number of solver steps, the solver, and the scale of the initial noise."""
+
+    steps: int = 10
+    solver: Literal["ddim", "dpmpp2m"] = "dpmpp2m"
+    temperature: float = 1.0
+
+    def __post_init__(self):
+        if not 1 <= self.steps <= 1000:
+            raise ValueError(f"SamplerConfig.steps must be in [1, 1000], got {self.steps}")
+        if self.solver not in ("ddim", "dpmpp2m"):
+            raise ValueError(f"SamplerConfig.solver: unknown {self.solver!r} (ddim | dpmpp2m)")
+        if self.temperature < 0:
+            raise ValueError("SamplerConfig.temperature must be >= 0")
+
+
+def sample(x0_fn: X0Fn, current: torch.Tensor, schedule: VPSchedule, cfg: SamplerConfig,
+           generator: torch.Generator | None = None, guide: GuideFn | None = None,
+           horizon: int = 81) -> torch.Tensor:
+    """Draw joint trajectories.
+
+    Args:
+        x0_fn: the denoiser as ``(x_t, t) -> x0`` (normalised units).
+        current: [B, K, 4] normalised current states; pinned at step 0 of every iterate.
+        schedule: noise schedule.
+        cfg: sampler configuration.
+        generator: torch RNG for the initial noise (seeded by the caller).
+        guide: optional ``(x0, t) -> x0`` applied to every x0 prediction.
+        horizon: T1, steps including the current one.
+    Returns:
+        [B, K, T1, 4] final clean sample (step 0 equals ``current``).
+    """
+    b, k, c = current.shape
+    x = torch.randn((b, k, horizon, c), generator=generator, dtype=current.dtype) * cfg.temperature
+    x[:, :, 0] = current
+    ts = schedule.timesteps(cfg.steps).tolist()
+    state = SolverState()
+    for t, s in zip(ts[:-1], ts[1:]):
+        x0 = x0_fn(x, torch.full((b,), t, dtype=current.dtype))
+        x0 = torch.cat([current[:, :, None], x0[:, :, 1:]], 2)
+        if guide is not None:
+            x0 = guide(x0, t)
+        x, state = step(schedule, x, x0, t, s, state, cfg.solver)
+        x[:, :, 0] = current  # pin the present (it is observed, not generated)
+    return x

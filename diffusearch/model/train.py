@@ -1,0 +1,201 @@
+"""``diffusearch train``: fit the joint diffusion model on the CPU within a time budget.
+
+Data: real train recordings (split by recording, engineer B's loader) plus synthetic scenes;
+features are computed once and cached in ``OUT/cache_{train,val}.npz``. Loss: masked MSE of the
+x0 prediction (ego term + neighbour term), VP-SDE noise, t ~ U(t_min, 1). Resumable: the weights
+(safetensors) and optimiser state (``torch.load(weights_only=True)``) are written to ``OUT``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from diffusearch.model import data as md
+from diffusearch.model.denoiser import JointModel, ModelConfig
+from diffusearch.model.diffusion import DiffusionModel
+from diffusearch.model.scheduler import VPSchedule
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--minutes", type=float, default=30.0, help="wall-clock training budget")
+    p.add_argument("--out", type=Path, required=True, help="output/checkpoint directory")
+    p.add_argument("--resume", action="store_true", help="continue from OUT's checkpoint")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    p.add_argument("--max-real", type=int, default=None, help="cap on real train scenes")
+    p.add_argument("--max-val", type=int, default=600, help="cap on real val scenes")
+    p.add_argument("--synthetic", type=int, default=400, help="synthetic train scenes")
+    p.add_argument("--val-every-s", type=float, default=180.0)
+    p.add_argument("--d-model", type=int, default=128)
+    p.add_argument("--dit-layers", type=int, default=4)
+    p.add_argument("--encoder-layers", type=int, default=2)
+    p.add_argument("--rebuild-cache", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _cached(path: Path, build, rebuild: bool) -> dict:
+    if path.is_file() and not rebuild:
+        return md.load_cache(path)
+    arr = build()
+    md.save_cache(arr, path)
+    return arr
+
+
+def build_data(out: Path, seed: int, max_real: int | None, max_val: int, n_synth: int,
+               rebuild: bool = False, progress: bool = True) -> tuple[dict, dict]:
+    """(train arrays, val arrays), cached in ``out``. Val = real val split (+ synthetic if no
+    real data is available)."""
+
+    def train():
+        sc = md.real_scenes("train", max_real, seed) + md.synthetic_scenes(n_synth, seed)
+        return md.featurize_all(sc, progress)
+
+    def val():
+        sc = md.real_scenes("val", max_val, seed + 1)
+        if not sc:
+            sc = md.synthetic_scenes(max(64, n_synth // 5), seed + 10_000)
+        return md.featurize_all(sc, progress)
+
+    return _cached(out / "cache_train.npz", train, rebuild), _cached(out / "cache_val.npz", val,
+                                                                     rebuild)
+
+
+def diffusion_loss(net: JointModel, sched: VPSchedule, batch: dict,
+                   gen: torch.Generator) -> tuple[torch.Tensor, dict]:
+    """Masked x0-MSE (normalised units) of ego and neighbours; returns (loss, parts)."""
+    x0 = net.normalize_target(batch["target"])
+    mask = batch["target_mask"].float()
+    b = x0.shape[0]
+    t = sched.t_min + (1 - sched.t_min) * torch.rand(b, generator=gen)
+    noise = torch.randn(x0.shape, generator=gen)
+    x_t = sched.add_noise(x0, t, noise)
+    x_t[:, :, 0] = x0[:, :, 0]  # the present is pinned, never noised
+    tokens, tmask = net.encode(batch)
+    pred = net.denoiser(x_t, t, tokens, tmask, batch["target_mask"][:, :, 0])
+    err = ((pred - x0) ** 2).mean(-1)[:, :, 1:] * mask[:, :, 1:]  # [B, K, T]
+    ego = err[:, 0].sum() / mask[:, 0, 1:].sum().clamp(min=1)
+    nb = err[:, 1:].sum() / mask[:, 1:, 1:].sum().clamp(min=1)
+    return ego + nb, {"ego": float(ego.detach()), "nb": float(nb.detach())}
+
+
+def validate(model: DiffusionModel, arr: dict, n: int = 256, batch: int = 128,
+             seed: int = 0) -> dict:
+    """Ego/neighbour ADE and ego FDE@8s [m] of 10-step unguided samples on ``n`` val scenes."""
+    idx = np.arange(min(n, len(arr["target"])))
+    ade, fde, nade = [], [], []
+    for i in range(0, len(idx), batch):
+        b = md.batch_from(arr, idx[i:i + batch])
+        pred = model.sample_tensors(b, seed=seed + i)
+        d = torch.linalg.norm(pred[..., 1:, :2] - b["target"][..., 1:, :2], dim=-1)  # [B,K,T]
+        m = b["target_mask"][..., 1:].float()
+        ade.append(((d[:, 0] * m[:, 0]).sum(1) / m[:, 0].sum(1).clamp(min=1)))
+        fde.append(torch.where(m[:, 0, -1] > 0, d[:, 0, -1], torch.nan))
+        nade.append((d[:, 1:] * m[:, 1:]).sum((1, 2)) / m[:, 1:].sum((1, 2)).clamp(min=1))
+    fde_t = torch.cat(fde)
+    return {"ego_ade_m": float(torch.cat(ade).mean()), "ego_fde_m": float(fde_t.nanmean()),
+            "nb_ade_m": float(torch.cat(nade).mean())}
+
+
+def _lr(base: float, frac: float) -> float:
+    """Warm-up (2 %) then cosine decay to 5 % over the time budget fraction ``frac``."""
+    if frac < 0.02:
+        return base * max(frac / 0.02, 0.05)
+    return base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    torch.set_num_threads(int(args.threads))
+    torch.manual_seed(args.seed)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.time()
+    train, val = build_data(out, args.seed, args.max_real, args.max_val, args.synthetic,
+                            args.rebuild_cache, not args.no_progress)
+    n = len(train["target"])
+    cfg = ModelConfig(d_model=args.d_model, dit_layers=args.dit_layers,
+                      encoder_layers=args.encoder_layers)
+    net = JointModel(cfg)
+    net.set_stats(md.compute_stats(train))
+    opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
+    state_file = out / "train_state.pt"
+    step, samples, used_s, best = 0, 0, 0.0, float("inf")
+    history: list = []
+    if args.resume and state_file.is_file():
+        prev = DiffusionModel.from_pretrained(out / "last")
+        net.load_state_dict(prev.net.state_dict())
+        st = torch.load(state_file, weights_only=True)
+        opt.load_state_dict(st["opt"])
+        step, samples, used_s, best = int(st["step"]), int(st["samples"]), float(st["used_s"]), \
+            float(st["best"])
+        history = json.loads((out / "history.json").read_text()) if (out / "history.json").is_file() \
+            else []
+    gen = torch.Generator().manual_seed(args.seed * 1000 + step)
+    rng = np.random.default_rng(args.seed * 1000 + step)
+    sched = VPSchedule()
+    budget = args.minutes * 60.0
+    model = DiffusionModel(net, sched)
+    info_base = {"train_scenes": int(n), "val_scenes": int(len(val["target"])),
+                 "train_datasets": {k: int(v) for k, v in
+                                    zip(*np.unique(train["dataset"], return_counts=True))},
+                 "val_datasets": {k: int(v) for k, v in
+                                  zip(*np.unique(val["dataset"], return_counts=True))},
+                 "seed": args.seed, "batch_size": args.batch_size, "lr": args.lr}
+    t0 = time.time() - used_s
+    last_val = time.time()
+    bar = tqdm(total=int(budget), initial=int(used_s), unit="s", disable=args.no_progress,
+               mininterval=10, desc="train")
+
+    def checkpoint(tag: str, metrics: dict | None = None):
+        model.info = dict(info_base, steps=step, samples=samples,
+                          train_seconds=round(time.time() - t0, 1), val=metrics or {})
+        model.save(out / tag)
+
+    while time.time() - t0 < budget:
+        net.train()
+        for g in opt.param_groups:
+            g["lr"] = _lr(args.lr, (time.time() - t0) / budget)
+        idx = rng.integers(0, n, args.batch_size)
+        batch = md.augment(md.batch_from(train, idx), gen)
+        loss, parts = diffusion_loss(net, sched, batch, gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+        opt.step()
+        step += 1
+        samples += args.batch_size
+        if step % 20 == 0:
+            bar.n = int(time.time() - t0)
+            bar.set_postfix(loss=f"{float(loss):.4f}", ego=f"{parts['ego']:.4f}", step=step)
+        done = time.time() - t0 >= budget
+        if time.time() - last_val > args.val_every_s or done:
+            net.eval()
+            met = validate(model, val, seed=args.seed)
+            met.update(step=step, samples=samples, loss=float(loss),
+                       seconds=round(time.time() - t0, 1))
+            history.append(met)
+            bar.write(f"val step {step}: ego ADE {met['ego_ade_m']:.2f} m, FDE "
+                      f"{met['ego_fde_m']:.2f} m, nb ADE {met['nb_ade_m']:.2f} m")
+            checkpoint("last", met)
+            if met["ego_ade_m"] < best:
+                best = met["ego_ade_m"]
+                checkpoint("best", met)
+            torch.save({"opt": opt.state_dict(), "step": step, "samples": samples,
+                        "used_s": time.time() - t0, "best": best}, state_file)
+            (out / "history.json").write_text(json.dumps(history, indent=1))
+            last_val = time.time()
+    bar.close()
+    rate = samples / max(time.time() - t0, 1e-9)
+    print(f"done: {step} steps, {samples} samples ({rate:.0f} samples/s incl. validation), "
+          f"best val ego ADE {best:.2f} m, wall {time.time() - t_start:.0f} s -> {out}/best")
+    return 0
