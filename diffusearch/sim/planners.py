@@ -1,0 +1,113 @@
+"""Registry of the benchmark's planner rows: ``make_planner(name)``.
+
+Baselines: "expert", "idm", "pdm_closed". DiffuSearch rows (paper tables 3 and 4) are built
+from D's :class:`diffusearch.planner.Planner` with E's model:
+
+===================== ========== =========
+row                    guidance   refiner
+===================== ========== =========
+diffusion_only         off        none
+diffusion_guidance     on         none
+diffusion_mcts         off        mcts
+diffusearch            on         mcts
+diffusearch_no_<obj>   on         mcts, objective <obj> removed from guidance and MCTS
+===================== ========== =========
+
+A row whose pieces are missing raises :class:`PlannerUnavailable` (one line: what is missing).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+BASELINES = ("expert", "idm", "pdm_closed")
+DIFFUSEARCH_ROWS = ("diffusion_only", "diffusion_guidance", "diffusion_mcts", "diffusearch")
+_ABLATION_PREFIX = "diffusearch_no_"
+
+
+class PlannerUnavailable(RuntimeError):
+    """A benchmark row cannot be built here (its module, model or weights are missing)."""
+
+
+def _expert():
+    from diffusearch.baselines import ExpertPlanner
+
+    return ExpertPlanner()
+
+
+def _idm():
+    from diffusearch.baselines import IDMPlanner
+
+    return IDMPlanner()
+
+
+def _pdm():
+    from diffusearch.baselines import PDMClosedPlanner
+
+    return PDMClosedPlanner()
+
+
+_REGISTRY: dict[str, Callable[[], object]] = {"expert": _expert, "idm": _idm, "pdm_closed": _pdm}
+
+
+def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = ()):
+    try:
+        from diffusearch.planner import Planner
+    except Exception as e:  # noqa: BLE001 - any import failure makes the row unavailable
+        raise PlannerUnavailable(f"diffusearch.planner.Planner not importable ({type(e).__name__}: {e})")
+    objectives = None
+    if without:
+        try:
+            from diffusearch.objectives import ObjectiveSet
+        except Exception as e:  # noqa: BLE001
+            raise PlannerUnavailable(f"diffusearch.objectives not importable ({e})")
+        objectives = ObjectiveSet.default().without(*without)
+    kw = dict(refiner=refiner, guidance=guidance, proposal="model")
+    if objectives is not None:
+        kw["objectives"] = objectives
+    try:
+        return Planner.from_pretrained(**kw)
+    except Exception as e:  # noqa: BLE001 - a missing model/weights file
+        raise PlannerUnavailable(f"Planner.from_pretrained failed ({type(e).__name__}: {e})")
+
+
+def names(include_ablations: bool = True) -> tuple[str, ...]:
+    """Every row name (ablations only if the objective registry is importable)."""
+    out = list(BASELINES) + list(DIFFUSEARCH_ROWS)
+    if include_ablations:
+        try:
+            from diffusearch.objectives import ObjectiveSet
+
+            out += [_ABLATION_PREFIX + n for n in ObjectiveSet.default().names]
+        except Exception:  # noqa: BLE001 - no objectives yet: no ablation rows
+            pass
+    return tuple(out)
+
+
+def make_planner(name: str):
+    """A fresh planner for the row ``name``.
+
+    Raises:
+        PlannerUnavailable: its pieces (planner module, model, weights) are missing.
+        KeyError: unknown row name (the message lists the known ones).
+    """
+    if name in _REGISTRY:
+        return _REGISTRY[name]()
+    if name == "diffusion_only":
+        return _diffusearch(False, "none")
+    if name == "diffusion_guidance":
+        return _diffusearch(True, "none")
+    if name == "diffusion_mcts":
+        return _diffusearch(False, "mcts")
+    if name == "diffusearch":
+        return _diffusearch(True, "mcts")
+    if name.startswith(_ABLATION_PREFIX):
+        return _diffusearch(True, "mcts", without=(name[len(_ABLATION_PREFIX):],))
+    raise KeyError(f"unknown planner row {name!r}; known: {', '.join(names())}")
+
+
+def register(name: str, factory: Callable[[], object]) -> None:
+    """Add a planner row (``factory()`` -> object with ``plan(scene) -> Plan``)."""
+    if name in _REGISTRY or name in DIFFUSEARCH_ROWS or name.startswith(_ABLATION_PREFIX):
+        raise ValueError(f"planner row {name!r} is already registered")
+    _REGISTRY[name] = factory

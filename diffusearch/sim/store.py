@@ -1,0 +1,87 @@
+"""Append-only JSONL result store of the benchmark: one row per simulation.
+
+Every row is written and flushed (``fsync``) as soon as its simulation finishes, so an
+interrupted run loses nothing computed; on reopening, a half-written last line (the process
+died mid-write) is cut off and the run resumes with the keys not yet present.
+
+A row: ``key`` (planner|agents|scenario|seed), ``planner``, ``agents``, ``scenario``,
+``dataset``, ``hard`` (reason or null), ``seed``, ``metrics`` {name: value}, ``score``,
+``runtime_s`` (wall time of the simulation), ``planner_ms_mean``/``planner_ms_max``,
+``steps``, ``error`` (null or "Type: message") and ``traceback``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+
+def job_key(planner: str, agents: str, scenario: str, seed: int = 0) -> str:
+    """Identity of one simulation in the store."""
+    return f"{planner}|{agents}|{scenario}|{seed}"
+
+
+class ResultStore:
+    """JSONL file of result rows (see module docstring)."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._repair()
+
+    def _repair(self) -> None:
+        """Cut a trailing partial line left by an interrupted write."""
+        if not self.path.exists() or self.path.stat().st_size == 0:
+            return
+        data = self.path.read_bytes()
+        if data.endswith(b"\n"):
+            return
+        cut = data.rfind(b"\n") + 1
+        with open(self.path, "r+b") as f:
+            f.truncate(cut)
+
+    def rows(self) -> list[dict]:
+        """All complete rows, in the order written (unparseable lines are reported and skipped)."""
+        if not self.path.exists():
+            return []
+        out = []
+        for n, line in enumerate(self.path.read_text().splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                print(f"warning: {self.path}:{n}: skipping unreadable row ({e})")
+        return out
+
+    def done_keys(self, include_errors: bool = True) -> set[str]:
+        """Keys of the simulations already recorded (optionally not counting failed ones)."""
+        return {r["key"] for r in self.rows() if include_errors or not r.get("error")}
+
+    def latest(self) -> list[dict]:
+        """One row per key: the last one written (a retried error is replaced by its retry)."""
+        by_key: dict[str, dict] = {}
+        for r in self.rows():
+            by_key[r["key"]] = r
+        return list(by_key.values())
+
+    def append(self, row: dict) -> None:
+        """Write one row and make it durable before returning."""
+        if "key" not in row:
+            raise ValueError("ResultStore.append: row has no 'key'")
+        line = json.dumps(row, allow_nan=False, default=_default) + "\n"
+        with open(self.path, "a") as f:
+            f.write(line)
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def _default(x):
+    import numpy as np
+
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"ResultStore: cannot serialise {type(x).__name__}")
