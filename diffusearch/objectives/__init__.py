@@ -1,0 +1,41 @@
+"""One objective registry, compiled into torch guidance, MCTS rewards and CasADi costs.
+
+Public API::
+
+    objs = ObjectiveSet.default()                  # collision, drivable, progress, comfort
+    ctx = planning_context(scene, prediction)      # once per planning cycle
+    loss = guidance_loss(objs, ctx)(ego_torch)     # [B] >= 0, differentiable
+    reward = mcts_reward(objs, ctx)(ego)           # [B] numpy <= 0 (the only sign flip)
+    cctx = casadi_context(opti, ctx); cctx.set_values(opti, ctx)
+    opti.minimize(casadi_cost(objs, X, cctx))      # X: [T, 4] MX
+    breakdown(objs, ctx, ego)                      # {name: [B]} unweighted
+
+New terms: decorate a torch cost ``fn(ego [B,T,4], tctx, params) -> [B]`` with
+``@objective(name, weight=..., params=...)`` and attach ``@fn.casadi``
+(see examples/custom_objective.py). Terms register when their module is imported.
+"""
+
+from diffusearch.objectives.registry import (PAPER_OBJECTIVES, Backend, BackendMissingError,
+                                             ObjectiveHandle, ObjectiveParams, ObjectiveSet,
+                                             ObjectiveSpec, get, names, objective, register,
+                                             unregister)
+from diffusearch.objectives.context import (DEFAULT_SPEED_LIMIT_MPS, TorchContext,
+                                            planning_context, torch_context)
+from diffusearch.objectives.casadi_context import CasadiContext, casadi_context
+from diffusearch.objectives.compile import (breakdown, casadi_breakdown, casadi_cost,
+                                            guidance_loss, mcts_reward)
+
+# the paper's four terms register on import (order = registration order)
+from diffusearch.objectives.collision import CollisionParams  # noqa: E402
+from diffusearch.objectives.drivable import DrivableParams  # noqa: E402
+from diffusearch.objectives.progress import ProgressParams  # noqa: E402
+from diffusearch.objectives.comfort import ComfortParams  # noqa: E402
+
+__all__ = [
+    "PAPER_OBJECTIVES", "Backend", "BackendMissingError", "ObjectiveHandle", "ObjectiveParams",
+    "ObjectiveSet", "ObjectiveSpec", "get", "names", "objective", "register", "unregister",
+    "DEFAULT_SPEED_LIMIT_MPS", "TorchContext", "planning_context", "torch_context",
+    "CasadiContext", "casadi_context", "breakdown", "casadi_breakdown", "casadi_cost",
+    "guidance_loss", "mcts_reward", "CollisionParams", "DrivableParams", "ProgressParams",
+    "ComfortParams",
+]

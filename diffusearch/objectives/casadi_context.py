@@ -1,0 +1,150 @@
+"""CasADi side of the objectives: the context as ``opti.parameter`` s, set once per solve.
+
+``casadi_context(opti, ctx_like)`` creates the parameters once (shapes fixed by ``ctx_like``:
+horizon T, at most ``max_agents`` agents, the ESDF grid shape); ``cctx.set_values(opti, ctx)``
+fills them for each planning cycle, so one ``ca.Opti`` is built once and solved every step
+(STYLE.md principle 9). Everything is in the map frame (CasADi computes in float64).
+
+ESDF: a cubic tensor-product B-spline whose control points are the grid values (Schoenberg
+quasi-interpolant; it reproduces affine distance fields exactly, so it errs only near kinks of
+the ESDF: see docs/OBJECTIVES.md for the measured bound). Lookups are clamped one cell inside
+the grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from diffusearch.objectives._ops import FAR_M
+from diffusearch.types import PlanningContext
+
+
+@dataclass
+class CasadiContext:
+    """Opti parameters describing the world (MX) plus fixed sizes.
+
+    Attributes:
+        x0: [4] current ego state; ego_size: [2] (length, width) [m].
+        agent_x, agent_y, agent_h, agent_len, agent_wid: [T, M] agent boxes (map frame).
+        agent_valid: [T, M] 0/1.
+        speed_limit_mps: scalar; route_centerline: [P, 2] (resampled to fixed P).
+        esdf_coef: [H*W] spline control points; esdf_origin: [2].
+        horizon, max_agents, dt_s: fixed sizes; esdf_shape, esdf_resolution_m, esdf_stride.
+    """
+
+    x0: object
+    ego_size: object
+    agent_x: object
+    agent_y: object
+    agent_h: object
+    agent_len: object
+    agent_wid: object
+    agent_valid: object
+    speed_limit_mps: object
+    route_centerline: object
+    esdf_coef: object
+    esdf_origin: object
+    horizon: int
+    max_agents: int
+    dt_s: float
+    esdf_shape: tuple[int, int]
+    esdf_resolution_m: float
+    esdf_stride: int
+    route_points: int
+    _fn: dict = field(default_factory=dict, repr=False)
+
+    # ------------------------------------------------------------------ ESDF
+    def _esdf_fn(self, n: int):
+        import casadi as ca
+
+        if n not in self._fn:
+            h, w = self.esdf_shape
+            q = ca.MX.sym("q", 2)
+            c = ca.MX.sym("c", h * w)
+            knots = [list(np.arange(w + 4) - 2.0), list(np.arange(h + 4) - 2.0)]
+            qc = ca.vertcat(ca.fmin(ca.fmax(q[0], 1.0), w - 2.0), ca.fmin(ca.fmax(q[1], 1.0), h - 2.0))
+            f = ca.Function("esdf", [q, c], [ca.bspline(qc, c, knots, [3, 3], 1, {})])
+            self._fn[n] = f.map(n)
+        return self._fn[n]
+
+    def esdf(self, px, py):
+        """Spline signed distance at points ``px, py`` ([N, 1] MX, map frame) -> [N, 1]."""
+        import casadi as ca
+
+        n = px.shape[0]
+        q = ca.horzcat(px - self.esdf_origin[0], py - self.esdf_origin[1]).T / self.esdf_resolution_m
+        return self._esdf_fn(n)(q, self.esdf_coef).T
+
+    # ------------------------------------------------------------------ values
+    def values(self, ctx: PlanningContext) -> dict:
+        """Numeric values of every parameter for ``ctx`` ({attribute name: array})."""
+        t, m = self.horizon, self.max_agents
+        boxes = np.asarray(ctx.agent_boxes, np.float64)
+        valid = np.asarray(ctx.agent_valid, bool)
+        if boxes.ndim != 3 or boxes.shape[1] < t:
+            raise ValueError(f"CasadiContext.set_values: agent_boxes {boxes.shape} must be [M, >= {t}, 5]")
+        boxes, valid = boxes[:, :t], valid[:, :t]
+        if boxes.shape[0] > m:  # keep the m agents that come closest to the ego's start
+            d = np.hypot(*(boxes[..., :2] - ctx.ego_state0[:2]).transpose(2, 0, 1))
+            d = np.where(valid, d, np.inf).min(1)
+            keep = np.sort(np.argsort(d, kind="stable")[:m])
+            boxes, valid = boxes[keep], valid[keep]
+        pad = m - boxes.shape[0]
+        far = np.broadcast_to([FAR_M, FAR_M, 0.0, 1.0, 1.0], (pad, t, 5))
+        boxes = np.concatenate([boxes, far]) if pad else boxes
+        valid = np.concatenate([valid, np.zeros((pad, t), bool)]) if pad else valid
+        boxes = np.where(valid[..., None], boxes, [FAR_M, FAR_M, 0.0, 1.0, 1.0])
+        g = ctx.esdf
+        coef = np.asarray(g.values, np.float64)[::self.esdf_stride, ::self.esdf_stride]
+        if coef.shape != self.esdf_shape or not np.isclose(
+                g.resolution_m * self.esdf_stride, self.esdf_resolution_m):
+            raise ValueError(f"CasadiContext.set_values: ESDF grid {coef.shape} at "
+                             f"{g.resolution_m * self.esdf_stride} m differs from the one the NLP was "
+                             f"built for {self.esdf_shape} at {self.esdf_resolution_m} m")
+        return dict(
+            x0=np.asarray(ctx.ego_state0, np.float64),
+            ego_size=np.array([ctx.vehicle.length_m, ctx.vehicle.width_m]),
+            agent_x=boxes[..., 0].T, agent_y=boxes[..., 1].T, agent_h=boxes[..., 2].T,
+            agent_len=boxes[..., 3].T, agent_wid=boxes[..., 4].T, agent_valid=valid.T.astype(float),
+            speed_limit_mps=float(ctx.speed_limit_mps),
+            route_centerline=_resample(np.asarray(ctx.route_centerline, np.float64), self.route_points),
+            esdf_coef=coef.ravel(order="C"), esdf_origin=np.asarray(g.origin_xy, np.float64))
+
+    def set_values(self, opti, ctx: PlanningContext) -> None:
+        """Fill every parameter of ``opti`` from ``ctx`` (call before each solve)."""
+        for name, v in self.values(ctx).items():
+            opti.set_value(getattr(self, name), v)
+
+
+def casadi_context(opti, ctx_like: PlanningContext, *, max_agents: int | None = None,
+                   esdf_stride: int = 1, route_points: int = 64) -> CasadiContext:
+    """Create the parameters of a :class:`CasadiContext` in ``opti`` (values not set yet).
+
+    Args:
+        opti: a ``casadi.Opti``.
+        ctx_like: a context whose shapes the NLP is built for (horizon T = its agent horizon).
+        max_agents: agents kept (nearest first; default: as many as ``ctx_like`` has, >= 1).
+        esdf_stride: keep every n-th ESDF grid value as a spline control point (fewer
+            parameters, coarser field).
+        route_points: the route polyline is resampled to this many points.
+    """
+    t = int(np.shape(ctx_like.agent_boxes)[1]) if np.ndim(ctx_like.agent_boxes) == 3 else 80
+    m = int(max_agents if max_agents is not None else max(np.shape(ctx_like.agent_boxes)[0], 1))
+    h, w = np.asarray(ctx_like.esdf.values)[::esdf_stride, ::esdf_stride].shape
+    p = opti.parameter
+    return CasadiContext(
+        x0=p(4), ego_size=p(2), agent_x=p(t, m), agent_y=p(t, m), agent_h=p(t, m),
+        agent_len=p(t, m), agent_wid=p(t, m), agent_valid=p(t, m), speed_limit_mps=p(),
+        route_centerline=p(route_points, 2), esdf_coef=p(h * w), esdf_origin=p(2), horizon=t,
+        max_agents=m, dt_s=float(ctx_like.dt_s), esdf_shape=(h, w),
+        esdf_resolution_m=float(ctx_like.esdf.resolution_m * esdf_stride), esdf_stride=esdf_stride,
+        route_points=route_points)
+
+
+def _resample(line: np.ndarray, n: int) -> np.ndarray:
+    """Resample a polyline [P, 2] to n points equally spaced in arc length."""
+    arc = np.r_[0.0, np.cumsum(np.hypot(*np.diff(line, axis=0).T))]
+    s = np.linspace(0.0, arc[-1], n)
+    return np.stack([np.interp(s, arc, line[:, 0]), np.interp(s, arc, line[:, 1])], -1)

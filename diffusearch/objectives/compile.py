@@ -1,0 +1,241 @@
+"""Compile an :class:`ObjectiveSet` into each stage's evaluator.
+
+* :func:`guidance_loss` -- torch, differentiable, batched: ``sum_k w_k O_k`` ``[B]`` (diffusion
+  guidance; the model's own agent estimate may replace the context's agents);
+* :func:`mcts_reward` -- the fast batched evaluator of the search: ``-sum_k w_k O_k`` ``[B]``
+  numpy, under ``torch.inference_mode`` and (for large workloads) ``torch.compile``. **This is the
+  only place where cost becomes reward.**
+* :func:`casadi_cost` -- the smooth symbolic twin inside the refiner's NLP;
+* :func:`breakdown` -- unweighted cost per term for logs.
+
+Every term is the same registered function in every torch stage, so guidance and reward cannot
+drift apart; the CasADi twins are covered by the contract suite (tests/contracts).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from typing import Callable
+
+import numpy as np
+
+from diffusearch.objectives.context import TorchContext, torch_context
+from diffusearch.objectives.registry import Backend, ObjectiveSet
+from diffusearch.types import PlanningContext
+
+log = logging.getLogger(__name__)
+
+# mcts_reward compiles its kernel (torch.compile, inductor) once this many trajectories have been
+# scored by one ObjectiveSet in this process: small workloads (tests, a few planning calls) stay
+# eager, a closed-loop run pays the ~20-40 s compile once. DIFFUSEARCH_COMPILE=0/1 forces it.
+COMPILE_AFTER_TRAJECTORIES = 20_000
+
+
+def _check_input(objs: ObjectiveSet, ego, stage: str):
+    import torch
+
+    ego = torch.as_tensor(ego)
+    if ego.dim() != 3 or ego.shape[-1] != 4:
+        raise ValueError(f"{stage} {list(objs.names)}: ego must be [B, T, 4], got {tuple(ego.shape)}")
+    if ego.shape[1] < 3:
+        raise ValueError(f"{stage} {list(objs.names)}: need T >= 3 steps, got {ego.shape[1]}")
+    if not torch.isfinite(ego.detach()).all():
+        bad = torch.nonzero(~torch.isfinite(ego.detach()).all(-1).all(-1)).flatten()[:5].tolist()
+        raise ValueError(f"objective(s) {list(objs.names)} ({stage}): ego trajectory contains NaN or "
+                         f"inf (batch items {bad}...)")
+    return ego
+
+
+def _to_local(ego, tctx: TorchContext):
+    """Map frame -> the TorchContext's local frame, in float64 before the cast (precision)."""
+    import torch
+
+    dtype = tctx.ego_state0.dtype
+    off = torch.zeros(4, dtype=ego.dtype if ego.is_floating_point() else torch.float64,
+                      device=ego.device)
+    off[:2] = torch.as_tensor(tctx.origin_xy, dtype=off.dtype)
+    return (ego - off).to(dtype)
+
+
+def _terms(items: tuple, ego, tctx: TorchContext):
+    """Stacked unweighted costs ``[K, B]`` of (name, fn, params) items."""
+    import torch
+
+    return torch.stack([fn(ego, tctx, p) for _, fn, p in items])
+
+
+def _check_terms(objs: ObjectiveSet, costs, b: int, stage: str) -> None:
+    import torch
+
+    if costs.shape != (len(objs), b):
+        raise ValueError(f"{stage}: objective costs have shape {tuple(costs.shape)}, expected "
+                         f"{(len(objs), b)} (each term must return [B])")
+    ok = torch.isfinite(costs.detach()).all(-1)
+    if not ok.all():
+        bad = [n for n, o in zip(objs.names, ok.tolist()) if not o]
+        raise ValueError(f"objective(s) {bad} ({stage}): returned NaN or inf")
+
+
+def _items(objs: ObjectiveSet, stage: str) -> tuple:
+    objs.require(Backend.TORCH, stage)
+    objs.validate()
+    return tuple((s.name, s.impl(Backend.TORCH), objs.params[s.name]) for s in objs.specs)
+
+
+def _weights(objs: ObjectiveSet, like):
+    import torch
+
+    return torch.tensor([objs.weights[n] for n in objs.names], dtype=like.dtype, device=like.device)
+
+
+def guidance_loss(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, *,
+                  dtype=None) -> Callable:
+    """Differentiable weighted cost for diffusion guidance.
+
+    Returns ``fn(ego, agent_boxes=None, agent_valid=None) -> [B]`` with ``ego`` a ``[B, T, 4]``
+    torch tensor in the map frame (gradients flow to it and to ``agent_boxes``). ``agent_boxes``
+    (``[M, T, 5]`` or ``[B, M, T, 5]``, map frame) replaces the context's agents, e.g. with the
+    model's own estimate; ``agent_valid`` defaults to the context's when the shapes agree, else
+    all valid. Raises ValueError naming the objectives on NaN/inf input or output.
+    """
+    items = _items(objs, "guidance_loss")
+    tctx = ctx if isinstance(ctx, TorchContext) else torch_context(ctx, dtype=dtype)
+
+    def loss(ego, agent_boxes=None, agent_valid=None):
+        ego = _check_input(objs, ego, "guidance_loss")
+        tc = tctx if agent_boxes is None else tctx.with_agents(agent_boxes, agent_valid)
+        costs = _terms(items, _to_local(ego, tc), tc)
+        _check_terms(objs, costs, ego.shape[0], "guidance_loss")
+        return (_weights(objs, costs)[:, None] * costs).sum(0).to(ego.dtype)
+
+    return loss
+
+
+def breakdown(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, ego) -> dict[str, np.ndarray]:
+    """Unweighted cost per term ``{name: [B] float64}`` of ``ego`` ``[B, T, 4]`` (map frame)."""
+    import torch
+
+    items = _items(objs, "breakdown")
+    tctx = ctx if isinstance(ctx, TorchContext) else torch_context(ctx)
+    with torch.inference_mode():
+        e = _check_input(objs, ego, "breakdown")
+        costs = _terms(items, _to_local(e, tctx), tctx)
+        _check_terms(objs, costs, e.shape[0], "breakdown")
+    c = costs.double().cpu().numpy()
+    return {n: c[k] for k, n in enumerate(objs.names)}
+
+
+# ----------------------------------------------------------------------------- MCTS reward
+_COMPILED: dict = {}  # ObjectiveSet.key() -> compiled _terms (or None after a failed compile)
+_SCORED: dict = {}  # ObjectiveSet.key() -> trajectories scored so far
+_LOCK = threading.Lock()
+
+
+def _compile_wanted(key: tuple, batch: int, compile: bool | None) -> bool:
+    env = os.environ.get("DIFFUSEARCH_COMPILE")
+    if compile is None and env in ("0", "1"):
+        compile = env == "1"
+    if compile is not None:
+        return compile
+    with _LOCK:
+        _SCORED[key] = _SCORED.get(key, 0) + batch
+        return _SCORED[key] >= COMPILE_AFTER_TRAJECTORIES
+
+
+def _compiled_terms(key: tuple, items: tuple):
+    """The torch.compile'd ``_terms`` for this set (None if compiling failed: stay eager)."""
+    if key not in _COMPILED:
+        import functools
+
+        import torch
+
+        try:
+            import torch._dynamo
+
+            torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 64)
+            _COMPILED[key] = torch.compile(functools.partial(_terms, items), dynamic=True)
+        except Exception as e:  # pragma: no cover - platform without a compiler
+            log.warning("torch.compile unavailable (%s); MCTS reward stays eager", e)
+            _COMPILED[key] = None
+    return _COMPILED[key]
+
+
+def mcts_reward(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, *,
+                compile: bool | None = None) -> Callable:
+    """Fast batched reward of the search: ``fn(ego [B, T, 4] numpy|torch) -> [B] numpy <= 0``.
+
+    Reward = ``-sum_k w_k O_k`` (the one place where the sign flips). Evaluated under
+    ``torch.inference_mode`` in float32 in the ego-local frame. ``compile``: True/False forces
+    ``torch.compile`` on/off; None (default) compiles once this set has scored
+    :data:`COMPILE_AFTER_TRAJECTORIES` trajectories in the process (env ``DIFFUSEARCH_COMPILE``
+    overrides). A failing compile logs a warning and falls back to eager.
+    """
+    import torch
+
+    items = _items(objs, "mcts_reward")
+    key = objs.key()
+    tctx = ctx if isinstance(ctx, TorchContext) else torch_context(ctx)
+    w = _weights(objs, tctx.ego_state0)
+
+    def reward(ego) -> np.ndarray:
+        with torch.inference_mode():
+            e = _check_input(objs, torch.as_tensor(ego), "mcts_reward")
+            local = _to_local(e, tctx)
+            fn = None
+            if _compile_wanted(key, e.shape[0], compile):
+                fn = _compiled_terms(key, items)
+            costs = None
+            if fn is not None:
+                try:
+                    costs = fn(local, tctx)
+                except Exception as ex:  # compiler failure at first call: fall back for good
+                    log.warning("compiled MCTS reward failed (%s); falling back to eager", ex)
+                    _COMPILED[key] = None
+            if costs is None:
+                costs = _terms(items, local, tctx)
+            _check_terms(objs, costs, e.shape[0], "mcts_reward")
+            return (-(w[:, None] * costs).sum(0)).double().cpu().numpy()
+
+    return reward
+
+
+# ----------------------------------------------------------------------------- CasADi
+def casadi_cost(objs: ObjectiveSet, ego_sym, cctx):
+    """Weighted symbolic cost ``sum_k w_k O_k`` (MX scalar) of ``ego_sym`` ``[T, 4]`` (map frame).
+
+    Raises :class:`~diffusearch.objectives.registry.BackendMissingError` naming the objective
+    when a term has no CasADi twin.
+    """
+    objs.require(Backend.CASADI, "casadi_cost")
+    objs.validate()
+    if ego_sym.shape != (cctx.horizon, 4):
+        raise ValueError(f"casadi_cost: ego_sym must be [{cctx.horizon}, 4], got {ego_sym.shape}")
+    total = 0
+    for s in objs.specs:
+        w = objs.weights[s.name]
+        if w:
+            total = total + w * s.impl(Backend.CASADI)(ego_sym, cctx, objs.params[s.name])
+    return total
+
+
+def casadi_breakdown(objs: ObjectiveSet, ctx: PlanningContext, ego: np.ndarray, **cctx_kw
+                     ) -> dict[str, float]:
+    """Numeric value of each term's CasADi twin at ``ego`` ``[T, 4]`` (unweighted; for tests/logs)."""
+    import casadi as ca
+
+    from diffusearch.objectives.casadi_context import casadi_context
+
+    objs.require(Backend.CASADI, "casadi_breakdown")
+    opti = ca.Opti()
+    cctx = casadi_context(opti, ctx, **cctx_kw)
+    x = opti.parameter(cctx.horizon, 4)
+    vals = cctx.values(ctx)
+    args = [getattr(cctx, k) for k in vals] + [x]
+    nums = list(vals.values()) + [np.asarray(ego, np.float64)[:cctx.horizon]]
+    out = {}
+    for s in objs.specs:
+        expr = s.impl(Backend.CASADI)(x, cctx, objs.params[s.name])
+        out[s.name] = float(ca.Function("f", args, [expr])(*nums))
+    return out

@@ -1,0 +1,209 @@
+"""Build the :class:`~diffusearch.types.PlanningContext` of a scene and its torch mirror.
+
+``planning_context(scene, prediction)`` is called once per planning cycle; the guidance loss,
+the MCTS reward and the CasADi cost all read the same context.
+
+Torch cost functions receive a :class:`TorchContext`: the same content as tensors, shifted into
+a **local frame** whose origin is the ego's current position (``origin_xy``), so that float32
+keeps centimetre precision in jerk finite differences far from the map origin. Ego trajectories
+handed to torch cost functions are shifted the same way by the compiled stages.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from diffusearch.types import DT_S, HORIZON_STEPS, EsdfGrid, PlanningContext, Prediction, Scene
+
+# Fallback when no lane at the ego (or on its route) has a speed limit: 50 km/h, or the ego's
+# current speed when it already drives faster (a recorded human's speed is evidence of the limit).
+DEFAULT_SPEED_LIMIT_MPS: float = 50.0 / 3.6
+_ROUTE_BACK_M = 30.0  # route polyline kept behind the ego [m]
+
+
+def planning_context(scene: Scene, prediction: Prediction, *, esdf_size_m: float = 120.0,
+                     esdf_resolution_m: float = 0.25) -> PlanningContext:
+    """Everything the objectives need for one planning cycle, in the map frame.
+
+    Args:
+        scene: the current scene (``scene.current`` is the present).
+        prediction: joint prediction; its agents give the boxes ``[M, T, 5]`` and validity.
+        esdf_size_m: side of the square ESDF grid [m]; the grid is centred between the ego and
+            the far end of the proposal (the ego stays >= 10 m inside), so outside it the
+            lookup is clamped to the border value (right for straight roads).
+        esdf_resolution_m: ESDF grid spacing [m].
+    Returns:
+        A :class:`PlanningContext` (speed limit: the ego lane's, else the next route lane's,
+        else ``max(DEFAULT_SPEED_LIMIT_MPS, current ego speed)``).
+    """
+    if prediction.agents.ndim != 3 or prediction.agents.shape[-1] != 4:
+        raise ValueError(f"planning_context: prediction.agents must be [M, T, 4], "
+                         f"got {prediction.agents.shape}")
+    if prediction.agent_valid.shape != prediction.agents.shape[:2]:
+        raise ValueError(f"planning_context: prediction.agent_valid {prediction.agent_valid.shape} "
+                         f"!= agents {prediction.agents.shape[:2]}")
+    s0 = np.asarray(scene.ego_state, np.float64)
+    boxes = prediction.agent_boxes().astype(np.float64)
+    valid = prediction.agent_valid.astype(bool) & np.isfinite(boxes).all(-1)
+    boxes = np.where(valid[..., None], boxes, 0.0)  # invalid entries hold 0, never NaN
+    centre = _esdf_centre(s0[:2], np.asarray(prediction.ego, np.float64)[:, :2], esdf_size_m)
+    esdf = scene.map.esdf(centre, size_m=esdf_size_m, resolution_m=esdf_resolution_m)
+    lane_ids = _ego_lanes(scene)
+    return PlanningContext(
+        ego_state0=s0, vehicle=scene.vehicle, agent_boxes=boxes, agent_valid=valid, esdf=esdf,
+        speed_limit_mps=_speed_limit(scene, lane_ids),
+        route_centerline=_route_centerline(scene, lane_ids), dt_s=prediction.dt_s, scene=scene)
+
+
+def _esdf_centre(p0: np.ndarray, ego_xy: np.ndarray, size_m: float) -> np.ndarray:
+    """Centre between the ego and the proposal's farthest point, keeping the ego inside."""
+    ok = np.isfinite(ego_xy).all(-1)
+    if not ok.any():
+        return p0
+    far = ego_xy[ok][np.argmax(np.hypot(*(ego_xy[ok] - p0).T))]
+    shift = 0.5 * (far - p0)
+    # map.esdf snaps the centre to size/4 (up to size/8 per axis): keep the ego 10 m inside
+    max_shift = max(0.5 * size_m - (size_m / 8) * np.sqrt(2.0) - 10.0, 0.0)
+    n = float(np.hypot(*shift))
+    return p0 + (shift * (max_shift / n) if n > max_shift else shift)
+
+
+def _ego_lanes(scene: Scene) -> list[int]:
+    """Lanes at the ego position, route lanes first, then by heading agreement."""
+    s0 = scene.ego_state
+    ids = scene.map.lanes_at(s0[:2])
+    route = set(scene.route)
+
+    def heading_err(i: int) -> float:
+        c = scene.map.lanes[i].centerline
+        k = int(np.argmin(np.hypot(*(c - s0[:2]).T)))
+        d = c[min(k + 1, len(c) - 1)] - c[max(k - 1, 0)]
+        return abs(float(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - s0[2])))))
+
+    return sorted(ids, key=lambda i: (i not in route, heading_err(i)))
+
+
+def _speed_limit(scene: Scene, lane_ids: list[int]) -> float:
+    lanes = scene.map.lanes
+    candidates = list(lane_ids)
+    if scene.route:  # the next route lanes after the ego's, then the whole route
+        start = next((scene.route.index(i) for i in lane_ids if i in scene.route), 0)
+        candidates += list(scene.route[start:]) + list(scene.route[:start])
+    for i in candidates:
+        v = lanes[i].speed_limit_mps
+        if v is not None and np.isfinite(v) and v > 0:
+            return float(v)
+    return float(max(DEFAULT_SPEED_LIMIT_MPS, abs(scene.ego_state[3])))
+
+
+def _route_centerline(scene: Scene, lane_ids: list[int]) -> np.ndarray:
+    """Centre polyline ``[P, 2]`` of the route (or the ego lane and its first successors),
+    trimmed to the part from 30 m behind the ego to the reach of the horizon."""
+    lanes = scene.map.lanes
+    s0 = scene.ego_state
+    seq = list(scene.route)
+    if not seq and lane_ids:  # follow first successors from the ego lane
+        seq = [lane_ids[0]]
+        while lanes[seq[-1]].successors and len(seq) < 50:
+            nxt = lanes[seq[-1]].successors[0]
+            if nxt in seq:
+                break
+            seq.append(nxt)
+    if not seq:  # off the map: a straight line along the ego heading
+        d = np.array([np.cos(s0[2]), np.sin(s0[2])])
+        reach = 10.0 + HORIZON_STEPS * DT_S * (abs(s0[3]) + 10.0)
+        return np.stack([s0[:2] - _ROUTE_BACK_M * d, s0[:2] + reach * d])
+    parts = [lanes[seq[0]].centerline]
+    for i in seq[1:]:
+        c = lanes[i].centerline
+        parts.append(c[1:] if np.allclose(c[0], parts[-1][-1], atol=1e-3) else c)
+    line = np.concatenate(parts).astype(np.float64)
+    seg = np.hypot(*np.diff(line, axis=0).T)
+    keep = np.r_[True, seg > 1e-6]
+    line = line[keep]
+    arc = np.r_[0.0, np.cumsum(np.hypot(*np.diff(line, axis=0).T))]
+    k = int(np.argmin(np.hypot(*(line - s0[:2]).T)))
+    reach = 10.0 + HORIZON_STEPS * DT_S * (abs(s0[3]) + 10.0)
+    sel = (arc >= arc[k] - _ROUTE_BACK_M) & (arc <= arc[k] + reach)
+    lo, hi = np.flatnonzero(sel)[[0, -1]]
+    lo, hi = max(lo - 1, 0), min(hi + 1, len(line) - 1)
+    out = line[lo:hi + 1]
+    return out if len(out) >= 2 else line[-2:]
+
+
+# ----------------------------------------------------------------------------- torch mirror
+@dataclass(frozen=True)
+class TorchContext:
+    """Tensors of a :class:`PlanningContext` in the local frame (origin = ego's current xy).
+
+    Attributes:
+        origin_xy: [2] float64 numpy, map-frame position of the local origin [m].
+        ego_state0: [4] current ego state, local frame.
+        ego_size: [2] ego (length, width) [m].
+        agent_boxes: [M, T, 5] or [B, M, T, 5] agent boxes, local frame.
+        agent_valid: [M, T] or [B, M, T] bool.
+        esdf_values: [H, W] signed distance [m] (negative inside the drivable area).
+        esdf_origin: [2] local position of ``esdf_values[0, 0]`` [m].
+        esdf_inv_res: [] 1 / resolution [1/m].
+        speed_limit_mps: [] speed limit [m/s].
+        route_centerline: [P, 2] route centre polyline, local frame.
+        dt_s: step [s] (a Python float: constant across scenes).
+        source: the numpy :class:`PlanningContext` (for user terms; not traced by compile).
+    """
+
+    origin_xy: np.ndarray
+    ego_state0: "object"
+    ego_size: "object"
+    agent_boxes: "object"
+    agent_valid: "object"
+    esdf_values: "object"
+    esdf_origin: "object"
+    esdf_inv_res: "object"
+    speed_limit_mps: "object"
+    route_centerline: "object"
+    dt_s: float = DT_S
+    source: PlanningContext | None = None
+
+    def with_agents(self, agent_boxes, agent_valid=None) -> "TorchContext":
+        """Replace the agent boxes (map frame, ``[M,T,5]`` or ``[B,M,T,5]`` torch)."""
+        import dataclasses
+
+        import torch
+
+        b = agent_boxes.to(self.ego_state0.dtype)
+        off = torch.as_tensor(self.origin_xy, dtype=b.dtype, device=b.device)
+        b = torch.cat([b[..., :2] - off, b[..., 2:]], dim=-1)
+        if agent_valid is None:
+            agent_valid = (self.agent_valid if tuple(self.agent_valid.shape) == tuple(b.shape[-3:-1])
+                           else torch.ones(b.shape[:-1], dtype=torch.bool, device=b.device))
+        v = torch.as_tensor(agent_valid, dtype=torch.bool, device=b.device)
+        return dataclasses.replace(self, agent_boxes=b, agent_valid=v)
+
+
+def torch_context(ctx: PlanningContext, dtype=None, device=None) -> TorchContext:
+    """Convert a :class:`PlanningContext` to a :class:`TorchContext` (default float32, cpu)."""
+    import torch
+
+    dtype = torch.float32 if dtype is None else dtype
+    o = np.asarray(ctx.ego_state0[:2], np.float64)
+
+    def t(a):
+        return torch.as_tensor(np.asarray(a, np.float64), dtype=dtype, device=device)
+
+    boxes = np.asarray(ctx.agent_boxes, np.float64).reshape(-1, *np.shape(ctx.agent_boxes)[-2:])
+    boxes = boxes.reshape(np.shape(ctx.agent_boxes)).copy()
+    boxes[..., :2] -= o
+    valid = np.asarray(ctx.agent_valid, bool)
+    boxes[~valid] = 0.0
+    s0 = np.asarray(ctx.ego_state0, np.float64).copy()
+    s0[:2] -= o
+    g: EsdfGrid = ctx.esdf
+    return TorchContext(
+        origin_xy=o, ego_state0=t(s0), ego_size=t([ctx.vehicle.length_m, ctx.vehicle.width_m]),
+        agent_boxes=t(boxes), agent_valid=torch.as_tensor(valid, device=device),
+        esdf_values=t(g.values), esdf_origin=t(np.asarray(g.origin_xy, np.float64) - o),
+        esdf_inv_res=t(1.0 / g.resolution_m), speed_limit_mps=t(ctx.speed_limit_mps),
+        route_centerline=t(np.asarray(ctx.route_centerline, np.float64) - o),
+        dt_s=float(ctx.dt_s), source=ctx)

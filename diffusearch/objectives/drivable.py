@@ -1,0 +1,69 @@
+"""Drivable-area objective (paper eq:guidance_drivable).
+
+C_tau = max over the ego footprint (4 corners + 4 edge midpoints) of max(ESDF, 0), the ESDF being
+the signed distance to the drivable-area boundary (negative inside; bilinear lookup on
+``ctx.esdf``, clamped at the grid border)::
+
+    O = sum_tau Psi'(g C_tau) / (#{C_tau > 0} + eps),    Psi'(x) = e^x - x - 1
+
+Deviations from the paper: Psi' = Psi - 1 so that a trajectory inside the area costs exactly 0;
+the footprint (not only the centre) is tested; ``g`` (``DrivableParams.gain``) is the paper's
+w_drivable inside Psi, the outer weight is the ObjectiveSet weight.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from diffusearch.objectives._ops import (FOOTPRINT_UNITS, esdf_lookup_torch, psi1_casadi,
+                                         psi1_torch, footprint_points_torch, smooth_max_casadi)
+from diffusearch.objectives.registry import ObjectiveParams, objective
+
+
+@dataclass(frozen=True)
+class DrivableParams(ObjectiveParams):
+    """Args: gain: g inside Psi [1/m]; eps: zero-division guard; casadi_sharpness_per_m:
+    smooth-max sharpness over footprint points in the CasADi twin [1/m]; casadi_count_scale_m:
+    soft count C / (C + s) of a violating step in the CasADi twin [m]."""
+
+    gain: float = 2.0
+    eps: float = 1e-6
+    casadi_sharpness_per_m: float = 20.0
+    casadi_count_scale_m: float = 0.02
+
+    def validate(self) -> None:
+        super().validate()
+        if self.gain <= 0 or self.eps <= 0:
+            raise ValueError("DrivableParams: gain and eps must be > 0")
+
+
+def violation(ego, tctx):
+    """C_tau ``[B, T]`` [m]: worst footprint distance outside the drivable area (>= 0)."""
+    pts = footprint_points_torch(ego, tctx.ego_size)  # [B, T, 8, 2]
+    sd = esdf_lookup_torch(tctx.esdf_values.to(ego.dtype), tctx.esdf_origin.to(ego.dtype),
+                           tctx.esdf_inv_res.to(ego.dtype), pts)
+    return sd.amax(-1).clamp_min(0.0)
+
+
+@objective("drivable", weight=30.0, params=DrivableParams)
+def drivable(ego, tctx, p: DrivableParams):
+    """Footprint outside the drivable area (eq:guidance_drivable) -> [B] >= 0."""
+    c = violation(ego, tctx)
+    return psi1_torch(p.gain * c).sum(-1) / ((c > 0).sum(-1) + p.eps)
+
+
+@drivable.casadi
+def _drivable_casadi(ego, cctx, p: DrivableParams):
+    """Smooth twin: b-spline ESDF, smooth max over the footprint, soft count C / (C + s)."""
+    import casadi as ca
+
+    c, s = ca.cos(ego[:, 2]), ca.sin(ego[:, 2])
+    length, width = cctx.ego_size[0], cctx.ego_size[1]
+    vals = []
+    for ul, uw in FOOTPRINT_UNITS:
+        px = ego[:, 0] + ul * length * c - uw * width * s
+        py = ego[:, 1] + ul * length * s + uw * width * c
+        vals.append(cctx.esdf(px, py))  # [T, 1]
+    worst = ca.fmax(smooth_max_casadi(vals, p.casadi_sharpness_per_m), 0.0)
+    count = ca.sum1(worst / (worst + p.casadi_count_scale_m))
+    return ca.sum1(psi1_casadi(p.gain * worst)) / (count + p.eps)
