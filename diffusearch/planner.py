@@ -1,0 +1,185 @@
+"""The DiffuSearch planner: guided joint diffusion proposal -> MCTS refinement -> emergency brake.
+
+    planner = Planner(refiner="mcts", proposal="model")     # or Planner.from_pretrained()
+    plan = planner.plan(scene)                               # Plan(initial, refined, prediction, info)
+
+``objectives`` (the refiner's reward) and ``guidance_objectives`` (the diffusion guidance;
+default: the same set, as in the paper) are independent ``ObjectiveSet`` s, so a user objective
+registered with ``@objectives.objective`` is used by both once it is in the set.
+
+Bad input (documented behaviour):
+* a scene without agents plans normally (empty prediction of agents);
+* a non-finite ego state -> ``ValueError`` naming the field (from ``Scene.validate``);
+* an ego farther than ``max_offroad_m`` from the drivable area, or a map without drivable
+  area -> ``ValueError("... ego outside the map ...")``;
+* a proposal with a wrong shape or non-finite values -> ``ValueError`` naming the source.
+Nothing loops without a budget: the refiner stops at ``budget.simulations`` or the deadline.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable, Sequence
+
+import numpy as np
+
+from diffusearch.proposals import (complete_prediction, constant_velocity_prediction,
+                                   expert_prediction)
+from diffusearch.refiners.base import Refiner, emergency_brake, get_refiner, refiner_class
+from diffusearch.types import HORIZON_STEPS, Budget, Plan, Prediction, Scene
+
+ProposalFn = Callable[[Scene], Prediction]
+_SCRIPTED = {"constant_velocity": constant_velocity_prediction, "expert": expert_prediction}
+
+
+def _objective_set(objs):
+    from diffusearch.objectives import ObjectiveSet
+
+    if objs is None:
+        return ObjectiveSet.default()
+    if isinstance(objs, ObjectiveSet):
+        return objs
+    return ObjectiveSet.from_names(list(objs))
+
+
+class Planner:
+    """``plan(scene) -> Plan``: proposal, context, refinement, emergency brake.
+
+    Args:
+        refiner: registered refiner name (``refiners.names()``) or a :class:`Refiner` object.
+        objectives: refiner objective set (``ObjectiveSet``, list of names, or None = default).
+        guidance: apply the objective guidance while sampling the diffusion proposal.
+        proposal: "model" (engineer E's ``DiffusionModel``), "constant_velocity", "expert"
+            (recorded future; tests only) or a callable ``scene -> Prediction``.
+        budget: refiner budget (simulations and/or deadline).
+        refiner_config: options of the refiner's ``Config`` (dict).
+        guidance_objectives: guidance objective set (None = same as ``objectives``).
+        seed: diffusion noise seed and the refiner's ``seed`` option (if it has one).
+        model: a loaded ``DiffusionModel`` (default: loaded on first use for proposal="model").
+        emergency_horizon_s, emergency_decel_mps2: the planner-level emergency brake (used when
+            the refiner did not run its own check).
+        max_offroad_m: largest distance of the current ego position from the drivable area.
+        sampling_steps: diffusion solver steps.
+    """
+
+    def __init__(self, refiner: str | Refiner = "mcts", objectives=None, guidance: bool = True,
+                 proposal: str | ProposalFn = "model", budget: Budget = Budget(),
+                 refiner_config: dict | None = None, guidance_objectives=None, seed: int = 0, *,
+                 model=None, emergency_horizon_s: float = 3.0, emergency_decel_mps2: float = 6.0,
+                 max_offroad_m: float = 5.0, sampling_steps: int = 10):
+        if not (callable(proposal) or proposal in ("model", *_SCRIPTED)):
+            raise ValueError(f"Planner.proposal: {proposal!r}; expected 'model', "
+                             f"{', '.join(map(repr, _SCRIPTED))} or a callable scene -> Prediction")
+        if budget.simulations is None and budget.deadline_s is None:
+            raise ValueError("Planner.budget: needs simulations or deadline_s (else it never stops)")
+        self.objectives = _objective_set(objectives)
+        self.guidance_objectives = (self.objectives if guidance_objectives is None
+                                    else _objective_set(guidance_objectives))
+        self.guidance, self.proposal, self.budget, self.seed = guidance, proposal, budget, seed
+        self.model, self.sampling_steps = model, sampling_steps
+        self.emergency_horizon_s, self.emergency_decel_mps2 = emergency_horizon_s, emergency_decel_mps2
+        self.max_offroad_m = max_offroad_m
+        self.refiner = self._make_refiner(refiner, dict(refiner_config or {}), seed)
+
+    @classmethod
+    def from_pretrained(cls, path=None, **kw) -> "Planner":
+        """Planner with the shipped (or ``path``) diffusion checkpoint; ``kw`` as ``__init__``."""
+        return cls(proposal="model", model=_diffusion_model_class().from_pretrained(path), **kw)
+
+    @staticmethod
+    def _make_refiner(refiner, cfg: dict, seed: int) -> Refiner:
+        if not isinstance(refiner, str):
+            return refiner
+        cfg_type = getattr(refiner_class(refiner), "Config", None)
+        if cfg_type is not None and "seed" in {f.name for f in dataclasses.fields(cfg_type)}:
+            cfg.setdefault("seed", seed)
+        return get_refiner(refiner, **cfg)
+
+    # ------------------------------------------------------------------ the planning cycle
+    def plan(self, scene: Scene) -> Plan:
+        """One planning cycle (see the module docstring for errors on bad input)."""
+        from diffusearch import objectives as obj
+
+        clock = _Clock()
+        self.check_scene(scene)
+        # 1. Proposal: guided joint diffusion (or a scripted one); unpredicted agents by CV
+        prediction = complete_prediction(scene, self.propose(scene))
+        clock.lap("proposal")
+        # 2. Context: agent boxes, ESDF, route and speed limit shared by all objectives
+        ctx = obj.planning_context(scene, prediction)
+        clock.lap("context")
+        # 3. Refine: search around the proposal with the SAME objectives as a reward
+        ref = self.refiner.refine(prediction, ctx, self.objectives, self.budget)
+        clock.lap("refine")
+        # 4. Emergency brake if the plan still collides with the predicted agents soon
+        traj, braked = ref.trajectory, bool(ref.info.get("emergency_brake", False))
+        if not ref.info.get("emergency_checked", False):
+            traj, _, braked = emergency_brake(traj, ref.actions, ctx,
+                                              int(round(self.emergency_horizon_s / ctx.dt_s)),
+                                              self.emergency_decel_mps2)
+        clock.lap("emergency_brake")
+        parts = obj.breakdown(self.objectives, ctx, traj[None])
+        info = {"timings_s": clock.laps, "time_s": clock.total(), "emergency_brake": braked,
+                "reward": float(obj.mcts_reward(self.objectives, ctx)(traj[None])[0]),
+                "breakdown": {k: float(np.asarray(v).reshape(-1)[0]) for k, v in parts.items()},
+                "refinement": ref.info, "proposal_source": prediction.source}
+        return Plan(initial=prediction.ego, refined=traj, prediction=prediction, info=info)
+
+    def check_scene(self, scene: Scene) -> None:
+        """Raise ValueError for a malformed scene, a non-finite ego state or an off-map ego."""
+        import shapely
+
+        scene.validate()
+        xy = np.asarray(scene.ego_state[:2], np.float64)
+        area = scene.map.drivable_area
+        if area is None or area.is_empty:
+            raise ValueError(f"Scene({scene.name}): ego outside the map (the map has no drivable area)")
+        shapely.prepare(area)
+        if not shapely.contains_xy(area, xy[0], xy[1]):
+            d = float(area.distance(shapely.Point(xy)))
+            if d > self.max_offroad_m:
+                raise ValueError(f"Scene({scene.name}): ego outside the map: {d:.1f} m from the "
+                                 f"drivable area (max_offroad_m={self.max_offroad_m})")
+
+    def propose(self, scene: Scene) -> Prediction:
+        """Stage 1: the joint prediction from the configured proposal source (validated)."""
+        if callable(self.proposal):
+            pred = self.proposal(scene)
+        elif self.proposal == "model":
+            if self.model is None:
+                self.model = _diffusion_model_class().from_pretrained()
+            pred = self.model.propose(scene, objectives=self.guidance_objectives,
+                                      guidance=self.guidance, seed=self.seed,
+                                      steps=self.sampling_steps)
+        else:
+            pred = _SCRIPTED[self.proposal](scene, HORIZON_STEPS)
+        ego = np.asarray(pred.ego)
+        if ego.ndim != 2 or ego.shape[1] != 4 or not np.all(np.isfinite(ego)):
+            raise ValueError(f"Planner: proposal {pred.source or self.proposal!r} gave an ego plan "
+                             f"of shape {ego.shape} (needs finite [T, 4])")
+        return pred
+
+
+class _Clock:
+    """Lap timer for the stage timings in ``Plan.info``."""
+
+    def __init__(self):
+        self.t0 = self.last = time.perf_counter()
+        self.laps: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.laps[name], self.last = now - self.last, now
+
+    def total(self) -> float:
+        return time.perf_counter() - self.t0
+
+
+def _diffusion_model_class():
+    try:
+        from diffusearch.model import DiffusionModel
+    except ImportError as e:
+        raise RuntimeError("Planner(proposal='model') needs diffusearch.model.DiffusionModel "
+                           f"(not importable: {e}); use proposal='constant_velocity'") from e
+    return DiffusionModel

@@ -1,0 +1,14 @@
+"""Refiners: turn a joint prediction into the executed ego plan (see :mod:`.base`)."""
+
+from diffusearch.refiners.base import (
+    Refiner,
+    emergency_brake,
+    first_collision,
+    get_refiner,
+    names,
+    refiner_class,
+    register,
+)
+
+__all__ = ["Refiner", "emergency_brake", "first_collision", "get_refiner", "names",
+           "refiner_class", "register"]

@@ -1,0 +1,163 @@
+"""The MCTS refiner: :func:`.search.search` around the proposal + the emergency brake."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from diffusearch.refiners.base import emergency_brake
+from diffusearch.refiners.mcts.actions import ActionGrid, make_grid
+from diffusearch.refiners.mcts.search import RewardFn, SearchResult, search
+from diffusearch.types import Budget, PlanningContext, Prediction, Refinement, VehicleParams
+
+_STEER_STEP_RAD = 0.015
+DEFAULT_ACCEL_GRID_MPS2: tuple[float, ...] = (-6.0, -4.0, -2.0, 0.0, 2.0)
+DEFAULT_STEER_GRID_RAD: tuple[float, ...] = tuple(round(_STEER_STEP_RAD * i, 4) for i in range(-12, 13))
+
+
+@dataclass(frozen=True, slots=True)
+class MCTSConfig:
+    """Options of :class:`MCTSRefiner` (validated in the constructor).
+
+    Attributes:
+        accel_grid_mps2: acceleration values of the action grid [m/s^2].
+        steer_grid_rad: steering values of the action grid [rad] (default: -0.18..0.18 in
+            0.015 steps; the grid is their product, clipped to the vehicle limits).
+        action_interval_s: how long each tree action is held (0.5 s = 5 steps; 16 levels over 8 s).
+        max_accel_change_mps2: continuity: largest acceleration change between consecutive actions.
+        max_steer_change_rad: continuity: largest steering change between consecutive actions.
+        max_lat_accel_mps2: physical limit v^2 tan(steer) / wheelbase at the node's speed.
+        c_puct: PUCT exploration constant (Q min-max normalised to [0, 1]).
+        prior_sigma_accel_mps2, prior_sigma_steer_rad: std of the Gaussian prior around the grid
+            action closest to the proposal's action at each depth.
+        selections_per_batch: selections per reward call (virtual loss between them).
+        backup: value of one simulation: best ("max") or mean child reward of the expanded leaf.
+        emergency_brake: brake if the refined plan collides with the predicted agents.
+        emergency_horizon_s: horizon of that check [s].
+        emergency_decel_mps2: braking deceleration (positive) [m/s^2].
+        deadline_margin_s: stop this much before ``Budget.deadline_s`` (final rollout, brake check).
+        seed: tie-break seed (the search is deterministic for a given seed).
+    """
+
+    accel_grid_mps2: tuple[float, ...] = DEFAULT_ACCEL_GRID_MPS2
+    steer_grid_rad: tuple[float, ...] = DEFAULT_STEER_GRID_RAD
+    action_interval_s: float = 0.5
+    max_accel_change_mps2: float = 2.0
+    max_steer_change_rad: float = _STEER_STEP_RAD
+    max_lat_accel_mps2: float = 4.0
+    c_puct: float = 1.5
+    prior_sigma_accel_mps2: float = 1.0
+    prior_sigma_steer_rad: float = 0.0075
+    selections_per_batch: int = 8
+    backup: Literal["max", "mean"] = "max"
+    emergency_brake: bool = True
+    emergency_horizon_s: float = 3.0
+    emergency_decel_mps2: float = 6.0
+    deadline_margin_s: float = 0.002
+    seed: int = 0
+
+    def validate(self) -> None:
+        """Raise ValueError naming the option and the reason."""
+        positive = ("action_interval_s", "max_lat_accel_mps2", "c_puct", "prior_sigma_accel_mps2",
+                    "prior_sigma_steer_rad", "emergency_decel_mps2")
+        for name in positive:
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"MCTSConfig.{name} must be finite and > 0, got {v}")
+        for name in ("max_accel_change_mps2", "max_steer_change_rad", "emergency_horizon_s",
+                     "deadline_margin_s"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"MCTSConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.selections_per_batch < 1:
+            raise ValueError(f"MCTSConfig.selections_per_batch must be >= 1, got {self.selections_per_batch}")
+        if self.backup not in ("max", "mean"):
+            raise ValueError(f"MCTSConfig.backup must be 'max' or 'mean', got {self.backup!r}")
+        if not self.accel_grid_mps2 or not self.steer_grid_rad:
+            raise ValueError("MCTSConfig: accel_grid_mps2 and steer_grid_rad must not be empty")
+
+
+class MCTSRefiner:
+    """PUCT search in (acceleration, steering) space around the proposal (paper sec. 3.2).
+
+    The reward is ``objectives.mcts_reward(objective_set, context)``: the same terms and weights
+    as the diffusion guidance. Agents move as in the joint prediction (``context.agent_boxes``).
+    """
+
+    Config = MCTSConfig
+
+    def __init__(self, config: MCTSConfig | None = None):
+        self.config = config or MCTSConfig()
+        self.config.validate()
+        self._grids: dict[VehicleParams, ActionGrid] = {}
+
+    def grid(self, vehicle: VehicleParams) -> ActionGrid:
+        """The action grid for ``vehicle`` (cached)."""
+        if vehicle not in self._grids:
+            c = self.config
+            self._grids[vehicle] = make_grid(
+                c.accel_grid_mps2, c.steer_grid_rad, max_accel_change_mps2=c.max_accel_change_mps2,
+                max_steer_change_rad=c.max_steer_change_rad,
+                max_lat_accel_mps2=c.max_lat_accel_mps2, vehicle=vehicle)
+        return self._grids[vehicle]
+
+    def search(self, state0: np.ndarray, proposal: np.ndarray, reward_fn: RewardFn,
+               vehicle: VehicleParams, budget: Budget, dt_s: float, t_start: float) -> SearchResult:
+        """Run the search on any ``reward_fn(ego [B, T, 4]) -> [B]`` (no objectives needed).
+
+        Args:
+            state0: [4] current ego centre state.
+            proposal: [T, 4] proposed ego trajectory (steps 1..T).
+            t_start: ``time.perf_counter()`` at which the budget's deadline started.
+        """
+        from diffusearch.dynamics import actions_from_trajectory
+
+        c = self.config
+        state0 = np.asarray(state0, np.float64)
+        prop_actions = actions_from_trajectory(state0[None], np.asarray(proposal, np.float64)[None],
+                                               vehicle, dt_s)[0]
+        deadline = None if budget.deadline_s is None else t_start + budget.deadline_s - c.deadline_margin_s
+        return search(
+            state0, prop_actions, reward_fn, self.grid(vehicle),
+            steps_per_action=max(1, int(round(c.action_interval_s / dt_s))),
+            num_simulations=budget.simulations, deadline=deadline, c_puct=c.c_puct,
+            prior_sigma=(c.prior_sigma_accel_mps2, c.prior_sigma_steer_rad),
+            selections_per_batch=c.selections_per_batch, backup=c.backup, vehicle=vehicle,
+            dt_s=dt_s, seed=c.seed)
+
+    def refine(self, prediction: Prediction, context: PlanningContext, objectives,
+               budget: Budget) -> Refinement:
+        """Refine ``prediction.ego`` by MCTS under ``objectives``' MCTS reward within ``budget``.
+
+        ``info``: ``reward``, ``proposal_reward`` (bicycle replay of the proposal),
+        ``best_reward``, ``breakdown``, ``visits`` (root children), ``simulations``,
+        ``trajectories``, ``reward_calls``, ``reward_time_s``, ``search_time_s``, ``time_s``,
+        ``depth`` (of the plan's tree prefix), ``emergency_brake``, ``failed``, ``message``.
+        """
+        from diffusearch import objectives as obj
+
+        t0 = time.perf_counter()
+        c = self.config
+        reward_fn = obj.mcts_reward(objectives, context)
+        res = self.search(context.ego_state0, prediction.ego, reward_fn, context.vehicle, budget,
+                          context.dt_s, t0)
+        traj, acts, braked = res.trajectory, res.actions, False
+        if c.emergency_brake:
+            traj, acts, braked = emergency_brake(
+                traj, acts, context, int(round(c.emergency_horizon_s / context.dt_s)),
+                c.emergency_decel_mps2)
+        info = {
+            "reward": res.reward, "proposal_reward": res.proposal_reward,
+            "best_reward": res.best_reward, "visits": res.root_visits.copy(),
+            "simulations": res.simulations, "trajectories": res.trajectories,
+            "reward_calls": res.reward_calls, "reward_time_s": res.reward_time_s,
+            "search_time_s": res.time_s, "depth": len(res.principal_variation) - 1,
+            "emergency_brake": braked, "emergency_checked": c.emergency_brake,
+            "failed": False, "message": "",
+        }
+        if braked:
+            info["reward"] = float(reward_fn(traj[None])[0])
+        info["time_s"] = time.perf_counter() - t0
+        return Refinement(trajectory=traj, actions=acts, info=info)

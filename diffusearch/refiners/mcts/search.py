@@ -1,0 +1,272 @@
+"""PUCT Monte Carlo tree search over discrete (acceleration, steering) actions (paper sec. 3.2).
+
+One *simulation* = selection (PUCT from the root to an unexpanded node) -> expansion (all
+feasible children) -> simulation (each child's full-horizon trajectory by the kinematic bicycle,
+scored with the reward) -> backup of one value along the path (``eq:mcts_backup``). Several
+selections are collected per reward call with a virtual loss (``selections_per_batch``) so the
+children of all their leaves are scored as ONE batch.
+
+Completion (how every evaluated trajectory covers the full horizon): a node at depth ``d`` fixes
+the actions of intervals ``0..d-1``; every later step ``k`` replays the proposal's own action
+``proposal_actions[k]`` (the bicycle-model inversion of the proposal) from wherever the tree's
+prefix has left the ego. With an empty prefix this reproduces the proposal.
+
+Details that the paper leaves open (and are documented in docs/MCTS.md):
+* Q of an unvisited child is its own evaluated reward (``init_value``); after the first backup
+  it is the running mean of eq:mcts_backup.
+* The value backed up by a simulation is the best (``backup="max"``) or mean reward of the
+  expanded leaf's children (a terminal leaf backs up its own reward).
+* Q is min-max normalised with the smallest/largest reward evaluated so far, so ``c_puct`` is
+  scale free: argmax((Q - r_min) / (r_max - r_min) + c U) = argmax(Q + c (r_max - r_min) U).
+* The root is expanded before the first simulation, so the root's children's visits sum to
+  the number of simulations.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+import numpy as np
+
+from diffusearch.refiners.mcts.actions import (
+    ActionGrid,
+    feasible_children,
+    gaussian_prior,
+    interval_actions,
+    nearest_action,
+    rollout_tan,
+)
+from diffusearch.refiners.mcts.tree import Tree
+from diffusearch.types import DT_S, VehicleParams
+
+RewardFn = Callable[[np.ndarray], np.ndarray]  # ego [B, T, 4] centre states -> [B] reward <= 0
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """Outcome of :func:`search`.
+
+    Attributes:
+        actions: [T, 2] actions of the plan (tree prefix along the most-visited path + completion).
+        trajectory: [T, 4] the bicycle-model trajectory of ``actions`` (steps 1..T).
+        reward: reward of ``trajectory``.
+        proposal_reward: reward of the pure proposal replay (the root's trajectory).
+        best_reward: best reward of any trajectory evaluated.
+        principal_variation: [d + 1] node indices root -> plan leaf.
+        tree: the search tree (arrays, ``tree.size`` nodes).
+        simulations: simulations run (= sum of the root's children's visits).
+        trajectories: number of full trajectories scored.
+        reward_calls: number of calls of the reward function.
+        reward_time_s: wall time inside the reward function.
+        time_s: wall time of the whole search.
+    """
+
+    actions: np.ndarray
+    trajectory: np.ndarray
+    reward: float
+    proposal_reward: float
+    best_reward: float
+    principal_variation: np.ndarray
+    tree: Tree
+    simulations: int
+    trajectories: int
+    reward_calls: int
+    reward_time_s: float
+    time_s: float
+
+    @property
+    def root_visits(self) -> np.ndarray:
+        """[K] visit counts of the root's children."""
+        return self.tree.visits[self.tree.children(0)]
+
+
+class _Search:
+    """State of one search (the tree plus running statistics); used only by :func:`search`."""
+
+    def __init__(self, state0, proposal_actions, reward_fn, grid, steps_per_action, capacity,
+                 prior_sigma, vehicle, dt_s, seed):
+        self.state0 = np.asarray(state0, np.float64)
+        self.prop = np.asarray(proposal_actions, np.float64)
+        self.reward_fn, self.grid, self.vehicle, self.dt_s = reward_fn, grid, vehicle, dt_s
+        t = self.prop.shape[0]
+        self.h = steps_per_action
+        self.max_depth = -(-t // steps_per_action)
+        self.step_interval = np.arange(t) // steps_per_action  # [T] action interval of each step
+        # lookup tables: index a < A is grid action a, index A + k is the proposal at step k
+        prop = np.clip(self.prop, [-vehicle.max_decel_mps2, -vehicle.max_steer_rad],
+                       [vehicle.max_accel_mps2, vehicle.max_steer_rad])
+        self.accel_table = np.concatenate([grid.accel_mps2, prop[:, 0]]).astype(np.float32)
+        self.steer_table = np.concatenate([grid.steer_rad, prop[:, 1]])
+        self.tan_table = np.tan(self.steer_table).astype(np.float32)
+        self.completion_index = grid.num_actions + np.arange(t)  # [T]
+        self.sigma = prior_sigma
+        # closest discrete action to the proposal's (mean) action in each interval  [D]
+        self.centers = nearest_action(grid, interval_actions(self.prop, steps_per_action), *prior_sigma)
+        self.rng = np.random.default_rng(seed)
+        self.tree = Tree.allocate(capacity, self.max_depth)
+        self.r_min, self.r_max = np.inf, -np.inf
+        self.reward_calls = self.trajectories = 0
+        self.reward_time_s = 0.0
+
+    # ------------------------------------------------------------------ simulation (rollouts)
+    def rollout_paths(self, paths: np.ndarray) -> np.ndarray:
+        """[B, D] action indices per interval (-1 = completion) -> ([B, T, 4] traj, [B, T] table index)."""
+        pa = paths[:, self.step_interval]  # [B, T]
+        idx = np.where(pa >= 0, pa, self.completion_index)
+        traj = rollout_tan(self.state0, self.accel_table[idx], self.tan_table[idx], self.vehicle,
+                           self.dt_s)
+        return traj, idx
+
+    def score(self, traj: np.ndarray) -> np.ndarray:
+        t0 = time.perf_counter()
+        r = np.asarray(self.reward_fn(traj), np.float64).reshape(traj.shape[0])
+        self.reward_time_s += time.perf_counter() - t0
+        self.reward_calls += 1
+        self.trajectories += traj.shape[0]
+        if not np.all(np.isfinite(r)):
+            raise ValueError(f"MCTS reward_fn returned {np.sum(~np.isfinite(r))} non-finite rewards")
+        self.r_min, self.r_max = min(self.r_min, float(r.min())), max(self.r_max, float(r.max()))
+        return r
+
+    # ------------------------------------------------------------------ expansion
+    def init_root(self) -> None:
+        tr = self.tree
+        tr.size = 1
+        tr.parent[0], tr.action[0], tr.depth[0] = -1, self.centers[0], 0
+        tr.state[0] = self.state0
+        self.expand(np.zeros(1, np.int64), evaluate_leaves=True)
+
+    def expand(self, leaves: np.ndarray, evaluate_leaves: bool = False) -> np.ndarray:
+        """Create and score all feasible children of ``leaves`` [L] (one reward call).
+
+        Returns:
+            [L] value to back up per leaf (max or mean child reward, see ``self.backup``).
+        """
+        tr, n0 = self.tree, self.tree.size
+        ch = feasible_children(self.grid, tr.action[leaves], tr.state[leaves, 3],
+                               self.vehicle.wheelbase_m)  # [L, K]
+        pr = gaussian_prior(self.grid, ch, self.centers[tr.depth[leaves]], *self.sigma)
+        pr *= 1.0 + 1e-9 * self.rng.random(pr.shape)  # seeded tie-break between equal priors
+        li, ki = np.nonzero(ch >= 0)  # row-major: the children of each leaf are contiguous
+        b = li.shape[0]
+        tr.reserve(b)
+        new = np.arange(n0, n0 + b)
+        par = leaves[li]
+        tr.parent[new], tr.action[new] = par, ch[li, ki]
+        tr.depth[new] = tr.depth[par] + 1
+        tr.prior[new] = pr[li, ki]
+        tr.path[new] = tr.path[par]
+        tr.path[new, tr.depth[par]] = ch[li, ki]
+        counts = np.bincount(li, minlength=leaves.shape[0])
+        starts = n0 + np.concatenate([[0], np.cumsum(counts)[:-1]])
+        tr.child_start[leaves], tr.child_count[leaves] = starts, counts
+        paths = np.concatenate([tr.path[leaves], tr.path[new]]) if evaluate_leaves else tr.path[new]
+        traj, _ = self.rollout_paths(paths)
+        r = self.score(traj)
+        if evaluate_leaves:
+            tr.init_value[leaves] = tr.q[leaves] = r[: leaves.shape[0]]
+            r, traj = r[leaves.shape[0]:], traj[leaves.shape[0]:]
+        end = np.minimum(tr.depth[new] * self.h, traj.shape[1]) - 1
+        tr.state[new] = traj[np.arange(b), end]
+        tr.init_value[new] = tr.q[new] = r
+        tr.size = n0 + b
+        off = starts - n0
+        if self.backup == "max":
+            return np.maximum.reduceat(r, off)
+        return np.add.reduceat(r, off) / counts
+
+    # ------------------------------------------------------------------ selection
+    def select(self, c_puct_scaled: float) -> list[int]:
+        """PUCT descent from the root to an unexpanded (or terminal) node; returns the path."""
+        tr = self.tree
+        cs, cc, q, prior, visits, cvis = (tr.child_start, tr.child_count, tr.q, tr.prior,
+                                          tr.visits, tr.child_visits)
+        node, path = 0, [0]
+        s = int(cs[0])
+        while s >= 0:  # sequential axis: tree depth; children are one vector op
+            e = s + int(cc[node])
+            u = (c_puct_scaled * np.sqrt(cvis[node])) * prior[s:e] / (1.0 + visits[s:e])
+            node = s + int(np.argmax(q[s:e] + u))
+            path.append(node)
+            s = int(cs[node])
+        return path
+
+
+def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn,
+           grid: ActionGrid, *, steps_per_action: int = 5, num_simulations: int | None = 256,
+           deadline: float | None = None, c_puct: float = 1.5,
+           prior_sigma: tuple[float, float] = (1.0, 0.0075), selections_per_batch: int = 8,
+           backup: Literal["max", "mean"] = "max", vehicle: VehicleParams = VehicleParams(),
+           dt_s: float = DT_S, seed: int = 0) -> SearchResult:
+    """Run the MCTS refinement around a proposal.
+
+    Args:
+        state0: [4] current ego centre state (x, y, heading, speed), map frame.
+        proposal_actions: [T, 2] the proposal's (acceleration, steering), e.g. from
+            :func:`diffusearch.dynamics.actions_from_trajectory`; T = horizon steps.
+        reward_fn: ego trajectories [B, T, 4] -> [B] rewards (<= 0, higher is better).
+        grid: discrete actions and continuity successors (:func:`.actions.make_grid`).
+        steps_per_action: steps each action is held (5 = 0.5 s at 10 Hz).
+        num_simulations: simulation budget (None: only the deadline counts).
+        deadline: absolute ``time.perf_counter()`` time to stop by (anytime), or None.
+        c_puct: exploration constant on min-max normalised Q.
+        prior_sigma: (acceleration [m/s^2], steering [rad]) std of the Gaussian prior.
+        selections_per_batch: selections per reward call (virtual loss between them).
+        backup: value of a simulation: "max" or "mean" reward of the new children.
+        seed: seeds the tie-break jitter of the priors (the search is deterministic).
+    Returns:
+        :class:`SearchResult`.
+    Raises:
+        ValueError: neither a simulation budget nor a deadline, or non-finite rewards.
+    """
+    t_start = time.perf_counter()
+    if num_simulations is None and deadline is None:
+        raise ValueError("MCTS search: give num_simulations or a deadline (else it never stops)")
+    limit = num_simulations if num_simulations is not None else np.iinfo(np.int64).max
+    k = grid.successors.shape[1]
+    cap = 1 + k * (1 + (limit if num_simulations is not None else 512))
+    st = _Search(state0, proposal_actions, reward_fn, grid, steps_per_action, cap, prior_sigma,
+                 vehicle, dt_s, seed)
+    st.backup = backup
+    st.init_root()
+    tr, sims, batch_s = st.tree, 0, 0.0
+    while sims < limit:  # sequential axis: simulations (in batches of selections)
+        now = time.perf_counter()
+        if deadline is not None and now + batch_s > deadline:
+            break
+        scale = c_puct * (st.r_max - st.r_min if st.r_max > st.r_min else 1.0)
+        paths, leaves, vl = [], [], st.r_min
+        for _ in range(min(selections_per_batch, limit - sims)):
+            p = np.asarray(st.select(scale))
+            # virtual loss: count the visit now with the worst reward seen, corrected at backup
+            tr.visits[p] += 1
+            tr.child_visits[p[:-1]] += 1
+            tr.value_sum[p] += vl
+            tr.q[p[1:]] = tr.value_sum[p[1:]] / tr.visits[p[1:]]
+            paths.append(p)
+            leaves.append(p[-1])
+        leaves_a = np.asarray(leaves)
+        uniq = np.unique(leaves_a)
+        values = tr.init_value[uniq].copy()  # terminal leaves back up their own reward
+        grow = uniq[(tr.child_start[uniq] < 0) & (tr.depth[uniq] < st.max_depth)]
+        if grow.size:
+            values[np.searchsorted(uniq, grow)] = st.expand(grow)
+        v = values[np.searchsorted(uniq, leaves_a)]  # [selections]
+        nodes = np.concatenate(paths)
+        np.add.at(tr.value_sum, nodes, np.repeat(v - vl, [len(p) for p in paths]))
+        tr.q[nodes] = tr.value_sum[nodes] / tr.visits[nodes]
+        sims += len(paths)
+        dt = time.perf_counter() - now
+        batch_s = dt if batch_s == 0.0 else 0.5 * (batch_s + dt)
+    tr.q[0] = tr.init_value[0]
+    pv = tr.principal_variation()
+    traj, idx = st.rollout_paths(tr.path[pv[-1]][None])
+    acts = np.stack([st.accel_table[idx[0]].astype(np.float64), st.steer_table[idx[0]]], -1)
+    return SearchResult(
+        actions=acts, trajectory=traj[0], reward=float(tr.init_value[pv[-1]]),
+        proposal_reward=float(tr.init_value[0]), best_reward=float(tr.init_value[: tr.size].max()),
+        principal_variation=pv, tree=tr, simulations=sims, trajectories=st.trajectories,
+        reward_calls=st.reward_calls, reward_time_s=st.reward_time_s,
+        time_s=time.perf_counter() - t_start)

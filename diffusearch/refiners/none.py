@@ -1,0 +1,49 @@
+"""The identity refiner: returns the proposal unchanged (the "no refinement" ablation)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from diffusearch.types import Budget, PlanningContext, Prediction, Refinement
+
+
+@dataclass(frozen=True, slots=True)
+class NoneConfig:
+    """Options of :class:`NoneRefiner`.
+
+    Attributes:
+        score: evaluate ``mcts_reward``/``breakdown`` of the proposal for the diagnostics.
+    """
+
+    score: bool = True
+
+
+class NoneRefiner:
+    """Refiner that returns ``prediction.ego`` as the plan (actions by inverting the bicycle model)."""
+
+    Config = NoneConfig
+
+    def __init__(self, config: NoneConfig | None = None):
+        self.config = config or NoneConfig()
+
+    def refine(self, prediction: Prediction, context: PlanningContext, objectives,
+               budget: Budget) -> Refinement:
+        """Return the proposal; ``info`` has its reward and breakdown when ``config.score``."""
+        from diffusearch.dynamics import actions_from_trajectory
+
+        t0 = time.perf_counter()
+        ego = np.asarray(prediction.ego, np.float64)
+        actions = actions_from_trajectory(context.ego_state0[None], ego[None], context.vehicle,
+                                          context.dt_s)[0]
+        info = {"failed": False, "message": "", "emergency_brake": False}
+        if self.config.score and objectives is not None:
+            from diffusearch import objectives as obj
+
+            info["reward"] = float(obj.mcts_reward(objectives, context)(ego[None])[0])
+            info["breakdown"] = {k: float(v[0]) for k, v in
+                                 obj.breakdown(objectives, context, ego[None]).items()}
+        info["time_s"] = time.perf_counter() - t0
+        return Refinement(trajectory=ego.copy(), actions=actions, info=info)
