@@ -1,0 +1,28 @@
+"""nuPlan closed-loop metrics (CLS) and the PDM / PLUTO candidate scorer.
+
+    Rollout --run_metrics--> {metric: value, "score"} --aggregate--> table by split / planner
+
+Spec: ``/work/shared/docs/NUPLAN_METRICS.md``; deviations in ``docs/METRICS.md``.
+"""
+
+from diffusearch.metrics.aggregate import BREAKDOWN, aggregate, to_csv_rows, to_markdown
+from diffusearch.metrics.map_predicates import in_lane, lane_index, route_objs
+from diffusearch.metrics.nuplan import (
+    METRIC_NAMES,
+    MULTIPLIERS,
+    WEIGHTS,
+    MetricsConfig,
+    MetricsReport,
+    evaluate,
+    metric_details,
+    run_metrics,
+    scenario_score,
+)
+from diffusearch.metrics.pdm_scorer import VARIANTS, ScoreResult, score_candidates
+
+__all__ = [
+    "BREAKDOWN", "METRIC_NAMES", "MULTIPLIERS", "WEIGHTS", "VARIANTS",
+    "MetricsConfig", "MetricsReport", "ScoreResult",
+    "aggregate", "evaluate", "in_lane", "lane_index", "metric_details", "route_objs",
+    "run_metrics", "scenario_score", "score_candidates", "to_csv_rows", "to_markdown",
+]
