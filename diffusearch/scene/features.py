@@ -142,14 +142,22 @@ def _lane_features(scene: Scene, ox: float, oy: float, c: float, s: float):
     mask = np.zeros(MAX_LANES, bool)
     if len(ml["ids"]) == 0:
         return feats, attrs, mask
-    d = np.hypot(ml["centre"][..., 0] - ox, ml["centre"][..., 1] - oy)  # [NL, Q]
+    # continuous projection of the ego onto every lane's centre polyline (segments [NL, Q-1])
+    a, b = ml["centre"][:, :-1], ml["centre"][:, 1:]
+    ab = b - a
+    ap = np.array([ox, oy]) - a
+    u = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    d = np.hypot(*(ap - u[..., None] * ab).transpose(2, 0, 1))
+    d = np.where(np.isfinite(ml["s"][:, 1:]), d, np.inf)  # padding segments
     j = d.argmin(1)
-    dmin = d[np.arange(len(j)), j]
+    rows = np.arange(len(j))
+    dmin = d[rows, j]
     cand = np.flatnonzero(dmin < LANE_RADIUS_M)
     cand = cand[np.argsort(dmin[cand], kind="stable")][:MAX_LANES]
     if len(cand) == 0:
         return feats, attrs, mask
-    s_star = ml["s"][cand, j[cand]]
+    jc = j[cand]
+    s_star = ml["s"][cand, jc] + u[cand, jc] * (ml["s"][cand, jc + 1] - ml["s"][cand, jc])
     lo = np.maximum(s_star - LANE_BACK_M, 0.0)
     hi = np.minimum(s_star + LANE_AHEAD_M, ml["length"][cand])
     q = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, LANE_POINTS)[None]

@@ -1,0 +1,123 @@
+"""Joint diffusion model: sampler contract, checkpoint round trip, shipped weights, tiny training."""
+
+import numpy as np
+import pytest
+import torch
+from test_model_scenes import toy_scene
+
+from diffusearch.model import DiffusionModel, JointModel, ModelConfig, SamplerConfig, VPSchedule
+from diffusearch.model import data as md
+from diffusearch.model.sampler import sample
+from diffusearch.model.scheduler import step
+from diffusearch.model.train import diffusion_loss
+from diffusearch.scene import features as ft
+
+torch.set_num_threads(1)
+SMALL = ModelConfig(d_model=32, heads=2, encoder_layers=1, dit_layers=1)
+
+
+def _batch(scenes):
+    return ft.as_torch(ft.collate([ft.featurize(s) for s in scenes]))
+
+
+@pytest.mark.parametrize("solver", ["ddim", "dpmpp2m"])
+def test_solver_with_oracle_x0_recovers_x0(solver):
+    sched = VPSchedule()
+    x0 = torch.randn(2, 3, 81, 4)
+    cur = x0[:, :, 0].clone()
+    out = sample(lambda x, t: x0, cur, sched, SamplerConfig(steps=5, solver=solver),
+                 torch.Generator().manual_seed(0))
+    torch.testing.assert_close(out, x0, atol=1e-5, rtol=0)
+
+
+def test_step_to_zero_returns_x0():
+    sched = VPSchedule()
+    x0, xt = torch.randn(4), torch.randn(4)
+    out, _ = step(sched, xt, x0, 0.3, 0.0, solver="ddim")
+    torch.testing.assert_close(out, x0)
+
+
+def test_sampler_pins_the_current_state():
+    torch.manual_seed(0)
+    m = DiffusionModel(JointModel(SMALL))
+    b = _batch([toy_scene(seed=1), toy_scene(seed=2, n_agents=2)])
+    out = m.sample_tensors(b, seed=0, steps=4)
+    cur = b["target"][:, :, 0]
+    present = b["target_mask"][:, :, 0]
+    torch.testing.assert_close(out[:, :, 0][present], cur[present], atol=1e-5, rtol=0)
+    assert not torch.allclose(out[:, 0, 1:], out[:, 0, :1].expand(-1, 80, -1))  # it moves
+    pred = m.propose(toy_scene(seed=1), guidance=False, steps=4)
+    assert pred.ego.shape == (80, 4) and pred.agents.shape == (5, 80, 4)
+    assert np.isfinite(pred.ego).all()
+
+
+def test_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(1)
+    m = DiffusionModel(JointModel(SMALL), info={"note": "test"})
+    m.net.set_stats({"target_std": np.array([40.0, 3.0, 0.2, 0.2], np.float32)})
+    path = m.save(tmp_path)
+    assert path.suffix == ".safetensors"
+    m2 = DiffusionModel.from_pretrained(tmp_path)
+    sc = toy_scene(seed=4)
+    a = m.propose(sc, guidance=False, seed=7, steps=3)
+    b = m2.propose(sc, guidance=False, seed=7, steps=3)
+    np.testing.assert_array_equal(a.ego, b.ego)
+    np.testing.assert_array_equal(a.agents, b.agents)
+    assert m2.info["note"] == "test"
+    torch.testing.assert_close(m2.net.target_std, m.net.target_std)
+    c = m.propose(sc, guidance=False, seed=8, steps=3)
+    assert not np.allclose(a.ego, c.ego)  # the seed matters
+
+
+def test_from_pretrained_errors_name_the_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="diffusion_model.safetensors"):
+        DiffusionModel.from_pretrained(tmp_path)
+
+
+def test_shipped_weights_load():
+    m = DiffusionModel.from_pretrained()
+    assert m.net.num_parameters() <= 3_500_000
+    assert m.info.get("steps", 0) > 0  # trained, not a random init
+    pred = m.propose(toy_scene(seed=5), guidance=False)
+    assert np.isfinite(pred.ego).all() and pred.source == "model"
+    # a free road at 10 m/s: the plan should move forward, roughly along the lane
+    assert 30.0 < pred.ego[-1, 0] < 140.0 and abs(pred.ego[-1, 1]) < 4.0
+
+
+def test_tiny_training_run_reduces_loss():
+    torch.manual_seed(0)
+    scenes = [toy_scene(n_agents=2 + i % 5, seed=i, ego_speed=5.0 + i % 8) for i in range(24)]
+    arr = md.featurize_all(scenes)
+    net = JointModel(SMALL)
+    net.set_stats(md.compute_stats(arr))
+    sched = VPSchedule()
+    opt = torch.optim.AdamW(net.parameters(), lr=2e-3)
+    fixed = md.batch_from(arr, np.arange(24))
+
+    def eval_loss():
+        with torch.no_grad():
+            return float(diffusion_loss(net, sched, fixed, torch.Generator().manual_seed(5))[0])
+
+    before = eval_loss()
+    gen, rng = torch.Generator().manual_seed(0), np.random.default_rng(0)
+    for _ in range(40):
+        b = md.augment(md.batch_from(arr, rng.integers(0, 24, 16)), gen)
+        loss, _ = diffusion_loss(net, sched, b, gen)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = eval_loss()
+    assert after < 0.5 * before, (before, after)
+
+
+def test_augmentation_keeps_ego_at_origin_and_past_intact():
+    arr = md.featurize_all([toy_scene(seed=i) for i in range(8)])
+    b = md.batch_from(arr, np.arange(8))
+    a = md.augment(b, torch.Generator().manual_seed(0), prob=1.0)
+    torch.testing.assert_close(a["target"][:, 0, 0], torch.tensor([[0.0, 0, 1, 0]]).expand(8, 4),
+                               atol=1e-5, rtol=0)
+    assert not torch.allclose(a["target"][:, 0, 1:5], b["target"][:, 0, 1:5])
+    # a rigid re-framing: distances between the other agents' current positions are unchanged
+    d0 = torch.cdist(b["agents"][:, 1:4, -1, :2], b["agents"][:, 1:4, -1, :2])
+    d1 = torch.cdist(a["agents"][:, 1:4, -1, :2], a["agents"][:, 1:4, -1, :2])
+    torch.testing.assert_close(d0, d1, atol=1e-3, rtol=0)
