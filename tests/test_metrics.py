@@ -1,0 +1,321 @@
+"""CLS metrics on tiny hand-built worlds whose answer is known (spec NUPLAN_METRICS.md 2.x).
+
+World: a straight road along +x, two same-direction lanes (1 | 2, then 11 | 12 after x = 150)
+and one opposite lane (13 then 3) on the left; 3.5 m lanes, speed limit 15 m/s.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+
+from diffusearch.metrics import (METRIC_NAMES, aggregate, evaluate, in_lane, lane_index, route_objs,
+                                 run_metrics, scenario_score, to_markdown)
+from diffusearch.metrics import map_predicates as mp
+from diffusearch.types import AgentType, Lane, Map, Rollout, Tracks, VehicleParams
+
+W = 3.5  # lane width [m]
+LIMIT = 15.0  # [m/s]
+VEH = VehicleParams()
+
+
+def _lane(lid, x0, x1, y_right, forward=True, **kw):
+    xs = np.linspace(x0, x1, 31)
+    right = np.stack([xs, np.full_like(xs, y_right)], -1)
+    left = np.stack([xs, np.full_like(xs, y_right + W)], -1)
+    center = (left + right) / 2
+    if not forward:  # driving direction -x: left boundary is the upper edge reversed
+        center, left, right = center[::-1], right[::-1], left[::-1]
+    return Lane(id=lid, centerline=center, left=left, right=right, speed_limit_mps=LIMIT, **kw)
+
+
+def straight_road() -> Map:
+    """The test world (see module docstring)."""
+    lanes = [
+        _lane(1, 0, 150, 0.0, successors=(11,), adjacent_left=2),
+        _lane(2, 0, 150, W, successors=(12,), adjacent_right=1),
+        _lane(11, 150, 300, 0.0, predecessors=(1,), adjacent_left=12),
+        _lane(12, 150, 300, W, predecessors=(2,), adjacent_right=11),
+        _lane(13, 150, 300, 2 * W, forward=False, successors=(3,)),
+        _lane(3, 0, 150, 2 * W, forward=False, predecessors=(13,)),
+    ]
+    m = Map(lanes={ln.id: ln for ln in lanes}, drivable_area=None, name="straight")
+    da = shapely.union_all(list(m.lane_polygons().values()))
+    return Map(lanes=m.lanes, drivable_area=da, name="straight")
+
+
+def ego_line(x0, y0, speed, steps, heading=0.0, accel=0.0, dt=0.1):
+    """[steps, 4] straight-line centre states with constant acceleration (speed clamped >= 0)."""
+    t = np.arange(steps) * dt
+    v = np.maximum(speed + accel * t, 0.0)
+    s = np.concatenate([[0.0], np.cumsum(v[:-1] * dt)])
+    return np.stack([x0 + s * np.cos(heading), y0 + s * np.sin(heading),
+                     np.full(steps, heading), v], -1)
+
+
+def tracks(states: list[np.ndarray], types=None, sizes=None, ids=None) -> Tracks:
+    """Tracks from a list of [T, 4] centre-state arrays (all valid)."""
+    if not states:
+        return Tracks.empty(0)
+    s = np.stack(states)
+    n = len(states)
+    sizes = np.array(sizes if sizes is not None else [(4.7, 1.9)] * n, float)
+    return Tracks(ids=np.array(ids if ids is not None else np.arange(100, 100 + n), np.int64),
+                  x=s[..., 0], y=s[..., 1], heading=s[..., 2], speed=s[..., 3],
+                  vx=s[..., 3] * np.cos(s[..., 2]), vy=s[..., 3] * np.sin(s[..., 2]),
+                  length=sizes[:, 0], width=sizes[:, 1],
+                  agent_type=np.array(types if types is not None else [AgentType.CAR] * n, np.int8),
+                  valid=np.ones(s.shape[:2], bool))
+
+
+def make_rollout(ego, agents=(), expert=None, map_=None, accel=None, **kw) -> Rollout:
+    ego = np.asarray(ego, float)
+    t_n = ego.shape[0]
+    ag = tracks(list(agents), **kw) if len(agents) else Tracks.empty(t_n)
+    exp = ego if expert is None else np.asarray(expert, float)
+    return Rollout(scene_name="test", dataset="synthetic", map=map_ or straight_road(), vehicle=VEH,
+                   ego=ego, ego_accel=np.gradient(ego[:, 3], 0.1) if accel is None else accel,
+                   ego_steer=np.zeros(t_n), agents=ag, expert=exp, expert_valid=np.ones(len(exp), bool),
+                   route=(1, 11))
+
+
+@pytest.fixture(scope="module")
+def road():
+    return straight_road()
+
+
+# ----------------------------------------------------------------------------- map predicates
+def test_route_objs_and_in_lane(road):
+    assert route_objs(road, np.array([10.0, 1.75])) == [1]
+    assert route_objs(road, np.array([200.0, 5.0])) == [12]
+    assert route_objs(road, np.array([10.0, -3.0])) == []
+    idx = lane_index(road)
+    from diffusearch.geometry import box_corners
+    inside = box_corners(np.array([[50.0, 1.75, 0.0, 4.7, 1.9]]))
+    straddle = box_corners(np.array([[50.0, 3.5, 0.0, 4.7, 1.9]]))
+    across_joint = box_corners(np.array([[150.0, 1.75, 0.0, 4.7, 1.9]]))  # rear in 1, front in 11
+    got = in_lane(idx, mp.corners_route(idx, np.concatenate([inside, straddle, across_joint])))
+    assert got.tolist() == [True, False, True]
+    # roadblocks group same-direction neighbours only
+    rb = {int(i): int(r) for i, r in zip(idx.ids, idx.roadblock)}
+    assert rb[1] == rb[2] != rb[11] == rb[12] and rb[3] not in (rb[1], rb[2])
+
+
+def test_driven_route_keeps_previous_lane_while_inside(road):
+    idx = lane_index(road)
+    # drifting from lane 1 into lane 2: nuPlan keeps lane 1 while the centre is still inside it
+    xy = np.array([[10.0, 1.75], [11.0, 3.4], [12.0, 3.6], [13.0, 5.0]])
+    got = [idx.ids[r].tolist() for r in mp.driven_route(idx, xy)]
+    assert got == [[1], [1], [2], [2]]
+
+
+# ----------------------------------------------------------------------------- 2.1 collisions
+def _collision_record(rep):
+    assert len(rep.details["collisions"]) == 1, rep.details["collisions"]
+    return rep.details["collisions"][0]
+
+
+def test_rear_ended_by_faster_car_is_not_at_fault(road):
+    ego = ego_line(50, 1.75, 8.0, 60)
+    chaser = ego_line(30, 1.75, 14.0, 60)  # closes 6 m/s on 15.3 m bumper gap -> hits at ~2.5 s
+    rep = evaluate(make_rollout(ego, [chaser], map_=road))
+    rec = _collision_record(rep)
+    assert rec["type"] == "ACTIVE_REAR" and not rec["at_fault"]
+    assert rep.scores["no_ego_at_fault_collisions"] == 1.0
+    assert rep.details["first_collision_step"] == rec["step"] > 0
+    assert rep.details["collided_track_ids"] == [100]
+
+
+def test_hitting_a_stopped_car_is_at_fault(road):
+    ego = ego_line(20, 1.75, 10.0, 60)
+    parked = ego_line(60, 1.75, 0.0, 60)
+    rep = evaluate(make_rollout(ego, [parked], map_=road))
+    rec = _collision_record(rep)
+    assert rec["type"] == "STOPPED_TRACK" and rec["at_fault"] and rec["category"] == "VEHICLE"
+    assert rep.scores["no_ego_at_fault_collisions"] == 0.0
+    assert rep.scores["time_to_collision_within_bound"] == 0.0
+    assert rep.scores["score"] == 0.0
+    # nuPlan's quick test: contact happens when the bumper gap (40 - 4.7 m) is closed
+    assert rec["step"] == int(np.ceil((40 - 4.7) / 10.0 / 0.1))
+
+
+def test_lateral_collision_fault_depends_on_being_in_lane(road):
+    n = 30
+    ego_in = ego_line(50, 1.75, 10.0, n)
+    # a neighbour drifting from lane 2 into the ego (ego stays in its lane): not at fault
+    drift = ego_line(49, 5.25, 10.0, n)
+    drift[:, 1] = np.linspace(5.25, 3.2, n)
+    rep = evaluate(make_rollout(ego_in, [drift], map_=road))
+    rec = _collision_record(rep)
+    assert rec["type"] == "ACTIVE_LATERAL" and not rec["at_fault"]
+    assert rep.scores["no_ego_at_fault_collisions"] == 1.0
+    # the ego drifting over the lane line into a car in lane 2: out of lane, at fault
+    ego_out = ego_line(50, 1.75, 10.0, n)
+    ego_out[:, 1] = np.linspace(1.75, 3.8, n)
+    other = ego_line(49, 5.25, 10.0, n)
+    rep = evaluate(make_rollout(ego_out, [other], map_=road))
+    rec = _collision_record(rep)
+    assert rec["type"] == "ACTIVE_LATERAL" and rec["at_fault"]
+    assert rep.scores["no_ego_at_fault_collisions"] == 0.0
+
+
+def test_static_objects_one_hit_is_half_two_hits_zero(road):
+    ego = ego_line(20, 1.75, 10.0, 80)
+    cone = ego_line(60, 1.75, 0.0, 80)
+    cone2 = ego_line(75, 1.75, 0.0, 80)
+    kw = dict(types=[AgentType.STATIC, AgentType.STATIC], sizes=[(0.5, 0.5)] * 2)
+    one = evaluate(make_rollout(ego, [cone], map_=road, types=[AgentType.STATIC], sizes=[(0.5, 0.5)]))
+    assert _collision_record(one)["category"] == "OBJECT"
+    assert one.scores["no_ego_at_fault_collisions"] == 0.5
+    two = evaluate(make_rollout(ego, [cone, cone2], map_=road, **kw))
+    assert len(two.details["collisions"]) == 2 and two.scores["no_ego_at_fault_collisions"] == 0.0
+
+
+def test_stopped_ego_hit_is_not_at_fault(road):
+    ego = ego_line(60, 1.75, 0.0, 40)
+    chaser = ego_line(40, 1.75, 8.0, 40)
+    rep = evaluate(make_rollout(ego, [chaser], map_=road))
+    assert _collision_record(rep)["type"] == "STOPPED_EGO"
+    assert rep.scores["no_ego_at_fault_collisions"] == 1.0
+
+
+# ----------------------------------------------------------------------------- 2.2 drivable area
+@pytest.mark.parametrize("overhang_m, expected", [(0.0, 1.0), (0.2, 1.0), (0.5, 0.0)])
+def test_drivable_area_tolerance(road, overhang_m, expected):
+    y_c = VEH.width_m / 2 - overhang_m  # right edge at y = -overhang (road edge at y = 0)
+    rep = evaluate(make_rollout(ego_line(20, y_c, 10.0, 40), map_=road))
+    assert rep.scores["drivable_area_compliance"] == expected
+    assert (rep.details["first_violation_step"] is None) == (expected == 1.0)
+
+
+# ----------------------------------------------------------------------------- 2.3 direction
+@pytest.mark.parametrize("speed, expected", [(1.5, 1.0), (5.0, 0.5), (10.0, 0.0)])
+def test_driving_the_wrong_way(road, speed, expected):
+    # driving -x in a +x lane: 11 steps per 1 s window -> 1.65 m / 5.5 m / 11 m backwards
+    ego = ego_line(140, 1.75, speed, 50, heading=np.pi)
+    rep = evaluate(make_rollout(ego, map_=road))
+    assert rep.scores["driving_direction_compliance"] == expected
+    assert rep.details["max_backward_m"] == pytest.approx(11 * speed * 0.1, rel=1e-6)
+
+
+# ----------------------------------------------------------------------------- 2.4/2.5 progress
+def test_progress_ratio_against_expert_across_roadblocks(road):
+    expert = ego_line(100, 1.75, 10.0, 101)  # 100 m, crosses the roadblock joint at x = 150
+    half = ego_line(100, 1.75, 5.0, 101)
+    rep = evaluate(make_rollout(half, expert=expert, map_=road))
+    assert rep.details["route_roadblocks"] == 2
+    assert rep.details["expert_progress_m"] == pytest.approx(100.0, abs=1e-6)
+    assert rep.scores["ego_progress_along_expert_route"] == pytest.approx(0.5, abs=1e-6)
+    assert rep.scores["ego_is_making_progress"] == 1.0
+    stopped = evaluate(make_rollout(ego_line(100, 1.75, 0.0, 101), expert=expert, map_=road))
+    assert stopped.scores["ego_progress_along_expert_route"] == pytest.approx(2.0 / 100.0)
+    assert stopped.scores["ego_is_making_progress"] == 0.0
+
+
+# ----------------------------------------------------------------------------- 2.6 TTC
+def test_ttc_fails_when_closing_fast_on_a_leader(road):
+    n = 6  # 0.5 s: the gap shrinks from 8 m to 3 m, no contact
+    ego = ego_line(20, 1.75, 20.0, n)
+    slow = ego_line(20 + 4.7 + 8.0, 1.75, 10.0, n)  # TTC = 8 m / 10 m/s = 0.8 s
+    rep = evaluate(make_rollout(ego, [slow], map_=road))
+    assert rep.details["collisions"] == []
+    assert rep.scores["time_to_collision_within_bound"] == 0.0
+    assert rep.details["min_ttc_s"] <= 0.8 + 1e-9
+    same = ego_line(20 + 4.7 + 8.0, 1.75, 20.0, n)
+    assert run_metrics(make_rollout(ego, [same], map_=road))["time_to_collision_within_bound"] == 1.0
+    # a car in the neighbouring lane is neither ahead in our lane nor relevant
+    side = ego_line(20 + 4.7 + 8.0, 5.25, 10.0, n)
+    assert run_metrics(make_rollout(ego, [side], map_=road))["time_to_collision_within_bound"] == 1.0
+
+
+# ----------------------------------------------------------------------------- 2.7 speed limit
+@pytest.mark.parametrize("speed", [14.0, 16.0, 17.0, 30.0])
+def test_speed_limit_score_formula(road, speed):
+    n = 51
+    got = run_metrics(make_rollout(ego_line(10, 1.75, speed, n), map_=road))["speed_limit_compliance"]
+    over = max(0.0, speed - LIMIT)
+    expected = 1.0 if over == 0 else max(0.0, 1 - over * n * 0.1 / (2.23 * (n - 1) * 0.1))
+    assert got == pytest.approx(expected, abs=1e-9)
+
+
+# ----------------------------------------------------------------------------- 2.8 comfort
+def _accel_profile(a_before, a_after, n=101, switch=40, v0=12.0):
+    acc = np.where(np.arange(n) < switch, a_before, a_after).astype(float)
+    v = v0 + np.concatenate([[0.0], np.cumsum(acc[:-1] * 0.1)])
+    s = np.concatenate([[0.0], np.cumsum(v[:-1] * 0.1)])
+    return np.stack([20 + s, np.full(n, 1.75), np.zeros(n), v], -1), acc
+
+
+def test_comfort_passes_smooth_and_fails_hard_jerk(road):
+    smooth, acc = _accel_profile(0.5, -1.0)
+    rep = evaluate(make_rollout(smooth, map_=road, accel=acc))
+    assert rep.scores["ego_is_comfortable"] == 1.0
+    jerky, acc = _accel_profile(1.5, -3.0)  # within the accel bounds, 4.5 m/s^2 step in 0.1 s
+    rep = evaluate(make_rollout(jerky, map_=road, accel=acc))
+    assert rep.scores["ego_is_comfortable"] == 0.0
+    assert rep.details["comfort"]["lon_accel"] and not rep.details["comfort"]["lon_jerk"]
+
+
+def test_comfort_lateral_accel_from_the_bicycle_is_stricter(road):
+    # a 25 m radius arc at 12 m/s: a_y = v^2 / R = 5.76 m/s^2 > 4.89, yaw rate 0.48 rad/s
+    n, v, r = 60, 12.0, 25.0
+    phi = np.arange(n) * v * 0.1 / r
+    ego = np.stack([50 + r * np.sin(phi), 1.75 + r * (1 - np.cos(phi)), phi, np.full(n, v)], -1)
+    from diffusearch.metrics import MetricsConfig
+    strict = evaluate(make_rollout(ego, map_=road, accel=np.zeros(n)))
+    assert not strict.details["comfort"]["lat_accel"]
+    assert strict.details["comfort_max_abs"]["lat_accel"] == pytest.approx(v * v / r, rel=0.02)
+    lax = evaluate(make_rollout(ego, map_=road, accel=np.zeros(n)), MetricsConfig(lateral_accel="nuplan"))
+    assert lax.details["comfort"]["lat_accel"]
+
+
+# ----------------------------------------------------------------------------- 1 scenario score
+def test_scenario_score_multiplies_and_weights():
+    m = {k: 1.0 for k in METRIC_NAMES}
+    assert scenario_score(m) == 1.0
+    m.update(ego_progress_along_expert_route=0.5, ego_is_comfortable=0.0)
+    assert scenario_score(m) == pytest.approx((5 * 0.5 + 5 + 4 + 0) / 16)
+    m["no_ego_at_fault_collisions"] = 0.5
+    m["driving_direction_compliance"] = 0.5
+    assert scenario_score(m) == pytest.approx(0.25 * (5 * 0.5 + 5 + 4) / 16)
+    m["drivable_area_compliance"] = 0.0
+    assert scenario_score(m) == 0.0
+    with pytest.raises(KeyError, match="speed_limit_compliance"):
+        scenario_score({k: 1.0 for k in METRIC_NAMES if k != "speed_limit_compliance"})
+
+
+def test_run_metrics_score_matches_formula(road):
+    expert = ego_line(100, 1.75, 10.0, 101)
+    got = run_metrics(make_rollout(ego_line(100, 1.75, 5.0, 101), expert=expert, map_=road))
+    assert set(METRIC_NAMES) <= set(got)
+    assert got["score"] == pytest.approx((5 * 0.5 + 5 + 4 + 2) / 16)
+
+
+def test_bad_rollout_is_rejected_with_field_name(road):
+    bad = make_rollout(ego_line(10, 1.75, 5.0, 20), map_=road)
+    import dataclasses
+    with pytest.raises(ValueError, match="ego_accel"):
+        evaluate(dataclasses.replace(bad, ego_accel=np.zeros(3)))
+    nan = bad.ego.copy()
+    nan[3, 0] = np.nan
+    with pytest.raises(ValueError, match="ego"):
+        evaluate(dataclasses.replace(bad, ego=nan))
+
+
+# ----------------------------------------------------------------------------- aggregate
+def test_aggregate_means_per_split_and_breakdown():
+    base = {k: 1.0 for k in METRIC_NAMES}
+    rows = [
+        {"split": "highD", **base, "score": 1.0},
+        {"split": "highD", **base, "no_ego_at_fault_collisions": 0.0, "score": 0.0},
+        {"split": "SinD", **base, "ego_is_comfortable": 0.0, "score": 14 / 16},
+        {"split": "SinD", "error": "RuntimeError: boom"},
+    ]
+    table = aggregate(rows, by=("split",))
+    assert list(table) == [("SinD",), ("highD",)]
+    assert table[("highD",)]["CLS"] == pytest.approx(50.0) and table[("highD",)]["NC"] == pytest.approx(50.0)
+    assert table[("SinD",)]["n"] == 1 and table[("SinD",)]["failed"] == 1
+    assert table[("SinD",)]["C"] == 0.0 and table[("SinD",)]["CLS"] == pytest.approx(87.5)
+    md = to_markdown(table, by=("split",))
+    assert md.splitlines()[0].startswith("| split | n | failed | CLS | NC |") and "87.50" in md
