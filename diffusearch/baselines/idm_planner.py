@@ -194,6 +194,7 @@ def idm_rollout(scene: Scene, path: RefPath, v_target: np.ndarray, offset_m: np.
     s = np.full(k, s_e)
     v = np.full(k, max(float(ego[3]), 0.0))
     out = np.zeros((k, steps, 4))
+    s_all = np.zeros((k, steps))
     end = path.length_m - 1.0
     for t in range(steps):  # sequential: the planning horizon
         s_lead = s_a + v_along * dt_s * t  # [M] constant speed along the path
@@ -211,8 +212,8 @@ def idm_rollout(scene: Scene, path: RefPath, v_target: np.ndarray, offset_m: np.
         acc = np.clip(acc, -decel_mps2, accel_mps2)
         s = s + v * dt_s
         v = np.maximum(0.0, v + acc * dt_s)
-        out[:, t, 3] = v
-        out[:, t, 0], out[:, t, 1], out[:, t, 2] = path.pose(s, offset_m)
+        s_all[:, t], out[:, t, 3] = s, v
+    out[..., 0], out[..., 1], out[..., 2] = path.pose(s_all, offset_m[:, None])
     return out
 
 

@@ -214,10 +214,11 @@ class IDMAgents:
         v = self._v[rows]
         half_l = 0.5 * self._length[rows]
         look = p.lookahead_m + p.lookahead_time_s * v  # [R]
-        k = int(np.ceil((p.lookahead_m + p.lookahead_time_s * max(float(v.max()), 0.0))
-                        / p.probe_step_m)) + 1
-        offs = np.arange(k) * p.probe_step_m  # [K] from the front bumper
-        s_probe = (self._s[rows] + half_l)[:, None] + offs[None]  # [R, K]
+        k = int(np.ceil((p.lookahead_m + p.lookahead_time_s * max(float(v.max()), 0.0)
+                         + float(half_l.max())) / p.probe_step_m)) + 1
+        # probes from the agent's centre on (an overlapping box gives a gap <= 0: stop)
+        offs = np.arange(k) * p.probe_step_m - half_l[:, None]  # [R, K] from the front bumper
+        s_probe = (self._s[rows] + half_l)[:, None] + offs  # [R, K]
         px, py, ph = self._pose_at(s_probe.ravel(), np.repeat(rows, k))
         px, py, ph = px.reshape(-1, k), py.reshape(-1, k), ph.reshape(-1, k)
         # obstacles: ego + every valid agent (IDM or open-loop)
@@ -236,13 +237,13 @@ class IDMAgents:
         infl = 0.5 * self._width[rows][:, None, None]
         hit = ((np.abs(lon) <= 0.5 * ol[None, :, None] + 0.5 * p.probe_step_m)
                & (np.abs(lat) <= 0.5 * ow[None, :, None] + infl))
-        hit &= ovalid[None, :, None] & (offs[None, None, :] <= look[:, None, None])
+        hit &= ovalid[None, :, None] & (offs[:, None, :] <= look[:, None, None])
         hit[np.arange(rows.size), rows + 1, :] = False  # not itself
         first = np.where(hit.any(-1), hit.argmax(-1), k)  # [R, J] first probe index on the path
         j_lead = first.argmin(-1)  # [R]
         k_lead = first[np.arange(rows.size), j_lead]
         has = k_lead < k
-        gap = np.where(has, offs[np.minimum(k_lead, k - 1)],
+        gap = np.where(has, offs[np.arange(rows.size), np.minimum(k_lead, k - 1)],
                        self._path_len[rows] - self._s[rows] - half_l)
         dpsi = oh[j_lead] - ph[np.arange(rows.size), np.minimum(k_lead, k - 1)]
         v_lead = np.where(has, np.maximum(ov[j_lead] * np.cos(dpsi), 0.0), 0.0)
