@@ -155,7 +155,9 @@ def _ttc(boxes, rear, speed, in_bad_area, a_boxes, a_valid, first, shifts, dt_s)
         hit = alive & moving[:, None, :h_n - s] & col.boxes_collide(e[:, None], ag[None])
         if not hit.any():
             continue
-        theta = col.relative_angle(rear[:, None, :h_n - s], heading[:, None, :h_n - s], ag[None, ..., :2])
+        # relevance as tuplan_garage: the agent's *current* centre against the ego rear axle
+        theta = col.relative_angle(rear[:, None, :h_n - s], heading[:, None, :h_n - s],
+                                   a_boxes[None, :, :h_n - s, :2])
         rel = (theta < col.AHEAD_RAD) | (in_bad_area[:, None, :h_n - s] & (theta <= col.BEHIND_RAD))
         ok[(hit & rel).any((1, 2))] = 0.0
     return ok
@@ -216,17 +218,21 @@ def score_candidates(candidates: np.ndarray, scene: Scene, agent_boxes: np.ndarr
     m_n = int(a_boxes.shape[0]) if a_boxes.size else 0
     if m_n and (a_boxes.ndim != 3 or a_boxes.shape[-1] != 5):
         raise ValueError(f"score_candidates: agent_boxes shape {a_boxes.shape}, expected [M, T, 5]")
-    a_valid = np.asarray(agent_valid, bool).reshape(m_n, -1)
-    a_speed = np.abs(np.asarray(agent_speed, np.float64)).reshape(m_n, -1)
-    a_type = np.asarray(agent_type, np.int64).reshape(m_n)
-    if m_n and not (a_boxes.shape[1] == a_valid.shape[1] == a_speed.shape[1]):
-        raise ValueError("score_candidates: agent_boxes, agent_valid, agent_speed time axes differ")
-    pad = max(0, h_n - (a_boxes.shape[1] if m_n else h_n))
     if m_n == 0:
-        a_boxes, a_valid, a_speed = np.zeros((0, h_n, 5)), np.zeros((0, h_n), bool), np.zeros((0, h_n))
+        a_boxes, a_valid = np.zeros((0, h_n, 5)), np.zeros((0, h_n), bool)
+        a_speed, a_type = np.zeros((0, h_n)), np.zeros(0, np.int64)
     else:
-        a_boxes = np.pad(a_boxes, ((0, 0), (0, pad), (0, 0)))[:, :h_n]
-        a_boxes[..., 3:] = np.where(a_boxes[..., 3:] > 0, a_boxes[..., 3:], 1e-3)
+        a_valid = np.asarray(agent_valid, bool)
+        a_speed = np.abs(np.asarray(agent_speed, np.float64))
+        a_type = np.asarray(agent_type, np.int64).reshape(-1)
+        for name, a in (("agent_valid", a_valid), ("agent_speed", a_speed)):
+            if a.shape != a_boxes.shape[:2]:
+                raise ValueError(f"score_candidates: {name} shape {a.shape}, expected {a_boxes.shape[:2]}")
+        if a_type.shape != (m_n,):
+            raise ValueError(f"score_candidates: agent_type shape {a_type.shape}, expected {(m_n,)}")
+        pad = max(0, h_n - a_boxes.shape[1])  # forecasts shorter than the horizon: invalid
+        a_boxes = np.pad(a_boxes, ((0, 0), (0, pad), (0, 0)), mode="edge")[:, :h_n]
+        a_boxes[..., 3:] = np.maximum(a_boxes[..., 3:], 1e-3)
         a_valid = np.pad(a_valid, ((0, 0), (0, pad)))[:, :h_n]
         a_speed = np.pad(a_speed, ((0, 0), (0, pad)))[:, :h_n]
     a_static = a_type == AgentType.STATIC
