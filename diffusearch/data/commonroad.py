@@ -76,24 +76,27 @@ class RawWindow:
     unmapped_types: tuple[str, ...] = ()
 
 
-def parse_name(scenario_id: str) -> tuple[str, int, int]:
+def parse_name(scenario_id: str, num_steps: int | None = None) -> tuple[str, int, int]:
     """``<recording>_<cfg>_T-<last>`` -> (recording id, first frame, last frame).
 
-    The config part is the map number followed by the first frame (e.g. ``301053`` for
-    recording 30, frame 1053): the first frame is the longest suffix without a leading zero
-    that does not exceed the last frame. Raises ValueError on other names.
+    The config part is the map number followed by the first frame (``301053``: map 30, frame
+    1053; ``430``: map 43, frame 0). Candidates are the suffixes of ``cfg`` without a leading
+    zero that do not exceed the last frame; with ``num_steps`` (states in the file) the one
+    closest to ``last - (num_steps - 1)`` wins, else the longest. Raises ValueError on other
+    names.
     """
     m = _NAME_RE.match(scenario_id)
     if not m:
         raise ValueError(f"scenario id {scenario_id!r} is not <recording>_<frame>_T-<frame>")
     cfg, last = m["cfg"], int(m["last"])
-    first = 0
-    for k in range(len(cfg), 0, -1):
-        s = cfg[-k:]
-        if (s == "0" or not s.startswith("0")) and int(s) <= last:
-            first = int(s)
-            break
-    return m["rec"], first, last
+    cands = [int(cfg[-k:]) for k in range(len(cfg), 0, -1)
+             if (cfg[-k:] == "0" or not cfg[-k:].startswith("0")) and int(cfg[-k:]) <= last]
+    if not cands:
+        return m["rec"], 0, last
+    if num_steps is None:
+        return m["rec"], cands[0], last
+    want = last - (num_steps - 1)
+    return m["rec"], min(cands, key=lambda c: abs(c - want)), last
 
 
 def dataset_of(path: Path, source: str = "") -> str:
@@ -147,15 +150,16 @@ def read_window(path: str | Path) -> RawWindow:
     dataset = dataset_of(path, src.group(1) if src else "")
     sid = str(scenario.scenario_id)
     stem = path.name.split(".")[0]
+    arrays, circles, unmapped = _obstacle_arrays(scenario.dynamic_obstacles, path)
+    n_steps = arrays["x"].shape[1]
     try:
-        rec, first, _ = parse_name(stem)
+        rec, first, _ = parse_name(stem, n_steps)
     except ValueError:
         try:
-            rec, first, _ = parse_name(sid)
+            rec, first, _ = parse_name(sid, n_steps)
         except ValueError:
             rec, first = stem, 0
     lane_map = convert_map(scenario.lanelet_network, dataset, name=rec)
-    arrays, circles, unmapped = _obstacle_arrays(scenario.dynamic_obstacles, path)
     return RawWindow(path=str(path), scenario_id=sid, recording_id=rec, first_frame=first,
                      dataset=dataset, dt_declared_s=float(scenario.dt), map=lane_map,
                      circles=circles, unmapped_types=unmapped, **arrays)
@@ -182,6 +186,7 @@ def _obstacle_arrays(obstacles, path: Path):
         if bad.any():
             raise ScenarioFormatError(path, f"obstacle {o.obstacle_id}: NaN/inf state at "
                                             f"time step {int(steps[bad][0])}")
+        vel = np.where((vel < 0) & (vel > -0.5), 0.0, vel)  # recorded -0.00x m/s: speed >= 0
         shape = o.obstacle_shape
         if hasattr(shape, "radius"):
             circles += 1

@@ -80,17 +80,21 @@ def _window_steps(windows: list[RawWindow]) -> tuple[list[float], list[str], dic
     return steps, notes, info
 
 
-def _seam_gap(a: RawWindow, b: RawWindow) -> float | None:
-    """Time between a's last step and b's first [s] from obstacles present at both (or None)."""
+def _seam_gap(a: RawWindow, b: RawWindow, max_gap_s: float) -> float | None:
+    """Time between a's last step and b's first [s], from the moving obstacles present at both
+    ends: median of distance / speed over the pairs whose value is in [0, max_gap_s] (a reused
+    id or a jump gives an outlier, which is ignored); None without such a pair."""
     ia = {int(i): r for r, i in enumerate(a.ids) if a.valid[r, -1]}
     pairs = [(ia[int(i)], r) for r, i in enumerate(b.ids) if int(i) in ia and b.valid[r, 0]]
-    if len(pairs) < 2:
+    if not pairs:
         return None
     ra, rb = np.array(pairs).T
     d = np.hypot(b.x[rb, 0] - a.x[ra, -1], b.y[rb, 0] - a.y[ra, -1])
     v = 0.5 * (a.speed[ra, -1] + b.speed[rb, 0])
-    use = v > MIN_SPEED_MPS
-    return float(np.median(d[use] / v[use])) if use.sum() >= 2 else None
+    moving = v > MIN_SPEED_MPS
+    g = d[moving] / v[moving]
+    g = g[g <= max_gap_s]
+    return float(np.median(g)) if g.size else None
 
 
 def _window_times(windows: list[RawWindow], steps: list[float]):
@@ -101,8 +105,8 @@ def _window_times(windows: list[RawWindow], steps: list[float]):
         a, b = windows[k - 1], windows[k]
         end_a = starts[-1] + (a.x.shape[1] - 1) * steps[k - 1]
         by_name = b.first_frame * steps[k]
-        gap = _seam_gap(a, b)
-        if gap is not None and 0.0 <= gap <= 2 * steps[k] and abs(end_a + gap - by_name) < 2 * steps[k]:
+        gap = _seam_gap(a, b, max_gap_s=steps[k])
+        if gap is not None and abs(end_a + gap - by_name) < 2 * steps[k]:
             starts.append(end_a + gap)
             measured_gaps.append(gap)
         else:
@@ -164,11 +168,15 @@ def stitch(windows: list[RawWindow]) -> PackedRecording:
     notes.append(f"stitched {len(windows)} windows: {len(gaps)} seams placed by the measured gap "
                  f"(median {np.median(gaps) if gaps else float('nan'):.3f} s), {nominal} by the "
                  f"file-name frame (not consecutive or no shared moving obstacle)")
-    split_seam = int((brk & seam).sum())
-    split_in = int((brk & ~seam).sum())
+    implausible = same & (too_far | size_change)
+    split_seam = int((implausible & seam).sum())
+    split_gap = int((same & too_late & ~implausible).sum())
+    split_in = int((implausible & ~seam).sum())
     joined = int((same & seam & ~brk).sum())
-    notes.append(f"seams: {joined} track continuations joined, {split_seam} split (new id) as "
-                 f"implausible (jump beyond speed, gap or size change); {split_in} splits inside windows")
+    notes.append(f"seams: {joined} track continuations joined; {split_seam} split (new id) as "
+                 f"physically implausible (jump > {SPEED_SLACK} x speed x gap + {JUMP_SLACK_M} m, "
+                 f"or size/type change); {split_gap} split across missing data (gap > "
+                 f"{GAP_STEPS} steps); {split_in} implausible jumps inside windows split")
     notes.append(f"resampled to {1 / DT_S:.0f} Hz: positions cubic Hermite (recorded velocity "
                  f"tangents), speed linear, heading linear in the unwrapped angle")
     circles = sum(w.circles for w in windows)
@@ -182,7 +190,7 @@ def stitch(windows: list[RawWindow]) -> PackedRecording:
         notes.append(f"windows carry {len(lane_sets)} different lanelet networks; using the first")
     info.update(windows=len(windows), seams=n_seams, seams_measured=len(gaps), seams_by_name=nominal,
                 seam_gap_median_s=float(np.median(gaps)) if gaps else None,
-                seam_joins=joined, seam_splits=split_seam, inner_splits=split_in,
+                seam_joins=joined, seam_splits=split_seam, gap_splits=split_gap, inner_splits=split_in,
                 circles=circles, duration_s=packed.num_steps * DT_S)
     return PackedRecording(id=rec_id, dataset=dataset, map=windows[0].map, tracks=packed,
                            source_files=tuple(w.path for w in windows), notes=tuple(notes),
