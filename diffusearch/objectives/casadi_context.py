@@ -56,26 +56,11 @@ class CasadiContext:
     _fn: dict = field(default_factory=dict, repr=False)
 
     # ------------------------------------------------------------------ ESDF
-    def _esdf_fn(self, n: int):
-        import casadi as ca
-
-        if n not in self._fn:
-            h, w = self.esdf_shape
-            q = ca.MX.sym("q", 2)
-            c = ca.MX.sym("c", h * w)
-            knots = [list(np.arange(w + 4) - 2.0), list(np.arange(h + 4) - 2.0)]
-            qc = ca.vertcat(ca.fmin(ca.fmax(q[0], 1.0), w - 2.0), ca.fmin(ca.fmax(q[1], 1.0), h - 2.0))
-            f = ca.Function("esdf", [q, c], [ca.bspline(qc, c, knots, [3, 3], 1, {})])
-            self._fn[n] = f.map(n)
-        return self._fn[n]
-
     def esdf(self, px, py):
-        """Spline signed distance at points ``px, py`` ([N, 1] MX, map frame) -> [N, 1]."""
-        import casadi as ca
-
-        n = px.shape[0]
-        q = ca.horzcat(px - self.esdf_origin[0], py - self.esdf_origin[1]).T / self.esdf_resolution_m
-        return self._esdf_fn(n)(q, self.esdf_coef).T
+        """Spline signed distance at points ``px, py`` ([N, 1] MX, map frame) -> [N, 1] MX."""
+        qx = (px - self.esdf_origin[0]) / self.esdf_resolution_m
+        qy = (py - self.esdf_origin[1]) / self.esdf_resolution_m
+        return cubic_bspline(self.esdf_coef, self.esdf_shape, qx, qy)
 
     # ------------------------------------------------------------------ values
     def values(self, ctx: PlanningContext) -> dict:
@@ -141,6 +126,42 @@ def casadi_context(opti, ctx_like: PlanningContext, *, max_agents: int | None = 
         max_agents=m, dt_s=float(ctx_like.dt_s), esdf_shape=(h, w),
         esdf_resolution_m=float(ctx_like.esdf.resolution_m * esdf_stride), esdf_stride=esdf_stride,
         route_points=route_points)
+
+
+_BASIS = (
+    lambda f: (1 - f) ** 3 / 6,
+    lambda f: (3 * f**3 - 6 * f**2 + 4) / 6,
+    lambda f: (-3 * f**3 + 3 * f**2 + 3 * f + 1) / 6,
+    lambda f: f**3 / 6,
+)
+
+
+def cubic_bspline(coef, shape: tuple[int, int], qx, qy):
+    """Uniform cubic B-spline with control point ``coef[i * W + j]`` at grid index (x=j, y=i).
+
+    Works for CasADi MX (parametric gather, C2 in the query) and numpy (the test reference).
+    ``qx, qy`` are in grid units and clamped to ``[1, n - 2)``.
+    """
+    h, w = shape
+    if type(qx).__module__.startswith("casadi"):
+        import casadi as ca
+
+        fmin, fmax, floor = ca.fmin, ca.fmax, ca.floor
+    else:
+        fmin, fmax, floor = np.minimum, np.maximum, np.floor
+    qx = fmin(fmax(qx, 1.0), w - 2.0 - 1e-6)
+    qy = fmin(fmax(qy, 1.0), h - 2.0 - 1e-6)
+    jx, iy = floor(qx), floor(qy)
+    fx, fy = qx - jx, qy - iy
+    bx = [b(fx) for b in _BASIS]
+    by = [b(fy) for b in _BASIS]
+    out = 0
+    for a in range(4):
+        for b in range(4):
+            idx = (iy + (b - 1)) * w + (jx + (a - 1))
+            g = coef[idx] if not isinstance(coef, np.ndarray) else coef[idx.astype(np.int64)]
+            out = out + bx[a] * by[b] * g
+    return out
 
 
 def _resample(line: np.ndarray, n: int) -> np.ndarray:

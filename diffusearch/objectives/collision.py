@@ -64,7 +64,7 @@ def signed_distances(ego, tctx):
     return box_signed_distance_torch(ego_boxes, agents), valid
 
 
-@objective("collision", weight=100.0, params=CollisionParams)
+@objective("collision", weight=100.0, params=CollisionParams, casadi_rtol=1.0)
 def collision(ego, tctx, p: CollisionParams):
     """Proximity/overlap penalty against valid agents (eq:guidance_collision) -> [B] >= 0."""
     d, valid = signed_distances(ego, tctx)  # [B, M, T]

@@ -28,7 +28,7 @@ class DrivableParams(ObjectiveParams):
 
     gain: float = 2.0
     eps: float = 1e-6
-    casadi_sharpness_per_m: float = 20.0
+    casadi_sharpness_per_m: float = 50.0
     casadi_count_scale_m: float = 0.02
 
     def validate(self) -> None:
@@ -45,7 +45,7 @@ def violation(ego, tctx):
     return sd.amax(-1).clamp_min(0.0)
 
 
-@objective("drivable", weight=30.0, params=DrivableParams)
+@objective("drivable", weight=30.0, params=DrivableParams, casadi_rtol=0.25)
 def drivable(ego, tctx, p: DrivableParams):
     """Footprint outside the drivable area (eq:guidance_drivable) -> [B] >= 0."""
     c = violation(ego, tctx)

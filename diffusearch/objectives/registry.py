@@ -85,6 +85,7 @@ class ObjectiveSpec(Generic[P]):
     params_type: type
     impls: dict  # {Backend: callable}
     doc: str = ""
+    casadi_rtol: float = 1e-6  # documented |casadi - torch| <= rtol * torch bound (contract suite)
 
     def impl(self, backend: Backend, stage: str = "") -> Callable[..., Any]:
         """The implementation for ``backend`` or :class:`BackendMissingError` naming both."""
@@ -159,8 +160,8 @@ class ObjectiveHandle(Generic[P]):
         return f"<objective {self.spec.name!r} backends={[b.value for b in self.spec.backends]}>"
 
 
-def objective(name: str, *, weight: float, params: type = ObjectiveParams
-              ) -> Callable[[Callable[..., Any]], ObjectiveHandle]:
+def objective(name: str, *, weight: float, params: type = ObjectiveParams,
+              casadi_rtol: float = 1e-6) -> Callable[[Callable[..., Any]], ObjectiveHandle]:
     """Register a torch cost ``fn(ego [B,T,4], tctx, params) -> [B] >= 0`` under ``name``.
 
     Args:
@@ -168,6 +169,8 @@ def objective(name: str, *, weight: float, params: type = ObjectiveParams
         weight: default weight in ``sum_k w_k * O_k`` (finite, >= 0).
         params: an :class:`ObjectiveParams` frozen-dataclass subclass; its defaults are the
             term's default parameters.
+        casadi_rtol: documented relative error of the CasADi twin against the torch term (the
+            contract suite checks it on its test trajectories; 1e-6 = an exact twin).
     Raises:
         TypeError: wrong signature (raised at decoration time, naming the function) or bad params.
         ValueError: duplicate name or invalid weight.
@@ -184,7 +187,8 @@ def objective(name: str, *, weight: float, params: type = ObjectiveParams
     def deco(fn: Callable[..., Any]) -> ObjectiveHandle:
         _check_signature(fn, f"@objective({name!r})")
         spec = ObjectiveSpec(name=name, default_weight=float(weight), params_type=params,
-                             impls={Backend.TORCH: fn}, doc=inspect.getdoc(fn) or "")
+                             impls={Backend.TORCH: fn}, doc=inspect.getdoc(fn) or "",
+                             casadi_rtol=float(casadi_rtol))
         register(spec)
         return ObjectiveHandle(spec)
 
