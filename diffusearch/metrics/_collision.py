@@ -11,7 +11,7 @@ import enum
 import numpy as np
 import shapely
 
-from diffusearch.geometry import box_corners, box_signed_distance
+from diffusearch.geometry import box_corners
 from diffusearch.types import AgentType
 
 STOPPED_SPEED_MPS = 0.05  # [m/s] ego / track counted as stopped at or below this
@@ -48,18 +48,41 @@ def category_of(agent_type: np.ndarray) -> np.ndarray:
                     np.where(vru, Category.VRU, Category.VEHICLE)).astype(np.int64)
 
 
-def boxes_collide(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _sat_intersects(ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
+    """Rectangles (corners ``[n, 4, 2]``) overlap or touch: no separating axis among the 4 edges."""
+    axes = np.concatenate([ca[:, 1:3] - ca[:, 0:2], cb[:, 1:3] - cb[:, 0:2]], 1)  # [n, 4, 2]
+    pa = np.einsum("nkc,nac->nak", ca, axes)  # [n, 4 axes, 4 corners]
+    pb = np.einsum("nkc,nac->nak", cb, axes)
+    gap = np.maximum(pa.min(-1) - pb.max(-1), pb.min(-1) - pa.max(-1))  # > 0: separated
+    scale = np.einsum("nac,nac->na", axes, axes)  # |axis|^2 (projections are unnormalised)
+    return (gap <= 1e-9 * np.maximum(scale, 1e-12) ** 0.5).all(-1)
+
+
+def boxes_collide(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """nuPlan ``in_collision`` for oriented boxes ``[..., 5]`` (broadcasting) -> ``[...]`` bool.
 
-    Quick circle test on the half diagonals, then the exact separating-axis test; touching
-    counts as a collision.
+    Quick circle test on the half diagonals (broadcast on scalars only), then the exact
+    separating-axis test on the near pairs; touching counts as a collision.
+
+    Args:
+        a, b: boxes (x, y, heading, length, width), broadcastable.
+        mask: optional bool (broadcastable): only these pairs are tested, the rest are False.
     """
-    a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
-    out = np.zeros(a.shape[:-1], bool)
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    shape = np.broadcast_shapes(a.shape[:-1], b.shape[:-1])
+    if shape == ():
+        return boxes_collide(a[None], b[None], None if mask is None else np.atleast_1d(mask))[0]
     reach = (np.hypot(a[..., 3], a[..., 4]) + np.hypot(b[..., 3], b[..., 4])) / 2
-    near = np.hypot(a[..., 0] - b[..., 0], a[..., 1] - b[..., 1]) < reach
-    if near.any():
-        out[near] = box_signed_distance(a[near], b[near]) <= 1e-9
+    dx, dy = a[..., 0] - b[..., 0], a[..., 1] - b[..., 1]
+    near = dx * dx + dy * dy < reach * reach
+    if mask is not None:
+        near = near & mask
+    out = np.zeros(shape, bool)
+    idx = np.nonzero(np.broadcast_to(near, shape))
+    if idx[0].size:
+        pa = box_corners(np.broadcast_to(a, shape + (5,))[idx])
+        pb = box_corners(np.broadcast_to(b, shape + (5,))[idx])
+        out[idx] = _sat_intersects(pa, pb)
     return out
 
 

@@ -43,6 +43,7 @@ class LaneIndex:
         roadblock: [L] int, roadblock index of each lane.
         roadblock_polygons: [R] shapely polygons (union of the roadblock's lanes).
         tree: STRtree over ``polygons``.
+        bounds: [L, 4] (xmin, ymin, xmax, ymax) of each polygon.
         drivable: the (prepared) drivable-area geometry.
     """
 
@@ -56,6 +57,7 @@ class LaneIndex:
     roadblock: np.ndarray
     roadblock_polygons: np.ndarray
     tree: Any
+    bounds: np.ndarray
     drivable: Any
 
     @property
@@ -98,7 +100,8 @@ def lane_index(m: Map) -> LaneIndex:
     pos = {int(i): k for k, i in enumerate(ids)}
     polys_d = m.lane_polygons()
     polygons = np.array([polys_d[int(i)] for i in ids], dtype=object)
-    centerlines = shapely.linestrings([np.asarray(m.lanes[int(i)].centerline, np.float64) for i in ids])
+    centerlines = np.array([shapely.LineString(np.asarray(m.lanes[int(i)].centerline, np.float64))
+                            for i in ids], dtype=object)
     lanes = [m.lanes[int(i)] for i in ids]
     is_conn = np.array([ln.in_intersection for ln in lanes], bool)
     limit = np.array([np.nan if not ln.speed_limit_mps else float(ln.speed_limit_mps)
@@ -125,15 +128,49 @@ def lane_index(m: Map) -> LaneIndex:
     if drivable is None:
         drivable = shapely.union_all(polygons)
     shapely.prepare(drivable)
+    shapely.prepare(polygons)
     idx = LaneIndex(ids=ids, pos=pos, polygons=polygons, centerlines=centerlines,
                     is_connector=is_conn, speed_limit=limit, succ=succ, roadblock=rb,
                     roadblock_polygons=rb_polys, tree=shapely.STRtree(polygons),
-                    drivable=drivable)
+                    bounds=shapely.bounds(polygons), drivable=drivable)
     m._cache[key] = idx
     return idx
 
 
 # ----------------------------------------------------------------------------- membership
+def points_in_polygons(polygons: np.ndarray, bounds: np.ndarray, xy: np.ndarray,
+                       chunk: int = 20_000_000) -> tuple[np.ndarray, np.ndarray]:
+    """(point, polygon) pairs with the point inside or on the polygon.
+
+    A numpy bounding-box filter over all (point, polygon) pairs, then shapely's vectorised
+    ``intersects_xy`` on the survivors (no per-point geometry objects are built).
+
+    Args:
+        polygons: [L] (prepared) shapely polygons. bounds: [L, 4] their bounds.
+        xy: [P, 2] points [m].
+    Returns:
+        (pi, li): int arrays of equal length.
+    """
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    step = max(1, chunk // max(len(polygons), 1))
+    out_p, out_l = [], []
+    for lo in range(0, xy.shape[0], step):  # memory chunks only, one in practice
+        x, y = xy[lo:lo + step, 0:1], xy[lo:lo + step, 1:2]
+        cand = (x >= bounds[:, 0]) & (x <= bounds[:, 2]) & (y >= bounds[:, 1]) & (y <= bounds[:, 3])
+        pi, li = np.nonzero(cand)
+        ok = shapely.intersects_xy(polygons[li], x[pi, 0], y[pi, 0])
+        out_p.append(pi[ok] + lo)
+        out_l.append(li[ok])
+    if not out_p:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(out_p), np.concatenate(out_l)
+
+
+def membership_pairs(index: LaneIndex, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(point, lane row) pairs for points ``[..., 2]`` (flattened), see :func:`points_in_polygons`."""
+    return points_in_polygons(index.polygons, index.bounds, xy)
+
+
 def membership(index: LaneIndex, xy: np.ndarray) -> np.ndarray:
     """Which lanes contain which points (boundary included).
 
@@ -146,7 +183,7 @@ def membership(index: LaneIndex, xy: np.ndarray) -> np.ndarray:
     flat = xy.reshape(-1, 2)
     out = np.zeros((flat.shape[0], index.num_lanes), bool)
     if flat.shape[0]:
-        pi, li = index.tree.query(shapely.points(flat), predicate="intersects")
+        pi, li = membership_pairs(index, flat)
         out[pi, li] = True
     return out.reshape(xy.shape[:-1] + (index.num_lanes,))
 

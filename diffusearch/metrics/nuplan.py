@@ -215,7 +215,7 @@ def _progress_along(index: mp.LaneIndex, pairs, xy: np.ndarray) -> float:
     polys = index.roadblock_polygons[[p[0] for p in pairs]]
     lines = index.centerlines[[p[1] for p in pairs]]
     inside = np.zeros((xy.shape[0], len(pairs)), bool)
-    pi, ri = shapely.STRtree(polys).query(shapely.points(xy), predicate="intersects")
+    pi, ri = mp.points_in_polygons(polys, shapely.bounds(polys), xy)
     inside[pi, ri] = True
 
     def proj(k, p):

@@ -98,7 +98,7 @@ def _footprint(index: mp.LaneIndex, corners: np.ndarray, centers: np.ndarray, on
     k_n, h_n = centers.shape[:2]
     n_l = index.num_lanes
     g_n = k_n * h_n
-    pi, li = index.tree.query(shapely.points(corners.reshape(-1, 2)), predicate="intersects")
+    pi, li = mp.membership_pairs(index, corners.reshape(-1, 2))
     key = np.unique((pi // 4) * n_l + li)  # distinct (footprint, lane) with >= 1 corner
     lanes_hit = np.bincount(key // n_l, minlength=g_n)
     _, cnt = np.unique((pi // 4) * n_l + li, return_counts=True)
@@ -107,7 +107,7 @@ def _footprint(index: mp.LaneIndex, corners: np.ndarray, centers: np.ndarray, on
     multiple = (lanes_hit > 1) & ~single
     flat = corners.reshape(-1, 2)
     non_da = ~shapely.intersects_xy(index.drivable, flat[:, 0], flat[:, 1]).reshape(g_n, 4).all(-1)
-    ci, cl = index.tree.query(shapely.points(centers.reshape(-1, 2)), predicate="intersects")
+    ci, cl = mp.membership_pairs(index, centers.reshape(-1, 2))
     onc = np.ones(g_n, bool)
     onc[ci[on_route[cl]]] = False
     lim = np.full(g_n, -np.inf)
@@ -121,7 +121,7 @@ def _collisions(boxes, rear, speed, in_bad_area, a_boxes, a_valid, a_speed, a_st
     """no_collision [K], at-fault step [K], first contact step per pair [K, M] (H if none)."""
     k_n, h_n = boxes.shape[:2]
     init = a_valid[:, 0] & col.boxes_collide(box0[None], a_boxes[:, 0])  # [M] overlapping now
-    hit = (a_valid & ~init[:, None])[None] & col.boxes_collide(boxes[:, None], a_boxes[None])
+    hit = col.boxes_collide(boxes[:, None], a_boxes[None], mask=(a_valid & ~init[:, None])[None])
     any_hit = hit.any(-1)  # [K, M]
     first = np.where(any_hit, np.argmax(hit, -1), h_n)
     k_i, m_i = np.nonzero(any_hit)
@@ -152,14 +152,12 @@ def _ttc(boxes, rear, speed, in_bad_area, a_boxes, a_valid, first, shifts, dt_s)
         ag = a_boxes[:, s:]  # [M, H - s, 5] agents at t + s
         t_idx = np.arange(h_n - s)
         alive = a_valid[None, :, s:] & (t_idx[None, None] < first[..., None])  # [K, M, H - s]
-        hit = alive & moving[:, None, :h_n - s] & col.boxes_collide(e[:, None], ag[None])
-        if not hit.any():
-            continue
+        hit = col.boxes_collide(e[:, None], ag[None], mask=alive & moving[:, None, :h_n - s])
+        k_i, m_i, t_i = np.nonzero(hit)
         # relevance as tuplan_garage: the agent's *current* centre against the ego rear axle
-        theta = col.relative_angle(rear[:, None, :h_n - s], heading[:, None, :h_n - s],
-                                   a_boxes[None, :, :h_n - s, :2])
-        rel = (theta < col.AHEAD_RAD) | (in_bad_area[:, None, :h_n - s] & (theta <= col.BEHIND_RAD))
-        ok[(hit & rel).any((1, 2))] = 0.0
+        theta = col.relative_angle(rear[k_i, t_i], heading[k_i, t_i], a_boxes[m_i, t_i, :2])
+        rel = (theta < col.AHEAD_RAD) | (in_bad_area[k_i, t_i] & (theta <= col.BEHIND_RAD))
+        ok[k_i[rel]] = 0.0
     return ok
 
 
