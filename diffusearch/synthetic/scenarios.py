@@ -99,6 +99,25 @@ def _search(layout, make_specs, candidates, extra=None, done_lc=False) -> Traffi
     return None
 
 
+def _by_gap(layout, make_specs, cands, d_target: float, keep: int = 10) -> list[int]:
+    """Lane-change start candidates, best first: ranked by the smaller of the front and rear
+    gaps [m] the ego would find in the target lane (offset ``d_target``) in a probe run
+    without the lane change."""
+    cands = list(cands)
+    specs = make_specs(None)
+    res = simulate(layout.paths, specs, NUM_STEPS)
+    t = np.asarray(cands)
+    if t.size == 0:
+        return []
+    ds = res.s[1:, t] - res.s[0, t]  # [V-1, C]
+    tgt = (np.abs(res.d[1:, t] - d_target) < 1.0) & res.valid[1:, t]
+    half = 0.5 * (res.length[1:, None] + res.length[0])
+    front = np.where(tgt & (ds > 0), ds - half, np.inf).min(0)
+    rear = np.where(tgt & (ds <= 0), -ds - half, np.inf).min(0)
+    order = np.argsort(-np.minimum(front, rear), kind="stable")
+    return [cands[i] for i in order[:keep]]
+
+
 # ----------------------------------------------------------------------------- kinds
 def _free_road(rng, density):
     n = int(rng.integers(2, 4))
@@ -131,8 +150,8 @@ def _stopped_vehicle(rng, density):
     lc_len = max(3.0 * v, 25.0)
 
     def make(step):
-        return [_ego_spec("road", se, v, v, d=k * w, lane_change=(step, w, lc_len)), stopped,
-                *others, *follower]
+        lc = None if step is None else (step, w, lc_len)
+        return [_ego_spec("road", se, v, v, d=k * w, lane_change=lc), stopped, *others, *follower]
 
     res = _search(lay, make, range(CURRENT + 5, CURRENT + 80, 4), done_lc=True)
     return None if res is None else _Draft(lay, res)
@@ -211,9 +230,10 @@ def _merge_gap(rng, density):
     cands = [t for t in range(CURRENT, NUM_STEPS, 3) if probe[t] >= a0 + 2 and probe[t] + lc_len <= a1 - 5]
 
     def make(step):
-        return [_ego_spec("road", se, ve, vm, d=ramp, lane_change=(step, w, lc_len)), *main]
+        lc = None if step is None else (step, w, lc_len)
+        return [_ego_spec("road", se, ve, vm, d=ramp, lane_change=lc), *main]
 
-    res = _search(lay, make, cands, done_lc=True)
+    res = _search(lay, make, _by_gap(lay, make, cands, 0.0), done_lc=True)
     return None if res is None else _Draft(lay, res)
 
 
@@ -287,13 +307,15 @@ def _dense_lane_change(rng, density):
     traffic = []
     for j in range(n):
         keep = [(se - 0.6 * sp, se + 0.6 * sp)] if j == 0 else []
-        traffic += _lane_fill(rng, j, w, 0, 800, sp, vv * (1 + 0.05 * j), keep_out=keep)
+        traffic += _lane_fill(rng, j, w, se - 120, se + 450, sp, vv * (1 + 0.05 * j), keep_out=keep)
     lc_len = max(3.5 * vv, 20.0)
 
     def make(step):
-        return [_ego_spec("road", se, vv, vv * 1.05, d=0.0, lane_change=(step, w, lc_len)), *traffic]
+        lc = None if step is None else (step, w, lc_len)
+        return [_ego_spec("road", se, vv, vv * 1.05, d=0.0, lane_change=lc), *traffic]
 
-    res = _search(lay, make, range(CURRENT + 5, CURRENT + 150, 4), done_lc=True)
+    cands = _by_gap(lay, make, range(CURRENT + 5, CURRENT + 120, 3), w)
+    res = _search(lay, make, cands, done_lc=True)
     return None if res is None else _Draft(lay, res)
 
 
