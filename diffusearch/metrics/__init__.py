@@ -6,7 +6,7 @@ Spec: ``/work/shared/docs/NUPLAN_METRICS.md``; deviations in ``docs/METRICS.md``
 """
 
 from diffusearch.metrics.aggregate import BREAKDOWN, aggregate, to_csv_rows, to_markdown
-from diffusearch.metrics.map_predicates import in_lane, lane_index, route_objs
+from diffusearch.metrics.map_predicates import ego_in_lane, in_lane, lane_index, route_objs
 from diffusearch.metrics.nuplan import (
     METRIC_NAMES,
     MULTIPLIERS,
@@ -23,6 +23,6 @@ from diffusearch.metrics.pdm_scorer import VARIANTS, ScoreResult, score_candidat
 __all__ = [
     "BREAKDOWN", "METRIC_NAMES", "MULTIPLIERS", "WEIGHTS", "VARIANTS",
     "MetricsConfig", "MetricsReport", "ScoreResult",
-    "aggregate", "evaluate", "in_lane", "lane_index", "metric_details", "route_objs",
+    "aggregate", "ego_in_lane", "evaluate", "in_lane", "lane_index", "metric_details", "route_objs",
     "run_metrics", "scenario_score", "score_candidates", "to_csv_rows", "to_markdown",
 ]

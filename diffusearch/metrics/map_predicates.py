@@ -353,3 +353,11 @@ def in_drivable_area(index: LaneIndex, xy: np.ndarray) -> np.ndarray:
     """[..., 2] points -> [...] bool, inside (or on) ``Map.drivable_area``."""
     xy = np.asarray(xy, np.float64)
     return shapely.intersects_xy(index.drivable, xy[..., 0], xy[..., 1])
+
+
+def ego_in_lane(m: Map, boxes: np.ndarray) -> np.ndarray:
+    """Convenience: :func:`in_lane` of a box sequence ``[T, 5]`` (centre boxes) -> ``[T]`` bool."""
+    from diffusearch.geometry import box_corners
+
+    index = lane_index(m)
+    return in_lane(index, corners_route(index, box_corners(np.asarray(boxes, np.float64))))

@@ -75,7 +75,7 @@ class ScoreResult:
     variant: str = "pdm"
 
 
-def route_line(scene: Scene, index: mp.LaneIndex) -> shapely.LineString:
+def route_line(scene: Scene) -> shapely.LineString:
     """Centre polyline of ``scene.route`` (or, without a route, a 400 m line along the ego heading)."""
     pts = [np.asarray(scene.map.lanes[i].centerline, np.float64) for i in scene.route if i in scene.map.lanes]
     if not pts:
@@ -191,7 +191,8 @@ def _comfort(full: np.ndarray, dt_s: float) -> np.ndarray:
 
 def score_candidates(candidates: np.ndarray, scene: Scene, agent_boxes: np.ndarray,
                      agent_valid: np.ndarray, agent_speed: np.ndarray, agent_type: np.ndarray,
-                     variant: Literal["pdm", "pluto"] = "pdm") -> ScoreResult:
+                     variant: Literal["pdm", "pluto"] = "pdm",
+                     route_centerline: np.ndarray | None = None) -> ScoreResult:
     """Score ego candidates with the PDM-Closed (or PLUTO) scorer.
 
     Args:
@@ -201,6 +202,8 @@ def score_candidates(candidates: np.ndarray, scene: Scene, agent_boxes: np.ndarr
             padded as invalid). agent_valid: [M, T'] bool. agent_speed: [M, T'] |v| [m/s].
         agent_type: [M] int AgentType (STATIC = static object).
         variant: "pdm" (4 s, progress 5 / TTC 5 / comfort 2) or "pluto" (8 s, + speed limit 2).
+        route_centerline: optional [P, 2] polyline for the progress term (PDM-Closed passes
+            its own reference path); default: the centerlines of ``scene.route``.
     Returns:
         :class:`ScoreResult` (``total`` [K] and per-term scores).
     """
@@ -271,7 +274,13 @@ def score_candidates(candidates: np.ndarray, scene: Scene, agent_boxes: np.ndarr
         terms["speed_limit"] = np.clip(1.0 - over.sum(-1) / (MAX_OVERSPEED_MPS * h_n), 0.0, None)
     if v.pluto_multipliers:
         mult = mult * np.where(terms["comfort"] == 0, 0.5, 1.0) * np.where(terms["speed_limit"] < 0.5, 0.5, 1.0)
-    line = route_line(scene, index)
+    if route_centerline is not None:
+        rc = np.asarray(route_centerline, np.float64)
+        if rc.ndim != 2 or rc.shape[0] < 2 or rc.shape[1] != 2:
+            raise ValueError(f"score_candidates: route_centerline shape {rc.shape}, expected [P>=2, 2]")
+        line = shapely.LineString(rc)
+    else:
+        line = route_line(scene)
     start = shapely.line_locate_point(line, shapely.Point(*state0[:2]))
     end = shapely.line_locate_point(line, shapely.points(cand[:, -1, :2]))
     progress_m = np.maximum(end - start, 0.0)

@@ -1,0 +1,69 @@
+"""CLS rules that depend on lane connectors (intersection lanelets): speed limit from the
+connector's neighbours, TTC's lateral candidates inside intersections, route continuity."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+
+from diffusearch.metrics import evaluate, run_metrics
+from diffusearch.metrics import map_predicates as mp
+from diffusearch.types import Lane, Map
+from test_metrics import W, ego_line, make_rollout
+
+
+def _lane(lid, x0, x1, limit, **kw):
+    xs = np.linspace(x0, x1, 21)
+    right = np.stack([xs, np.zeros_like(xs)], -1)
+    left = np.stack([xs, np.full_like(xs, W)], -1)
+    return Lane(id=lid, centerline=(left + right) / 2, left=left, right=right, speed_limit_mps=limit, **kw)
+
+
+def crossing(connector: bool = True) -> Map:
+    """A (-60..0, 10 m/s) -> C (0..40, own limit 5 m/s, in an intersection) -> B (40..120, 20 m/s)."""
+    lanes = [_lane(1, -60, 0, 10.0, successors=(2,)),
+             _lane(2, 0, 40, 5.0, successors=(3,), predecessors=(1,), in_intersection=connector),
+             _lane(3, 40, 120, 20.0, predecessors=(2,))]
+    m = Map(lanes={ln.id: ln for ln in lanes}, drivable_area=None)
+    return Map(lanes=m.lanes, drivable_area=shapely.union_all(list(m.lane_polygons().values())))
+
+
+def test_connector_speed_limit_is_the_max_of_its_neighbours():
+    m = crossing()
+    ego = ego_line(5.0, 1.75, 18.0, 15)  # 1.4 s inside the connector only
+    assert run_metrics(make_rollout(ego, map_=m))["speed_limit_compliance"] == 1.0  # limit 20
+    plain = crossing(connector=False)  # a plain lane uses its own 5 m/s limit
+    got = run_metrics(make_rollout(ego, map_=plain))["speed_limit_compliance"]
+    assert got == pytest.approx(max(0.0, 1 - 13.0 * 15 / (2.23 * 14)))
+
+
+def test_ttc_counts_crossing_traffic_only_inside_an_intersection():
+    ego = ego_line(10.0, 1.75, 10.0, 3)  # 0.2 s: no contact
+    crosser = ego_line(20.0, -8.0, 10.0, 3, heading=np.pi / 2)  # 40 deg to the right, not "ahead"
+    inside = evaluate(make_rollout(ego, [crosser], map_=crossing()))
+    assert inside.details["collisions"] == []
+    assert inside.scores["time_to_collision_within_bound"] == 0.0
+    assert 0.0 < inside.details["min_ttc_s"] <= 0.95
+    outside = evaluate(make_rollout(ego, [crosser], map_=crossing(connector=False)))
+    assert outside.scores["time_to_collision_within_bound"] == 1.0
+
+
+def test_route_follows_successors_through_the_connector():
+    m = crossing()
+    idx = mp.lane_index(m)
+    xy = np.stack([np.linspace(-10, 60, 15), np.full(15, 1.75)], -1)
+    got = [int(idx.ids[r[0]]) for r in mp.driven_route(idx, xy)]
+    assert got == sorted(got) and set(got) == {1, 2, 3}
+    # a pose that slips out of connector 2 into a crossing connector 4 keeps 2 while < 5 m away
+    ys = np.linspace(-20, 20, 21)
+    cross = Lane(id=4, centerline=np.stack([np.full_like(ys, 20.0), ys], -1),
+                 left=np.stack([np.full_like(ys, 20.0 - W / 2), ys], -1),
+                 right=np.stack([np.full_like(ys, 20.0 + W / 2), ys], -1), in_intersection=True)
+    lanes = {**m.lanes, 4: cross}
+    m2 = Map(lanes=lanes, drivable_area=shapely.union_all([ln.polygon() for ln in lanes.values()]))
+    idx2 = mp.lane_index(m2)
+    xy2 = np.array([[5.0, 1.75], [10.0, 1.75], [15.0, 1.75], [20.0, 5.5], [20.0, 12.0]])
+    got = [idx2.ids[r].tolist() for r in mp.driven_route(idx2, xy2)]
+    assert got == [[2], [2], [2], [2], [4]]  # 2 m from connector 2: kept; 8.5 m: switches
+    assert mp.ego_in_lane(m, np.array([[20.0, 1.75, 0.0, 4.7, 1.9], [20.0, 3.5, 0.0, 4.7, 1.9]])).tolist() == [True, False]
