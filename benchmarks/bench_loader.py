@@ -30,6 +30,20 @@ def _machine() -> str:
     return f"{cpus}-core {model}, {mem:.0f} GB RAM, no GPU"
 
 
+def _write_section(path: Path, body: str) -> None:
+    """Replace the bench_loader section of ``path`` (docs/DATA.md), or append it."""
+    from diffusearch.data.stats import BENCH_END, BENCH_START
+
+    block = f"{BENCH_START}\n{body}\n{BENCH_END}"
+    old = path.read_text() if path.exists() else ""
+    if BENCH_START in old and BENCH_END in old:
+        pre, rest = old.split(BENCH_START, 1)
+        new = pre + block + rest.split(BENCH_END, 1)[1]
+    else:
+        new = old + ("\n## Loader timing\n\n" if old else "") + block + "\n"
+    path.write_text(new)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=None)
@@ -72,8 +86,9 @@ def main() -> int:
         lines = ["| step | median [s] | runs |", "|---|---|---|"]
         lines += [f"| {name} | {t:.2f} | {n} |" for name, t, n in rows]
         lines += ["", f"{res.files} files, {len(res.packed)} recordings. Command: `nice python "
-                  f"benchmarks/bench_loader.py --markdown ...`; {date}; {_machine()}."]
-        Path(args.markdown).write_text("\n".join(lines) + "\n")
+                  f"benchmarks/bench_loader.py --markdown {args.markdown}`; {date}; {_machine()}; "
+                  f"the machine was shared with other jobs."]
+        _write_section(Path(args.markdown), "\n".join(lines))
     return 0
 
 

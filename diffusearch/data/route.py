@@ -10,26 +10,16 @@ from diffusearch.types import Map
 _SUBSAMPLE = 5  # match every 5th state (0.5 s)
 
 
-def _tree(m: Map):
+def _index(m: Map):
+    """Cached (STRtree of lane polygons, lane ids [L], centre lines as shapely LineStrings [L])."""
     import shapely
 
-    if "data_route_tree" not in m._cache:
+    if "data_route_index" not in m._cache:
         ids = list(m.lanes)
         polys = [m.lane_polygons()[i] for i in ids]
-        m._cache["data_route_tree"] = (shapely.STRtree(polys), np.array(ids))
-    return m._cache["data_route_tree"]
-
-
-def _lane_heading(m: Map, lane_id: int, xy: np.ndarray) -> float:
-    """Direction [rad] of the lane's centre line segment nearest to ``xy``."""
-    c = m.lanes[lane_id].centerline
-    seg = np.diff(c, axis=0)
-    rel = xy - c[:-1]
-    L2 = np.maximum((seg**2).sum(1), 1e-9)
-    u = np.clip((rel * seg).sum(1) / L2, 0, 1)
-    d = ((c[:-1] + u[:, None] * seg - xy) ** 2).sum(1)
-    k = int(np.argmin(d))
-    return float(np.arctan2(seg[k, 1], seg[k, 0]))
+        lines = [shapely.LineString(m.lanes[i].centerline) for i in ids]
+        m._cache["data_route_index"] = (shapely.STRtree(polys), np.array(ids), np.asarray(lines))
+    return m._cache["data_route_index"]
 
 
 def match_lanes(m: Map, states: np.ndarray, valid: np.ndarray) -> list[int]:
@@ -37,30 +27,35 @@ def match_lanes(m: Map, states: np.ndarray, valid: np.ndarray) -> list[int]:
 
     Args:
         states: [T, 4] centre states; valid: [T] bool.
-    Each matched point takes, among the lanes containing it whose direction is within 90 deg
-    of the heading, the previous point's lane if still possible, else the best-aligned one.
+    Each matched point (every 0.5 s) takes, among the lanes containing it whose centre-line
+    direction is within 90 deg of the heading, the previous point's lane if still possible,
+    else the best-aligned one.
     """
     import shapely
 
     idx = np.nonzero(valid)[0][::_SUBSAMPLE]
     if idx.size == 0 or not m.lanes:
         return []
-    tree, ids = _tree(m)
+    tree, ids, lines = _index(m)
     pts = shapely.points(states[idx, 0], states[idx, 1])
     pi, li = tree.query(pts, predicate="intersects")
+    if pi.size == 0:
+        return []
+    # lane direction at the projection of each (point, lane) pair, vectorised
+    s = shapely.line_locate_point(lines[li], pts[pi])
+    a = shapely.line_interpolate_point(lines[li], np.maximum(s - 0.5, 0.0))
+    b = shapely.line_interpolate_point(lines[li], s + 0.5)
+    d = shapely.get_coordinates(b) - shapely.get_coordinates(a)
+    err = np.abs(wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - states[idx[pi], 2]))
+    ok = err < np.pi / 2
+    pi, li, err = pi[ok], li[ok], err[ok]
     seq: list[int] = []
-    for k in range(idx.size):
-        cands = ids[li[pi == k]]
-        if cands.size == 0:
+    for k in np.unique(pi):  # sequential: each choice depends on the previous one
+        sel = pi == k
+        cands = ids[li[sel]]
+        if seq and seq[-1] in cands:
             continue
-        xy, head = states[idx[k], :2], states[idx[k], 2]
-        errs = np.array([abs(wrap_angle(_lane_heading(m, int(c), xy) - head)) for c in cands])
-        ok = errs < np.pi / 2
-        if not ok.any():
-            continue
-        if seq and seq[-1] in cands[ok]:
-            continue
-        seq.append(int(cands[ok][np.argmin(errs[ok])]))
+        seq.append(int(cands[np.argmin(err[sel])]))
     return seq
 
 

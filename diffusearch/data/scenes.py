@@ -22,6 +22,9 @@ from diffusearch.data.packed import PackedTracks
 from diffusearch.types import HISTORY_STEPS, HORIZON_STEPS, VEHICLE_TYPES, Recording, Scene, VehicleParams
 
 
+MIN_TRAVEL_M = 5.0  # an ego must move this far over its 10 s (history + future)
+
+
 @dataclass(frozen=True)
 class SceneSpec:
     """Where a scene is cut: recording, ego track row and current step (recording axis)."""
@@ -41,17 +44,29 @@ def _valid_runs(tracks: PackedTracks, row: int) -> list[tuple[int, int]]:
 
 
 def scene_specs(rec: PackedRecording, future_steps: int = HORIZON_STEPS,
-                history_steps: int = HISTORY_STEPS, stride_s: float = 5.0) -> list[SceneSpec]:
-    """Every (ego, current step) of a recording that has full history and ``future_steps``."""
+                history_steps: int = HISTORY_STEPS, stride_s: float = 5.0,
+                min_travel_m: float = MIN_TRAVEL_M) -> list[SceneSpec]:
+    """Every (ego, current step) of a recording with full history and ``future_steps``.
+
+    Egos are cars, trucks and buses; a start is kept if the ego travels at least
+    ``min_travel_m`` over history + future (drops parked vehicles; 0 keeps all).
+    """
     tr = rec.tracks
     stride = max(1, int(round(stride_s / tr.dt_s)))
     need = history_steps + 1 + future_steps
     vehicle = np.isin(tr.agent_type, [int(t) for t in VEHICLE_TYPES]) & (tr.count >= need)
     out = []
     for row in np.nonzero(vehicle)[0]:
+        o, c, s0 = int(tr.offset[row]), int(tr.count[row]), int(tr.start[row])
+        step = np.hypot(np.diff(tr.x[o:o + c]), np.diff(tr.y[o:o + c]))
+        arc = np.r_[0.0, np.cumsum(step)]  # [c] path length along the run [m]
         for a, b in _valid_runs(tr, int(row)):
-            for cur in range(a + history_steps, b - future_steps, stride):
-                out.append(SceneSpec(rec.id, int(row), int(tr.ids[row]), cur))
+            cur = np.arange(a + history_steps, b - future_steps, stride)
+            if cur.size == 0:
+                continue
+            travel = arc[cur + future_steps - s0] - arc[cur - history_steps - s0]
+            out += [SceneSpec(rec.id, int(row), int(tr.ids[row]), int(k))
+                    for k in cur[travel >= min_travel_m]]
     return out
 
 
@@ -81,7 +96,8 @@ def build_scene(rec: PackedRecording, spec: SceneSpec, max_future_steps: int = 2
 def draw_scenes(recording: Recording | PackedRecording, future_steps: int = HORIZON_STEPS,
                 max_future_steps: int = 230, history_steps: int = HISTORY_STEPS,
                 stride_s: float = 5.0, radius_m: float = 80.0, route_ahead_m: float = 200.0,
-                max_scenes: int | None = None, seed: int = 0) -> list[Scene]:
+                max_scenes: int | None = None, seed: int = 0,
+                min_travel_m: float = MIN_TRAVEL_M) -> list[Scene]:
     """All scenes of one recording (ego visible >= history + 1 + future steps).
 
     Args:
@@ -91,9 +107,10 @@ def draw_scenes(recording: Recording | PackedRecording, future_steps: int = HORI
         stride_s: spacing of start times along one ego track [s].
         radius_m: keep agents that come this close to the ego at some step.
         max_scenes: draw at most this many (uniformly, by ``seed``).
+        min_travel_m: drop starts where the ego moves less than this over its 10 s.
     """
     rec = recording if isinstance(recording, PackedRecording) else _pack(recording)
-    specs = scene_specs(rec, future_steps, history_steps, stride_s)
+    specs = scene_specs(rec, future_steps, history_steps, stride_s, min_travel_m)
     if max_scenes is not None and len(specs) > max_scenes:
         pick = np.sort(np.random.default_rng(seed).choice(len(specs), max_scenes, replace=False))
         specs = [specs[i] for i in pick]
@@ -110,7 +127,8 @@ def _pack(recording: Recording) -> PackedRecording:
 def load_scenes(split: str | None = "val", datasets=None, data_dir=None,
                 max_scenes: int | None = None, future_steps: int = HORIZON_STEPS,
                 max_future_steps: int = 230, seed: int = 0, stride_s: float = 5.0,
-                radius_m: float = 80.0, cache: bool = True, progress: bool = False) -> list[Scene]:
+                radius_m: float = 80.0, min_travel_m: float = MIN_TRAVEL_M, cache: bool = True,
+                progress: bool = False) -> list[Scene]:
     """Scenes of the real recordings (fast after the first call: the recordings are cached).
 
     Args:
@@ -119,7 +137,8 @@ def load_scenes(split: str | None = "val", datasets=None, data_dir=None,
         datasets: e.g. ``["highD", "SinD"]`` (default all three).
         max_scenes: at most this many, drawn uniformly over all eligible (ego, start) pairs
             with ``seed``; the order is deterministic (dataset, recording, current, ego).
-        future_steps, max_future_steps, stride_s, radius_m: see :func:`draw_scenes`.
+        future_steps, max_future_steps, stride_s, radius_m, min_travel_m: see
+            :func:`draw_scenes`.
     Returns:
         Scenes with ``dataset`` in {"highD", "SinD", "exiD"} and unique names.
     """
@@ -131,7 +150,8 @@ def load_scenes(split: str | None = "val", datasets=None, data_dir=None,
     res = load_recordings(data_dir=data_dir, datasets=datasets, cache=cache, progress=progress)
     recs = sorted((r for r in res.packed if split is None or split_of(r.id) == split),
                   key=lambda r: (r.dataset, r.id))
-    specs = [(r, s) for r in recs for s in scene_specs(r, future_steps, stride_s=stride_s)]
+    specs = [(r, s) for r in recs
+             for s in scene_specs(r, future_steps, stride_s=stride_s, min_travel_m=min_travel_m)]
     if max_scenes is not None and len(specs) > max_scenes:
         pick = np.sort(np.random.default_rng(seed).choice(len(specs), max_scenes, replace=False))
         specs = [specs[i] for i in pick]
