@@ -1,6 +1,6 @@
 """Runtime of the CLS metrics and the PDM / PLUTO scorer (medians of repeated runs).
 
-    python benchmarks/metrics_speed.py [--repeats 5] [--markdown docs/METRICS_BENCH.md]
+    python benchmarks/metrics_speed.py [--repeats 5] [--markdown docs/METRICS.md]
 
 Rollouts: the recorded ego future (15 s, 150 steps) of the synthetic suite, log-replayed
 agents. Scorer: constant-velocity forecasts of the scene's agents, K candidates = braking and
@@ -97,15 +97,29 @@ def main() -> None:
     print(f"median over scenes: CLS {med[0]:.1f} ms, pdm {med[1]:.1f} ms, pluto {med[2]:.1f} ms")
     if args.markdown:
         date = subprocess.run(["date", "-u"], capture_output=True, text=True).stdout.strip()
-        lines = [f"Command: `python benchmarks/metrics_speed.py --repeats {args.repeats} --scenes {args.scenes}`",
+        lines = [f"Command: `python benchmarks/metrics_speed.py --repeats {args.repeats} --scenes {args.scenes} --markdown docs/METRICS.md`",
                  f"Date: {date}; machine: 2-core KVM Xeon, 24 GB, no GPU ({platform.python_version()}, "
                  f"numpy {np.__version__}). Medians of {args.repeats} runs (ms).", "",
                  "| scene | T | agents | lanes | run_metrics | PDM K=15 T=40 | PLUTO K=64 T=80 |",
                  "|---|---|---|---|---|---|---|"]
         lines += [f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]:.1f} | {r[5]:.1f} | {r[6]:.1f} |" for r in rows]
         lines.append(f"| **median** | | | | {med[0]:.1f} | {med[1]:.1f} | {med[2]:.1f} |")
-        with open(args.markdown, "w") as f:
-            f.write("\n".join(lines) + "\n")
+        _write(args.markdown, "\n".join(lines))
+
+
+def _write(path: str, text: str) -> None:
+    """Replace the text between the bench markers of ``path`` (or write the file)."""
+    start, end = "<!-- bench:start -->", "<!-- bench:end -->"
+    try:
+        doc = open(path).read()
+    except FileNotFoundError:
+        doc = ""
+    if start in doc and end in doc:
+        doc = doc[:doc.index(start) + len(start)] + "\n" + text + "\n" + doc[doc.index(end):]
+    else:
+        doc = text + "\n"
+    with open(path, "w") as f:
+        f.write(doc)
 
 
 if __name__ == "__main__":
