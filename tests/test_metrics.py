@@ -319,3 +319,54 @@ def test_aggregate_means_per_split_and_breakdown():
     assert table[("SinD",)]["C"] == 0.0 and table[("SinD",)]["CLS"] == pytest.approx(87.5)
     md = to_markdown(table, by=("split",))
     assert md.splitlines()[0].startswith("| split | n | failed | CLS | NC |") and "87.50" in md
+
+
+# ----------------------------------------------------------------------------- invariance
+def _moved(r: Rollout, angle: float, shift: tuple[float, float]) -> Rollout:
+    """The same rollout in a rotated and shifted map frame."""
+    import dataclasses
+
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, -s], [s, c]])
+
+    def pts(a):
+        return a @ rot.T + np.asarray(shift)
+
+    def states(a):
+        out = a.copy()
+        out[..., :2] = pts(a[..., :2])
+        out[..., 2] = a[..., 2] + angle
+        return out
+
+    lanes = {i: dataclasses.replace(ln, centerline=pts(ln.centerline), left=pts(ln.left), right=pts(ln.right))
+             for i, ln in r.map.lanes.items()}
+    m = Map(lanes=lanes, drivable_area=shapely.union_all([ln.polygon() for ln in lanes.values()]))
+    ag = r.agents
+    xy = pts(np.stack([ag.x, ag.y], -1))
+    vxy = np.stack([ag.vx, ag.vy], -1) @ rot.T
+    ag = dataclasses.replace(ag, x=xy[..., 0], y=xy[..., 1], heading=ag.heading + angle,
+                             vx=vxy[..., 0], vy=vxy[..., 1])
+    return dataclasses.replace(r, map=m, ego=states(r.ego), expert=states(r.expert), agents=ag)
+
+
+@pytest.mark.parametrize("case", ["stopped_car", "rear_end", "wrong_way", "half_progress", "lateral_out"])
+def test_metrics_invariant_to_rigid_motion_of_the_world(road, case):
+    n = 60
+    if case == "stopped_car":
+        r = make_rollout(ego_line(20, 1.75, 10.0, n), [ego_line(60, 1.75, 0.0, n)], map_=road)
+    elif case == "rear_end":
+        r = make_rollout(ego_line(50, 1.75, 8.0, n), [ego_line(30, 1.75, 14.0, n)], map_=road)
+    elif case == "wrong_way":
+        r = make_rollout(ego_line(140, 1.75, 5.0, n, heading=np.pi), map_=road)
+    elif case == "half_progress":
+        r = make_rollout(ego_line(120, 1.75, 5.0, n), expert=ego_line(120, 1.75, 10.0, n), map_=road)
+    else:
+        ego = ego_line(50, 1.75, 10.0, n)
+        ego[:, 1] = np.linspace(1.75, 3.8, n)
+        r = make_rollout(ego, [ego_line(49, 5.25, 10.0, n)], map_=road)
+    ref = evaluate(r)
+    for angle, shift in ((0.65, (1000.0, -250.0)), (-2.5, (-30.0, 4000.0))):
+        got = evaluate(_moved(r, angle, shift))
+        for k, v in ref.scores.items():
+            assert got.scores[k] == pytest.approx(v, abs=1e-6), (case, angle, k)
+        assert [c["type"] for c in got.details["collisions"]] == [c["type"] for c in ref.details["collisions"]]

@@ -233,7 +233,10 @@ def _with_candidates(index: LaneIndex, member_p: np.ndarray, cands: np.ndarray) 
 
 
 def _remove_extra_connectors(index: LaneIndex, route: list[np.ndarray]) -> list[np.ndarray]:
-    """nuPlan ``remove_extra_lane_connectors``: cull multi-connector entries backwards in time."""
+    """nuPlan ``remove_extra_lane_connectors``: cull multi-connector entries backwards in time.
+
+    Reproduced with its quirk: an entry followed by an empty one (a pose on no lane) becomes empty.
+    """
     rev = route[::-1]
     for k in range(1, len(rev)):
         cur = rev[k]
@@ -246,7 +249,7 @@ def _remove_extra_connectors(index: LaneIndex, route: list[np.ndarray]) -> list[
             continue
         if nxt.size and not index.is_connector[nxt[0]]:
             incoming = np.flatnonzero(np.asarray(index.succ[:, int(nxt[0])].todense()).ravel())
-            keep = rev[k][np.isin(rev[k], incoming)] if rev[k].size > 1 else rev[k]
+            keep = cur[np.isin(cur, incoming)]  # nuPlan filters the original entry
             if keep.size:
                 rev[k] = keep
     return rev[::-1]

@@ -150,7 +150,8 @@ def drivable_area_compliance(ep: _Episode, tolerance_m: float = 0.3) -> tuple[fl
     outside = ~ep.corner_route.any(-1) & ~mp.in_drivable_area(ep.index, ep.corners)  # [T, 4]
     t_i, c_i = np.nonzero(outside)
     if t_i.size == 0:
-        return 1.0, {"first_violation_step": None, "max_violation_m": 0.0}
+        return 1.0, {"first_violation_step": None, "max_violation_m": 0.0,
+                     "corners_in_drivable_area": True}
     pts = shapely.points(ep.corners[t_i, c_i])
     pk = np.array([k for k, t in enumerate(t_i) for _ in ep.driven[t]], np.int64)
     pl = np.array([lane for t in t_i for lane in ep.driven[t]], np.int64)
@@ -162,7 +163,8 @@ def drivable_area_compliance(ep: _Episode, tolerance_m: float = 0.3) -> tuple[fl
     viol = (d_lane >= tolerance_m) & (d_da >= tolerance_m)
     first = int(t_i[viol].min()) if viol.any() else None
     return float(not viol.any()), {"first_violation_step": first,
-                                   "max_violation_m": float(np.minimum(d_lane, d_da).max())}
+                                   "max_violation_m": float(np.minimum(d_lane, d_da).max()),
+                                   "corners_in_drivable_area": False}
 
 
 # ----------------------------------------------------------------------------- 2.3 direction
