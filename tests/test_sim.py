@@ -62,8 +62,11 @@ def test_expert_replay_under_log_agents_reproduces_log():
                          "ego": tracks(ego[None], ids=[-1], lengths=[4.7], widths=[1.9])})
     r = simulate(sc, ExpertPlanner(), agents="log")
     assert r.ego.shape[0] == 150
-    err = np.hypot(*(r.ego[:, :2] - r.expert[:, :2]).T)
-    assert err.max() < 0.5, err.max()
+    d = r.ego[:, :2] - r.expert[:, :2]
+    h = r.expert[:, 2]
+    lat = -d[:, 0] * np.sin(h) + d[:, 1] * np.cos(h)
+    assert np.hypot(*d.T).max() < 1.0, np.hypot(*d.T).max()  # LQR lag while accelerating
+    assert np.abs(lat).max() < 0.3, np.abs(lat).max()
     assert np.abs(r.ego[:, 3] - r.expert[:, 3]).max() < 0.5
     # log agents are replayed exactly
     np.testing.assert_allclose(r.agents.x[0], sc.agents.x[0, 20:170])

@@ -36,10 +36,12 @@ def draw_frame(rollout: Rollout, t: int, radius_m: float = 50.0, dpi: int = 80,
     if rollout.plans is not None:
         trajs["plan"] = np.asarray(rollout.plans[t])
     fig, ax = plt.subplots(figsize=figsize, dpi=dpi)
-    plot_scene(ax, scene, t=t, trajectories=trajs, radius_m=radius_m)
     info = rollout.info
-    ax.set_title(f"{rollout.scene_name} | {info.get('planner', '?')} | agents={info.get('agents', '?')}"
-                 f" | t={t * rollout.dt_s:4.1f} s | v={rollout.ego[t, 3]:4.1f} m/s", fontsize=8)
+    title = (f"{rollout.scene_name} | {info.get('planner', '?')} | agents={info.get('agents', '?')}"
+             f" | t={t * rollout.dt_s:4.1f} s | v={rollout.ego[t, 3]:4.1f} m/s")
+    plot_scene(ax, scene, t=t, trajectories=trajs, radius_m=radius_m, show_future=False,
+               title=title)
+    ax.title.set_fontsize(8)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
     plt.close(fig)

@@ -65,6 +65,18 @@ def _seed_all(seed: int) -> None:
         sys.modules["torch"].manual_seed(seed)
 
 
+def _blas_one_thread():
+    """Context limiting BLAS to 1 thread (small matrices; 2 threads on a shared 2-core CPU made
+    the tracker's 80x80 solves ~25x slower). A no-op without ``threadpoolctl``."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: only speed depends on it
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def _log_actuators(scene: Scene) -> tuple[float, float]:
     """Acceleration [m/s^2] and steering [rad] of the logged ego at the current step."""
     s, v, c, dt = scene.ego.states()[0], scene.ego.valid[0], scene.current, scene.dt_s
@@ -155,6 +167,12 @@ def simulate(scene: Scene, planner, agents: str = "log", duration_s: float = 15.
     Returns:
         A :class:`~diffusearch.types.Rollout` of T samples (index 0 = the start).
     """
+    with _blas_one_thread():
+        return _simulate(scene, planner, agents, duration_s, seed, min_duration_s,
+                         planner_name, horizon)
+
+
+def _simulate(scene, planner, agents, duration_s, seed, min_duration_s, planner_name, horizon):
     from diffusearch.tracker import track  # A's LQR tracker + nuPlan bicycle
 
     if agents not in AGENT_MODES:
