@@ -89,7 +89,9 @@ def _search(layout, make_specs, candidates, extra=None, done_lc=False) -> Traffi
     """First candidate whose simulation keeps the ego clear of everyone (None if none does)."""
     for c in candidates:
         specs = make_specs(c)
-        res = simulate(layout.paths, specs, NUM_STEPS)
+        res = simulate(layout.paths, specs, NUM_STEPS, abort_on_ego_overlap=True)
+        if res is None:
+            continue
         if done_lc and specs[0].lane_change is not None:
             st, _, ln = specs[0].lane_change
             if st >= NUM_STEPS or res.s[0, -1] < res.s[0, st] + ln:
@@ -307,7 +309,8 @@ def _dense_lane_change(rng, density):
     traffic = []
     for j in range(n):
         keep = [(se - 0.6 * sp, se + 0.6 * sp)] if j == 0 else []
-        traffic += _lane_fill(rng, j, w, se - 120, se + 450, sp, vv * (1 + 0.05 * j), keep_out=keep)
+        traffic += _lane_fill(rng, j, w, se - 100, se + min(450.0, 150.0 + 12.0 * vv), sp,
+                              vv * (1 + 0.05 * j), keep_out=keep)
     lc_len = max(3.5 * vv, 20.0)
 
     def make(step):
@@ -328,7 +331,7 @@ def _curve(rng, density):
     lay = curve_road(n, radius, ang, speed_limit_mps=lim)
     w, k = lay.lane_width_m, int(rng.integers(n))
     v = 0.95 * lim
-    se = rng.uniform(20, 60)
+    se = lay.info["arc_s"][0] - rng.uniform(10, 40) - 2.0 * v  # enters the arc soon after "now"
     specs = [_ego_spec("road", se, v, v, d=k * w),
              _car(rng, "road", se + rng.uniform(40, 70), v, k * w)]
     for j in range(n):
@@ -346,23 +349,35 @@ _BUILDERS = {"free_road": _free_road, "stopped_vehicle": _stopped_vehicle, "lead
 
 # ----------------------------------------------------------------------------- assembly
 def _route(scene_map, xy: np.ndarray) -> tuple[int, ...]:
-    """Lane ids the ego occupies along ``xy`` [T, 2], in order: at every 5th point, of the lanes
-    containing it (reachable from the previous one if possible), the one whose centreline stays
-    closest over the next 2 s (resolves the overlapping connectors of an intersection)."""
+    """Lane ids the ego occupies along ``xy`` [T, 2], in order.
+
+    At every 2nd point, of the lanes containing it (preferring those reachable from the
+    previous one), the one whose centreline stays closest over the next 2 s (this resolves the
+    overlapping connectors of an intersection). A lane change across a segment boundary gets
+    the intermediate lane inserted, so consecutive entries are always successor or neighbour.
+    """
+    lanes = scene_map.lanes
+
+    def linked(a, b):
+        la = lanes[a]
+        return b == a or b in la.successors or b in (la.adjacent_left, la.adjacent_right)
+
     route: list[int] = []
-    for t in range(0, len(xy), 5):
+    for t in range(0, len(xy), 2):
         ids = scene_map.lanes_at(xy[t])
-        if route:  # prefer lanes reachable from the previous one (successor or neighbour)
-            last = scene_map.lanes[route[-1]]
-            linked = [i for i in ids if i == last.id or i in last.successors
-                      or i in (last.adjacent_left, last.adjacent_right)]
-            ids = linked or ids
+        if route:
+            ids = [i for i in ids if linked(route[-1], i)] or ids
         if not ids:
             continue
         look = xy[t:t + 21:10]
-        cost = [np.mean(np.min(np.hypot(*(scene_map.lanes[i].centerline[None] - look[:, None]).T), 0))
+        cost = [np.mean(np.min(np.hypot(*(lanes[i].centerline[None] - look[:, None]).T), 0))
                 for i in ids]
         best = ids[int(np.argmin(cost))]
+        if route and not linked(route[-1], best):
+            la = lanes[route[-1]]
+            via = [j for j in (*la.successors, la.adjacent_left, la.adjacent_right)
+                   if j is not None and linked(j, best)]
+            route.extend(via[:1])
         if not route or route[-1] != best:
             route.append(best)
     return tuple(route)

@@ -111,14 +111,19 @@ class _Offsets:
         d = np.broadcast_to(self.const.reshape((-1,) + (1,) * (s.ndim - 1)), s.shape).copy()
         for i, fn in self.funcs:
             d[i] = fn(s[i])
-        s0 = self.lc_s0.reshape((-1,) + (1,) * (s.ndim - 1))
-        u = np.where(np.isfinite(s0), (s - np.nan_to_num(s0)) / self.lc_len.reshape(s0.shape), 0.0)
-        return d + self.lc_delta.reshape(s0.shape) * _smoothstep(u)
+        shape = (-1,) + (1,) * (s.ndim - 1)
+        s0 = self.lc_s0.reshape(shape)
+        u = np.where(np.isfinite(s0), (s - s0) / self.lc_len.reshape(shape), 0.0)
+        return d + self.lc_delta.reshape(shape) * _smoothstep(u)
 
 
 def simulate(paths: dict[str, RefPath], specs: list[VehicleSpec], num_steps: int,
-             dt_s: float = DT_S) -> TrafficResult:
-    """Simulate all vehicles jointly for ``num_steps`` steps (column 0 = the initial state)."""
+             dt_s: float = DT_S, abort_on_ego_overlap: bool = False) -> TrafficResult | None:
+    """Simulate all vehicles jointly for ``num_steps`` steps (column 0 = the initial state).
+
+    With ``abort_on_ego_overlap`` the run stops early and returns None as soon as vehicle 0
+    (the ego) overlaps another vehicle in path coordinates (|ds| and |dd| below the half sizes).
+    """
     n = len(specs)
     names = sorted({p.path for p in specs})
     pid = np.array([names.index(p.path) for p in specs])
@@ -156,6 +161,10 @@ def simulate(paths: dict[str, RefPath], specs: list[VehicleSpec], num_steps: int
         lead = (same & (ds > 0) & on_path[None, :]
                 & (np.abs(d[None, :] - d[:, None]) < 0.5 * (W[:, None] + W[None, :]) + margin[:, None]))
         gaps = np.where(lead, ds - 0.5 * (L[:, None] + L[None, :]), np.inf)
+        if abort_on_ego_overlap and np.any(
+                same[0] & on_path & (np.abs(ds[0]) < 0.5 * (L[0] + L))
+                & (np.abs(d - d[0]) < 0.5 * (W[0] + W))):
+            return None
         j = np.argmin(gaps, axis=1)
         gap = gaps[np.arange(n), j]
         v_lead = v[j]
