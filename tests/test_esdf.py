@@ -1,0 +1,48 @@
+"""ESDF of the drivable area: bilinear lookup vs exact shapely signed distance."""
+
+import numpy as np
+import pytest
+import shapely
+
+from diffusearch.synthetic.maps import curve_road, intersection, on_ramp, straight_road
+
+MAPS = {"straight": lambda: straight_road(3), "curve": lambda: curve_road(2, 60.0, 1.4),
+        "on_ramp": lambda: on_ramp(), "intersection": lambda: intersection()}
+CENTERS = {"straight": (100.0, 3.0), "curve": (190.0, 30.0), "on_ramp": (160.0, -4.0),
+           "intersection": (0.0, 0.0)}
+
+
+def _exact(area, xy):
+    pts = shapely.points(xy[:, 0], xy[:, 1])
+    d = shapely.distance(area.boundary, pts)
+    return np.where(shapely.contains_xy(area, xy[:, 0], xy[:, 1]), -d, d)
+
+
+@pytest.mark.parametrize("name", sorted(MAPS))
+@pytest.mark.parametrize("res", [0.5, 0.25])
+def test_lookup_error_within_resolution_bound(name, res, rng):
+    m = MAPS[name]().map
+    grid = m.esdf(np.array(CENTERS[name]), size_m=40.0, resolution_m=res)
+    x0, x1, y0, y1 = grid.extent
+    xy = np.c_[rng.uniform(x0, x1, 4000), rng.uniform(y0, y1, 4000)]
+    err = np.abs(grid.lookup(xy) - _exact(m.drivable_area, xy))
+    # signed distance is 1-Lipschitz; bilinear weights average corner values that lie within
+    # res / sqrt(2) (weighted) of the point -> |error| <= res / sqrt(2)
+    assert err.max() <= res / np.sqrt(2) + 1e-4, err.max()
+    assert np.median(err) < 0.1 * res
+    # the sign is right wherever the point is farther than the bound from the boundary
+    exact = _exact(m.drivable_area, xy)
+    far = np.abs(exact) > res
+    assert np.array_equal(np.sign(grid.lookup(xy[far])), np.sign(exact[far]))
+
+
+def test_grid_nodes_are_exact_and_grid_is_cached():
+    m = straight_road(2).map
+    g = m.esdf(np.array([50.0, 2.0]), size_m=20.0, resolution_m=0.5)
+    assert m.esdf(np.array([50.1, 2.1]), size_m=20.0, resolution_m=0.5) is g  # snapped + cached
+    h, w = g.values.shape
+    jj, ii = np.meshgrid(np.arange(w), np.arange(h))
+    nodes = np.c_[g.origin_xy[0] + jj.ravel() * g.resolution_m, g.origin_xy[1] + ii.ravel() * g.resolution_m]
+    np.testing.assert_allclose(g.lookup(nodes), _exact(m.drivable_area, nodes), atol=1e-5)
+    # a 2-lane road spans y in [-1.75, 5.25]: y = 1.5 is 3.25 m inside, y = 6.25 is 1 m outside
+    np.testing.assert_allclose(g.lookup(np.array([[50.0, 1.5], [50.0, 6.25]])), [-3.25, 1.0], atol=1e-5)
