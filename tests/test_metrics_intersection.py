@@ -67,3 +67,17 @@ def test_route_follows_successors_through_the_connector():
     got = [idx2.ids[r].tolist() for r in mp.driven_route(idx2, xy2)]
     assert got == [[2], [2], [2], [2], [4]]  # 2 m from connector 2: kept; 8.5 m: switches
     assert mp.ego_in_lane(m, np.array([[20.0, 1.75, 0.0, 4.7, 1.9], [20.0, 3.5, 0.0, 4.7, 1.9]])).tolist() == [True, False]
+
+
+def test_progress_counts_a_skipped_roadblock():
+    """Ego jumps from lane 1 over connector 2 into lane 3 in one step: nuPlan adds the rest of
+    lane 1, the skipped connector and the part of lane 3, i.e. the straight-line distance."""
+    m = crossing()
+    expert = ego_line(-50.0, 1.75, 10.0, 16, dt=1.0)  # -50 .. 100 m through 3 roadblocks
+    ego = np.array([[-50.0, 1.75, 0.0, 10.0], [-40.0, 1.75, 0.0, 10.0],
+                    [50.0, 1.75, 0.0, 10.0], [60.0, 1.75, 0.0, 10.0]])
+    r = make_rollout(ego, map_=m, expert=expert)
+    rep = evaluate(r)
+    assert rep.details["route_roadblocks"] == 3
+    assert rep.details["ego_progress_m"] == pytest.approx(110.0, abs=1e-6)
+    assert rep.details["expert_progress_m"] == pytest.approx(150.0, abs=1e-6)

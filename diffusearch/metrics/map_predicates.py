@@ -10,7 +10,7 @@ Lanelet mapping used throughout :mod:`diffusearch.metrics`:
 
 Route objects are returned as arrays of *lane indices* into :class:`LaneIndex` (``index.ids[i]``
 is the lane id), kept in the order nuPlan would produce them. Membership of many points in many
-lanes is computed at once with one ``STRtree.query``; only the genuinely sequential continuity
+lanes is computed at once with one numpy bounding-box filter plus shapely's vectorised ``intersects_xy``; only the genuinely sequential continuity
 rules of ``get_route`` loop over time.
 """
 
@@ -42,7 +42,6 @@ class LaneIndex:
         succ: [L, L] sparse bool, ``succ[i, j]`` = lane j is a successor of lane i.
         roadblock: [L] int, roadblock index of each lane.
         roadblock_polygons: [R] shapely polygons (union of the roadblock's lanes).
-        tree: STRtree over ``polygons``.
         bounds: [L, 4] (xmin, ymin, xmax, ymax) of each polygon.
         drivable: the (prepared) drivable-area geometry.
     """
@@ -56,7 +55,6 @@ class LaneIndex:
     succ: Any
     roadblock: np.ndarray
     roadblock_polygons: np.ndarray
-    tree: Any
     bounds: np.ndarray
     drivable: Any
 
@@ -131,8 +129,7 @@ def lane_index(m: Map) -> LaneIndex:
     shapely.prepare(polygons)
     idx = LaneIndex(ids=ids, pos=pos, polygons=polygons, centerlines=centerlines,
                     is_connector=is_conn, speed_limit=limit, succ=succ, roadblock=rb,
-                    roadblock_polygons=rb_polys, tree=shapely.STRtree(polygons),
-                    bounds=shapely.bounds(polygons), drivable=drivable)
+                    roadblock_polygons=rb_polys, bounds=shapely.bounds(polygons), drivable=drivable)
     m._cache[key] = idx
     return idx
 

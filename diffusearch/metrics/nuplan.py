@@ -105,7 +105,7 @@ def _prepare(r: Rollout) -> _Episode:
     boxes = np.concatenate([ego[:, :3], np.tile([[v.length_m, v.width_m]], (t_n, 1))], -1)
     corners = box_corners(boxes)
     croute = mp.corners_route(index, corners)
-    ag = r.agents.window(0, t_n) if r.agents.num_agents else r.agents
+    ag = r.agents.window(0, t_n) if r.agents.num_agents else type(r.agents).empty(t_n, r.dt_s)
     static = ag.agent_type == AgentType.STATIC
     hyp = np.hypot(ag.vx, ag.vy)
     a_speed = np.where(static[:, None], 0.0, np.where(hyp > 0, hyp, np.abs(ag.speed)))
@@ -220,39 +220,35 @@ def _progress_along(index: mp.LaneIndex, pairs, xy: np.ndarray) -> float:
     pi, ri = mp.points_in_polygons(polys, shapely.bounds(polys), xy)
     inside[pi, ri] = True
 
-    def proj(k, p):
-        return float(shapely.line_locate_point(lines[k], shapely.Point(*p)))
-
-    def end(k, which):
-        c = shapely.get_coordinates(lines[k])
-        return c[-1] if which == "last" else c[0]
+    # every projection the sequential walk can need, in two vectorised calls
+    d_pose = shapely.line_locate_point(lines[None, :], shapely.points(xy)[:, None])  # [T, R]
+    coords = [shapely.get_coordinates(ln) for ln in lines]
+    ends = shapely.points(np.array([[c[0], c[-1]] for c in coords]))  # [R, 2] first, last
+    d_first = shapely.line_locate_point(lines[:, None], ends[None, :, 0])  # [R line, R point]
+    d_last = shapely.line_locate_point(lines[:, None], ends[None, :, 1])
+    length = shapely.length(lines)
 
     cur, total = 0, 0.0
-    prev_d = proj(0, xy[0])
+    prev_d = d_pose[0, 0]
     for t in range(1, xy.shape[0]):  # sequential by definition
         if inside[t, cur]:
-            dist = proj(cur, xy[t])
-            total += dist - prev_d
-            prev_d = dist
+            total += d_pose[t, cur] - prev_d
+            prev_d = d_pose[t, cur]
             continue
         nxt, skipped, skipped_prog = cur + 1, None, 0.0
         while nxt < len(pairs):
             if inside[t, nxt]:
-                prev_part = float(lines[cur].length) - prev_d
-                last_pt = end(cur, "last")
-                cur = nxt
-                dist = proj(cur, xy[t])
-                total += prev_part + (dist - proj(cur, last_pt)) + skipped_prog
-                prev_d = dist
+                # rest of the previous centreline + progress on the new one from the previous end
+                total += (length[cur] - prev_d) + (d_pose[t, nxt] - d_last[nxt, cur]) + skipped_prog
+                cur, prev_d = nxt, d_pose[t, nxt]
                 break
             if nxt == len(pairs) - 1:
                 break
-            prev_last = end(skipped if skipped is not None else cur, "last")
+            prev = skipped if skipped is not None else cur
             skipped = nxt
-            s_d = proj(skipped, prev_last)
             nxt += 1
-            skipped_prog += proj(skipped, end(nxt, "first")) - s_d
-    return total
+            skipped_prog += d_first[skipped, nxt] - d_last[skipped, prev]
+    return float(total)
 
 
 def ego_progress_along_expert_route(ep: _Episode, expert_xy: np.ndarray,
