@@ -370,3 +370,19 @@ def test_metrics_invariant_to_rigid_motion_of_the_world(road, case):
         for k, v in ref.scores.items():
             assert got.scores[k] == pytest.approx(v, abs=1e-6), (case, angle, k)
         assert [c["type"] for c in got.details["collisions"]] == [c["type"] for c in ref.details["collisions"]]
+
+
+# ----------------------------------------------------------------------------- devkit fixtures
+def test_comfort_series_reproduce_devkit_fixtures():
+    """Inputs and expected series of nuplan-devkit's own metric tests
+    (``evaluation_metrics/common/test/json/ego_jerk/ego_jerk.json`` and ``ego_yaw_rate.json``,
+    1 s steps, expectations rounded to 2 decimals there)."""
+    from diffusearch.metrics._comfort import comfort_series
+
+    acc = np.array([0, 1, .5, 1, .5, .7, .3, 1, .5, 1, .5, .7])
+    jerk = comfort_series(acc, np.zeros(12), acc, np.zeros(12), 1.0)["jerk"]
+    assert np.round(jerk, 2).tolist() == pytest.approx(
+        [0.07, 0.06, 0.05, 0.04, 0.04, 0.03, 0.02, 0.01, -0.00, -0.01, -0.02, -0.03], abs=1e-12)
+    psi = np.array([-1.534863576938717] * 4 + [1.534863576938717])
+    yaw = comfort_series(np.zeros(5), np.zeros(5), np.zeros(5), psi, 1.0)["yaw_rate"]
+    assert np.round(yaw, 2).tolist() == pytest.approx([-1.14, -0.26, 0.61, 1.49, 2.37], abs=1e-12)
