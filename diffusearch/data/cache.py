@@ -20,7 +20,18 @@ from diffusearch.data.packed import PackedTracks
 from diffusearch.data.stitch import PackedRecording
 from diffusearch.types import Lane, Map
 
-CACHE_VERSION = "diffusearch-data-v1"
+_SOURCES = ("commonroad.py", "timebase.py", "stitch.py", "packed.py", "cache.py")
+
+
+def _version() -> str:
+    """Format tag + hash of the loader's own source: any change to it invalidates the cache."""
+    h = hashlib.sha1()
+    for name in _SOURCES:
+        h.update((Path(__file__).parent / name).read_bytes())
+    return "diffusearch-data-v2-" + h.hexdigest()[:12]
+
+
+CACHE_VERSION = _version()
 
 
 def cache_root() -> Path:

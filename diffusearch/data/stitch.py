@@ -75,7 +75,8 @@ def _window_steps(windows: list[RawWindow]) -> tuple[list[float], list[str], dic
     if undetermined:
         notes.append(f"time base: {undetermined} windows had too few moving obstacles to "
                      f"measure; used the recording's majority step")
-    info = {"dt_declared_s": decl, "dt_true_s": true, "step_ratio": ratios and float(np.median(ratios)),
+    info = {"dt_declared_s": decl, "dt_true_s": true,
+            "step_ratio": float(np.median(ratios)) if ratios else None,
             "windows_retimed": fixed}
     return steps, notes, info
 
