@@ -71,9 +71,14 @@ def load_cache(path: str | Path) -> dict:
 
 
 def compute_stats(arr: dict) -> dict:
-    """Per-channel mean/std of targets (steps 1..T), agent history and lane features (masked)."""
+    """Per-channel mean/std of the targets' constant-velocity residuals (steps 1..T), agent
+    history and lane features (masked)."""
+    from diffusearch.model.denoiser import cv_offset
+
     tm = arr["target_mask"][:, :, 1:]
-    tgt = arr["target"][:, :, 1:][tm]  # [n, 4]
+    cur = torch.from_numpy(arr["agents"][:, : arr["target"].shape[1], -1].astype(np.float32))
+    res = arr["target"] - cv_offset(cur).numpy()  # residual to constant velocity
+    tgt = res[:, :, 1:][tm]  # [n, 4]
     av = arr["agents"][..., -1] > 0.5
     ag = arr["agents"][av]  # [n, 7]
     ln = arr["lanes"][arr["lanes_mask"]].reshape(-1, ft.LANE_FEATURES)

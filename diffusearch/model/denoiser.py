@@ -164,6 +164,27 @@ class Denoiser(nn.Module):
         return self.out(x).view(b, k, self.t1, ft.TARGET_FEATURES)
 
 
+def cv_offset(cur: torch.Tensor, dt_s: float = 0.1) -> torch.Tensor:
+    """cur [B, K, 7] current agent features (x, y, cos, sin, vx, vy, valid) -> ``[B, K, T1, 4]``
+    constant-velocity positions at steps 0..T (cos/sin channels 0; zero for empty slots)."""
+    t = torch.arange(ft.HORIZON_STEPS + 1, dtype=cur.dtype) * dt_s
+    xy = cur[..., None, 0:2] + cur[..., None, 4:6] * t[:, None]
+    return torch.cat([xy, torch.zeros_like(xy)], -1) * cur[..., None, 6:7]
+
+
+def trim_padding(b: dict) -> dict:
+    """Drop agent/lane slots that are empty in every batch item (slots are filled nearest
+    first, so valid slots form a prefix); keeps at least the K predicted agent slots."""
+    na = max(int(b["agents_mask"].sum(1).max()), 1 + ft.PRED_NEIGHBOURS)
+    nl = max(int(b["lanes_mask"].sum(1).max()), 1)
+    out = dict(b)
+    for k in ("agents", "agents_static", "agents_mask"):
+        out[k] = b[k][:, :na]
+    for k in ("lanes", "lanes_attrs", "lanes_mask"):
+        out[k] = b[k][:, :nl]
+    return out
+
+
 class JointModel(nn.Module):
     """Encoder + denoiser with the normalisation statistics as buffers (saved with the weights)."""
 
@@ -184,14 +205,22 @@ class JointModel(nn.Module):
         for k, v in stats.items():
             getattr(self, k).copy_(torch.as_tensor(v, dtype=torch.float32))
 
-    def normalize_target(self, x):
-        return (x - self.target_mean) / self.target_std
+    def cv_offset(self, b: dict) -> torch.Tensor:
+        """Constant-velocity extrapolation of the K predicted agents, ``[B, K, T1, 4]`` (x, y from
+        the current position and velocity; 0 for cos/sin): targets are residuals to it."""
+        return cv_offset(b["agents"][:, : 1 + ft.PRED_NEIGHBOURS, -1])
 
-    def denormalize_target(self, x):
-        return x * self.target_std + self.target_mean
+    def normalize_target(self, x: torch.Tensor, b: dict) -> torch.Tensor:
+        """Ego-frame (x, y, cos, sin) ``[B, K, T1, 4]`` -> normalised CV residual."""
+        return (x - self.cv_offset(b) - self.target_mean) / self.target_std
+
+    def denormalize_target(self, xn: torch.Tensor, b: dict) -> torch.Tensor:
+        """Inverse of :meth:`normalize_target`."""
+        return xn * self.target_std + self.target_mean + self.cv_offset(b)
 
     def encode(self, b: dict):
         """Scene tokens from a dict of batched SceneTensors tensors (see features.as_torch)."""
+        b = trim_padding(b)
         am = b["agents"][..., -1:]  # valid flag
         agents = torch.cat([((b["agents"][..., :-1] - self.agent_mean[:-1]) / self.agent_std[:-1]),
                             am], -1) * am

@@ -91,9 +91,12 @@ class DiffusionModel:
         cfg = self.sampler if steps is None else replace(self.sampler, steps=int(steps))
         gcfg = guidance or self.guidance
         with torch.inference_mode(cost is None), torch.no_grad():
-            tokens, tmask = net.encode(batch)
             amask = batch["target_mask"][:, :, 0]
-            current = net.normalize_target(batch["target"][:, :, 0])
+            tokens, tmask = net.encode(batch)
+            current = net.normalize_target(batch["target"], batch)[:, :, 0]
+
+            def denorm(xn):
+                return net.denormalize_target(xn, batch)
 
             def x0_fn(x_t, t):
                 return net.denoiser(x_t, t, tokens, tmask, amask)
@@ -106,11 +109,10 @@ class DiffusionModel:
                 def guide(x0, t):
                     if not gcfg.active(t):
                         return x0
-                    return guide_x0(x0, net.denormalize_target, origin, size, cost, gcfg,
-                                    net.target_std)
+                    return guide_x0(x0, denorm, origin, size, cost, gcfg, net.target_std)
 
             xn = sample(x0_fn, current, self.schedule, cfg, gen, guide, ft.HORIZON_STEPS + 1)
-            return net.denormalize_target(xn)
+            return net.denormalize_target(xn, batch)
 
     def propose(self, scene: Scene, objectives=None, guidance: bool = True, seed: int = 0,
                 steps: int = 10, context=None) -> Prediction:
@@ -142,7 +144,7 @@ class DiffusionModel:
         objs = objectives if objectives is not None else ob.ObjectiveSet.default()
         if context is None:
             context = ob.planning_context(scene, _cv_stand_in(scene, st))
-        loss = ob.guidance_loss(objs, context)
+        loss = ob.guidance_loss(objs, context)  # float32; map->local shift in float64
         k = int(st.target_mask[1:, 0].sum())
 
         def cost(ego, boxes):

@@ -72,7 +72,7 @@ def guide_x0(x0n: torch.Tensor, denorm: Callable[[torch.Tensor], torch.Tensor],
 
     Args:
         x0n: [B, K, T1, 4] normalised x0 prediction (row 0 = ego).
-        denorm: normalised -> ego-frame (x, y, cos, sin).
+        denorm: normalised ``[B, K, T1, 4]`` -> ego-frame (x, y, cos, sin), same shape.
         origin: [B, 3] ego frame in the map frame.
         agent_size: [B, K - 1, 2] (length, width) of the predicted neighbours [m].
         cost: objective cost ``(ego [B, T, 4], agent_boxes [B, K-1, T, 5]) -> [B]``.
@@ -83,7 +83,7 @@ def guide_x0(x0n: torch.Tensor, denorm: Callable[[torch.Tensor], torch.Tensor],
     """
     x0n = x0n.detach()
     with torch.no_grad():
-        agents = local_to_map_states(denorm(x0n[:, 1:]), origin)  # [B, M, T, 4]
+        agents = local_to_map_states(denorm(x0n)[:, 1:], origin)  # [B, M, T, 4]
         t = agents.shape[2]
         boxes = torch.cat([agents[..., :3], agent_size[:, :, None, :].expand(-1, -1, t, 2)], -1)
     ego_n = x0n[:, :1].clone()
@@ -91,7 +91,7 @@ def guide_x0(x0n: torch.Tensor, denorm: Callable[[torch.Tensor], torch.Tensor],
     for _ in range(cfg.iterations):
         with torch.enable_grad():
             e = ego_n.detach().requires_grad_(True)
-            ego = local_to_map_states(denorm(e), origin)[:, 0]
+            ego = local_to_map_states(denorm(torch.cat([e, x0n[:, 1:]], 1))[:, :1], origin)[:, 0]
             loss = cost(ego, boxes).sum()
             (g,) = torch.autograd.grad(loss, e)
         g = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)

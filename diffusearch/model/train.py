@@ -40,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--encoder-layers", type=int, default=2)
     p.add_argument("--rebuild-cache", action="store_true")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--ship", action="store_true",
+                   help="copy OUT/best into diffusearch/model/weights with a model card")
+    p.add_argument("--ship-only", action="store_true", help="only ship an existing OUT/best")
 
 
 def _cached(path: Path, build, rebuild: bool) -> dict:
@@ -72,7 +75,7 @@ def build_data(out: Path, seed: int, max_real: int | None, max_val: int, n_synth
 def diffusion_loss(net: JointModel, sched: VPSchedule, batch: dict,
                    gen: torch.Generator) -> tuple[torch.Tensor, dict]:
     """Masked x0-MSE (normalised units) of ego and neighbours; returns (loss, parts)."""
-    x0 = net.normalize_target(batch["target"])
+    x0 = net.normalize_target(batch["target"], batch)
     mask = batch["target_mask"].float()
     b = x0.shape[0]
     t = sched.t_min + (1 - sched.t_min) * torch.rand(b, generator=gen)
@@ -90,7 +93,7 @@ def diffusion_loss(net: JointModel, sched: VPSchedule, batch: dict,
 def validate(model: DiffusionModel, arr: dict, n: int = 256, batch: int = 128,
              seed: int = 0) -> dict:
     """Ego/neighbour ADE and ego FDE@8s [m] of 10-step unguided samples on ``n`` val scenes."""
-    idx = np.arange(min(n, len(arr["target"])))
+    idx = np.sort(np.random.default_rng(12345).permutation(len(arr["target"]))[:n])  # mixed sets
     ade, fde, nade = [], [], []
     for i in range(0, len(idx), batch):
         b = md.batch_from(arr, idx[i:i + batch])
@@ -112,8 +115,66 @@ def _lr(base: float, frac: float) -> float:
     return base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
 
 
+LICENCE_NOTE = (
+    "Trained on CommonRoad conversions of the highD, SinD and exiD drone datasets. Those datasets "
+    "are licensed for non-commercial research use only, and a model trained on them inherits "
+    "that restriction: these weights are for non-commercial research use. The code is Apache-2.0.")
+
+
+def ship(run_dir: Path, dest: Path | None = None) -> Path:
+    """Copy ``run_dir/best`` into the package weights folder and write MODEL_CARD.md from the
+    checkpoint's recorded info (no figure is typed by hand)."""
+    from diffusearch.model.diffusion import WEIGHTS_DIR
+
+    dest = dest or WEIGHTS_DIR
+    model = DiffusionModel.from_pretrained(run_dir / "best")
+    model.save(dest)
+    info = model.info
+    hist = json.loads((run_dir / "history.json").read_text()) if (run_dir / "history.json"
+                                                                   ).is_file() else []
+    size_mb = (dest / "diffusion_model.safetensors").stat().st_size / 1e6
+    c = model.net.cfg
+    lines = [
+        "# Model card: diffusearch joint diffusion model", "",
+        "Joint guided diffusion proposal model of DiffuSearch (paper 3.1): ego + 10 nearest "
+        "neighbours, 8 s at 10 Hz, ego-centric (x, y, cos h, sin h), DiT with adaLN on diffusion "
+        "time, self-attention across agents, cross-attention to agent/lane tokens; VP-SDE, x0 "
+        "prediction; sampled with DPM-Solver++(2M), 10 steps, current states pinned.", "",
+        "## Architecture", "",
+        f"- d_model {c.d_model}, heads {c.heads}, encoder layers {c.encoder_layers}, DiT layers "
+        f"{c.dit_layers}; {model.net.num_parameters():,} parameters; file {size_mb:.1f} MB "
+        "(safetensors: weights + normalisation statistics; config.json alongside).", "",
+        "## Data and split", "",
+        f"- train scenes: {info.get('train_scenes')} ({info.get('train_datasets')}); "
+        f"validation scenes: {info.get('val_scenes')} ({info.get('val_datasets')}).",
+        "- Real scenes from `diffusearch.data.load_scenes` (ego = a recorded vehicle, its "
+        "recorded future = the target); the train/val split is by whole recording "
+        "(`diffusearch.data.split_of`), so no window of a validation recording is trained on. "
+        "Synthetic scenes: `diffusearch.synthetic.suite` (train side only).",
+        "- Normalisation statistics computed on the training features.", "",
+        "## Training", "",
+        f"- {info.get('steps')} optimiser steps, {info.get('samples')} samples, batch "
+        f"{info.get('batch_size')}, AdamW lr {info.get('lr')} (warm-up + cosine), seed "
+        f"{info.get('seed')}, {info.get('train_seconds')} s wall on a shared 2-core CPU "
+        "(`diffusearch train`). Augmentation: small perturbation of the current ego pose with "
+        "the first 2 s of the ego target blended back to the record (no future leaks).", "",
+        "## Validation (unguided, 10 steps, 256 val scenes, ego frame)", "",
+        "| step | seconds | ego ADE [m] | ego FDE@8s [m] | neighbour ADE [m] |", "|---|---|---|---|---|"]
+    lines += [f"| {h['step']} | {h['seconds']} | {h['ego_ade_m']:.2f} | {h['ego_fde_m']:.2f} | "
+              f"{h['nb_ade_m']:.2f} |" for h in hist]
+    lines += ["", f"Shipped checkpoint: the best validation ego ADE ({info.get('val', {})}).", "",
+              "Open-loop figures per dataset against baselines: `docs/MODEL.md` "
+              "(`diffusearch eval-openloop`).", "", "## Licence", "", LICENCE_NOTE, ""]
+    (dest / "MODEL_CARD.md").write_text("\n".join(lines))
+    return dest
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
+
+    if args.ship_only:
+        print(f"shipped {ship(args.out)}")
+        return 0
 
     torch.set_num_threads(int(args.threads))
     torch.manual_seed(args.seed)
@@ -198,4 +259,6 @@ def run(args: argparse.Namespace) -> int:
     rate = samples / max(time.time() - t0, 1e-9)
     print(f"done: {step} steps, {samples} samples ({rate:.0f} samples/s incl. validation), "
           f"best val ego ADE {best:.2f} m, wall {time.time() - t_start:.0f} s -> {out}/best")
+    if args.ship:
+        print(f"shipped {ship(out)}")
     return 0
