@@ -317,6 +317,9 @@ def test_aggregate_means_per_split_and_breakdown():
     assert table[("highD",)]["CLS"] == pytest.approx(50.0) and table[("highD",)]["NC"] == pytest.approx(50.0)
     assert table[("SinD",)]["n"] == 1 and table[("SinD",)]["failed"] == 1
     assert table[("SinD",)]["C"] == 0.0 and table[("SinD",)]["CLS"] == pytest.approx(87.5)
+    nested = [{"split": r["split"], "score": r.get("score"), "error": r.get("error"),
+               "metrics": {k: v for k, v in r.items() if k in METRIC_NAMES}} for r in rows]
+    assert aggregate(nested, by=("split",)) == table
     md = to_markdown(table, by=("split",))
     assert md.splitlines()[0].startswith("| split | n | failed | CLS | NC |") and "87.50" in md
 

@@ -1,7 +1,8 @@
 """Mean CLS and metric breakdown over scenario rows (spec NUPLAN_METRICS.md section 1).
 
 A row is a flat dict with the grouping keys (e.g. ``planner``, ``agents``, ``split``) and the
-output of :func:`diffusearch.metrics.run_metrics` (every component and ``score``). A row whose
+output of :func:`diffusearch.metrics.run_metrics` (every component and ``score``); rows of the
+benchmark store (metrics nested under ``"metrics"``) are accepted as well. A row whose
 ``score`` is missing or NaN, or that carries an ``error``, is a failed scenario: like nuPlan it
 contributes no value to the means, and is counted in ``failed``.
 
@@ -51,6 +52,8 @@ def aggregate(rows: Iterable[Mapping], by: Sequence[str] = ("split",),
     """
     groups: dict[tuple, list[Mapping]] = {}
     for r in rows:
+        if isinstance(r.get("metrics"), Mapping):  # benchmark-store rows nest the metrics
+            r = {**r["metrics"], **{k: v for k, v in r.items() if k != "metrics"}}
         groups.setdefault(tuple(str(r.get(k, "")) for k in by), []).append(r)
     out: dict[tuple, dict[str, float]] = {}
     for key in sorted(groups):
