@@ -23,76 +23,110 @@ def _polys(geom):
 
 def plot_scene(ax, scene: Scene, t: int | None = None,
                trajectories: dict[str, np.ndarray] | None = None, radius_m: float = 60.0,
-               show_future: bool = True, title: str | None = None):
-    """Draw lanes, the drivable area, agent boxes, the ego and labelled trajectories.
+               show_future: bool = True, title: str | None = None, frame: str = "map",
+               lookahead: float = 0.4, height_ratio: float = 1.0):
+    """Draw the drivable area, lanes, the ego's route, agent boxes, the ego and trajectories.
 
     Args:
         ax: a matplotlib Axes.
         scene: the scene.
         t: time column to draw the boxes at (default: ``scene.current``).
         trajectories: {label: [T, >=2] map-frame positions} drawn as lines (e.g. plans).
-        radius_m: half the side of the square view around the ego [m].
-        show_future: draw the agents' and the expert's recorded futures as faint lines.
-        title: axes title (default: the scene name).
+        radius_m: half the width of the view [m].
+        show_future: draw the agents' recorded futures (faint) and the expert (dashed).
+        title: axes title (default: scene name and time).
+        frame: "map" (map coordinates) or "ego" (ego at the origin, heading along +x).
+        lookahead: shift of the view centre ahead of the ego, as a fraction of ``radius_m``.
+        height_ratio: view height / width (1 = square).
     Returns:
         The Axes.
     """
+    import shapely
+
+    if frame not in ("map", "ego"):
+        raise ValueError(f"plot_scene: frame must be 'map' or 'ego', got {frame!r}")
     t = scene.current if t is None else int(t)
-    ex, ey = scene.ego.x[0, t], scene.ego.y[0, t]
-    # drivable area and lanes
-    for poly in _polys(scene.map.drivable_area):
-        xs, ys = poly.exterior.xy
-        ax.fill(xs, ys, color="#e9e9e9", zorder=0, lw=0)
-        for hole in poly.interiors:
-            hx, hy = hole.xy
-            ax.fill(hx, hy, color="white", zorder=0, lw=0)
-    view = np.array([ex - 1.5 * radius_m, ex + 1.5 * radius_m, ey - 1.5 * radius_m, ey + 1.5 * radius_m])
-    route = set(scene.route)
+    p0 = np.array([scene.ego.x[0, t], scene.ego.y[0, t]])
+    h0 = float(scene.ego.heading[0, t])
+    if frame == "ego":
+        rot = np.array([[np.cos(h0), np.sin(h0)], [-np.sin(h0), np.cos(h0)]])
+        tf = lambda xy: (np.asarray(xy, np.float64)[..., :2] - p0) @ rot.T  # noqa: E731
+        dh = -h0
+        cx, cy = lookahead * radius_m, 0.0
+    else:
+        tf = lambda xy: np.asarray(xy, np.float64)[..., :2]  # noqa: E731
+        dh = 0.0
+        cx, cy = p0 + lookahead * radius_m * np.array([np.cos(h0), np.sin(h0)])
+    half_w, half_h = radius_m, radius_m * height_ratio
+    view = shapely.box(cx - 1.2 * half_w, cy - 1.2 * half_h, cx + 1.2 * half_w, cy + 1.2 * half_h)
+
+    def fill_geom(geom, **kw):
+        for poly in _polys(shapely.transform(geom, tf).intersection(view)):
+            if poly.is_empty or not hasattr(poly, "exterior"):
+                continue
+            ax.fill(*poly.exterior.xy, lw=0, **kw)
+            for hole in poly.interiors:
+                ax.fill(*hole.xy, color="white", lw=0, zorder=kw.get("zorder", 0))
+
+    def box(b, color, zorder, edge=None):
+        b = np.asarray(b, np.float64)
+        c = box_corners(np.r_[tf(b[:2]), b[2] + dh, b[3:5]])
+        ax.fill(c[:, 0], c[:, 1], color=color, alpha=0.9, zorder=zorder, ec=edge or color, lw=0.8)
+        front = 0.5 * (c[0] + c[3])
+        ctr = c.mean(0)
+        ax.plot([ctr[0], front[0]], [ctr[1], front[1]], color="white", lw=0.8, zorder=zorder + 0.1)
+
+    fill_geom(scene.map.drivable_area, color="#e6e6e6", zorder=0)
+    polys = scene.map.lane_polygons()
+    for lid in scene.route:  # the ego's route, lightly shaded
+        fill_geom(polys[lid], color="#d9e4f7", zorder=0.5)
     for lane in scene.map.lanes.values():
-        c = lane.centerline
-        if (c[:, 0].max() < view[0] or c[:, 0].min() > view[1] or c[:, 1].max() < view[2]
-                or c[:, 1].min() > view[3]):
+        if not polys[lane.id].intersects(shapely.transform(view, lambda xy: xy)) and frame == "map":
             continue
         for b in (lane.left, lane.right):
-            ax.plot(b[:, 0], b[:, 1], color="#9a9a9a", lw=0.6, zorder=1)
-        ax.plot(c[:, 0], c[:, 1], color="#c0c0ff" if lane.id in route else "#d0d0d0",
-                lw=1.2 if lane.id in route else 0.6, ls="--", zorder=1)
-    # agents
+            xy = tf(b)
+            ax.plot(xy[:, 0], xy[:, 1], color="#a0a0a0", lw=0.6, zorder=1)
+        xy = tf(lane.centerline)
+        ax.plot(xy[:, 0], xy[:, 1], color="#bdbdbd", lw=0.5, ls=(0, (4, 6)), zorder=1)
     ag = scene.agents
+    boxes = ag.boxes()
+    ped_label = "pedestrian"
     for i in range(ag.num_agents):
         if not ag.valid[i, t]:
             continue
         kind = AgentType(int(ag.agent_type[i]))
         col = _AGENT_COLORS.get(kind, "#4c72b0")
         if show_future:
-            fut = slice(t, None)
-            v = ag.valid[i, fut]
-            ax.plot(ag.x[i, fut][v], ag.y[i, fut][v], color=col, lw=0.6, alpha=0.35, zorder=2)
-        _box(ax, ag.boxes()[i, t], col, zorder=3)
-    # ego, expert and extra trajectories
+            v = ag.valid[i, t:]
+            fut = tf(np.stack([ag.x[i, t:][v], ag.y[i, t:][v]], -1))
+            ax.plot(fut[:, 0], fut[:, 1], color=col, lw=0.6, alpha=0.35, zorder=2)
+        if kind == AgentType.PEDESTRIAN:  # a 0.6 m box is invisible at this scale
+            xy = tf(boxes[i, t, :2])
+            ax.scatter([xy[0]], [xy[1]], s=40, color=col, edgecolor="black", lw=0.6, zorder=3.5,
+                       label=ped_label)
+            ped_label = None
+        else:
+            box(boxes[i, t], col, zorder=3)
     if show_future:
-        fut = slice(t, None)
-        v = scene.ego.valid[0, fut]
-        ax.plot(scene.ego.x[0, fut][v], scene.ego.y[0, fut][v], color="black", lw=1.0, alpha=0.5,
-                ls=":", zorder=4, label="expert")
+        v = scene.ego.valid[0, t:]
+        fut = tf(np.stack([scene.ego.x[0, t:][v], scene.ego.y[0, t:][v]], -1))
+        ax.plot(fut[:, 0], fut[:, 1], color="black", lw=1.3, ls="--", zorder=4, label="expert")
     for k, (label, traj) in enumerate((trajectories or {}).items()):
-        traj = np.asarray(traj)
-        ax.plot(traj[:, 0], traj[:, 1], color=_TRAJ_COLORS[k % len(_TRAJ_COLORS)], lw=1.8,
-                zorder=5, label=label)
-    _box(ax, scene.ego.boxes()[0, t], "#d62728", zorder=6, edge="black")
-    ax.set_xlim(ex - radius_m, ex + radius_m)
-    ax.set_ylim(ey - radius_m, ey + radius_m)
+        xy = tf(np.asarray(traj))
+        ax.plot(xy[:, 0], xy[:, 1], color=_TRAJ_COLORS[k % len(_TRAJ_COLORS)], lw=1.8, zorder=5,
+                label=label, alpha=0.85)
+    box(scene.ego.boxes()[0, t], "#d62728", zorder=6, edge="black")
+    ax.fill([], [], color="#d62728", label="ego")
+    ax.fill([], [], color=_AGENT_COLORS[AgentType.CAR], label="car")
+    ax.fill([], [], color=_AGENT_COLORS[AgentType.TRUCK], label="truck")
+    ax.set_xlim(cx - half_w, cx + half_w)
+    ax.set_ylim(cy - half_h, cy + half_h)
     ax.set_aspect("equal")
     ax.set_title(title if title is not None else f"{scene.name}  (t = {t * scene.dt_s:.1f} s)",
                  fontsize=9)
     ax.tick_params(labelsize=7)
-    if show_future or trajectories:
-        ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
+    if frame == "ego":
+        ax.set_xlabel("ahead [m]", fontsize=7)
+        ax.set_ylabel("left [m]", fontsize=7)
+    ax.legend(loc="upper left", fontsize=6.5, framealpha=0.85, ncol=3)
     return ax
-
-
-def _box(ax, box, color, zorder, edge=None):
-    c = box_corners(np.asarray(box))
-    ax.fill(c[:, 0], c[:, 1], color=color, alpha=0.9, zorder=zorder, ec=edge or color, lw=0.8)
-    front = 0.5 * (c[0] + c[3])
-    ax.plot([box[0], front[0]], [box[1], front[1]], color="white", lw=0.8, zorder=zorder + 0.1)

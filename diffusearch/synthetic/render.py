@@ -20,29 +20,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--density", choices=DENSITIES, default="medium")
     parser.add_argument("--time", type=float, default=None,
                         help="seconds after the current step to draw (default 0)")
-    parser.add_argument("--radius", type=float, default=55.0, help="half view size [m]")
+    parser.add_argument("--radius", type=float, default=60.0, help="half view width [m]")
     parser.add_argument("--no-cv", action="store_true", help="omit the constant-velocity line")
+    parser.add_argument("--frame", choices=("ego", "map"), default="ego",
+                        help="ego: ego at the origin heading right (default); map: map frame")
     parser.add_argument("--out", type=Path, default=Path("out/synthetic.png"))
 
 
 def run(args: argparse.Namespace) -> int:
     import matplotlib.pyplot as plt
 
-    from diffusearch.synthetic import SCENARIO_KINDS, make_scenario
+    from diffusearch.synthetic import KIND_NOTES, SCENARIO_KINDS, make_scenario
     from diffusearch.synthetic.checks import constant_velocity_future
     from diffusearch.viz import plot_scene
 
     kinds = SCENARIO_KINDS if args.all else (args.kind,)
     cols = 3 if len(kinds) > 1 else 1
     rows = -(-len(kinds) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 5.2 * rows), squeeze=False)
+    ratio = 0.5 if args.frame == "ego" else 1.0
+    fig, axes = plt.subplots(rows, cols, figsize=(6.4 * cols, 6.4 * ratio * rows + 0.6), squeeze=False)
     for ax in axes.ravel()[len(kinds):]:
         ax.axis("off")
     for ax, kind in zip(axes.ravel(), kinds):
         scene = make_scenario(kind, args.seed, args.density)
         t = scene.current + (0 if args.time is None else int(round(args.time / scene.dt_s)))
         trajs = {} if args.no_cv else {"constant velocity": constant_velocity_future(scene)}
-        plot_scene(ax, scene, t=t, trajectories=trajs, radius_m=args.radius)
+        plot_scene(ax, scene, t=t, trajectories=trajs, radius_m=args.radius, frame=args.frame,
+                   height_ratio=ratio)
+        ax.set_title(f"{scene.name}: {KIND_NOTES[kind]}", fontsize=8)
     fig.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=110)
