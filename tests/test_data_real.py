@@ -101,6 +101,10 @@ def test_scenes_from_recorded_vehicles(data_dir, ds):
             x0, y0 = s.ego.x[0, 0], s.ego.y[0, 0]
             assert first.distance(shapely.Point(x0, y0)) < 3.0
     assert routed >= 0.9 * len(scenes)
+    # consecutive route lanes follow the lane graph (successor or same-direction neighbour)
+    pairs = [(s.map.lanes[a], b) for s in scenes for a, b in zip(s.route[:-1], s.route[1:])]
+    linked = [b in ln.successors or b in (ln.adjacent_left, ln.adjacent_right) for ln, b in pairs]
+    assert not pairs or np.mean(linked) >= 0.9
 
 
 def test_load_scenes_filters_and_seed(data_dir, monkeypatch, tmp_path):

@@ -27,9 +27,9 @@ def match_lanes(m: Map, states: np.ndarray, valid: np.ndarray) -> list[int]:
 
     Args:
         states: [T, 4] centre states; valid: [T] bool.
-    Each matched point (every 0.5 s) takes, among the lanes containing it whose centre-line
-    direction is within 90 deg of the heading, the previous point's lane if still possible,
-    else the best-aligned one.
+    Every 0.5 s the lanes containing the point whose centre-line direction is within 90 deg
+    of the heading are candidates; the sequence is decoded by :func:`_viterbi` (heading error
+    + a cost for leaving the lane that is low along the lane graph, high for jumps).
     """
     import shapely
 
@@ -49,13 +49,59 @@ def match_lanes(m: Map, states: np.ndarray, valid: np.ndarray) -> list[int]:
     err = np.abs(wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - states[idx[pi], 2]))
     ok = err < np.pi / 2
     pi, li, err = pi[ok], li[ok], err[ok]
+    points = [(ids[li[pi == k]], err[pi == k]) for k in np.unique(pi)]
+    return _viterbi(m, points)
+
+
+# transition costs of the lane sequence decoder (heading errors are in rad)
+_COST_SUCCESSOR, _COST_ADJACENT, _COST_TWO_HOP, _COST_JUMP = 0.1, 0.3, 0.6, 3.0
+
+
+def _transition(m: Map, a: int, b: int) -> tuple[float, int | None]:
+    """(cost, intermediate lane or None) of going from lane a to lane b."""
+    if a == b:
+        return 0.0, None
+    la = m.lanes[a]
+    if b in la.successors:
+        return _COST_SUCCESSOR, None
+    if b in (la.adjacent_left, la.adjacent_right):
+        return _COST_ADJACENT, None
+    for s in la.successors:
+        if b in m.lanes[s].successors:
+            return _COST_TWO_HOP, s
+    return _COST_JUMP, None
+
+
+def _viterbi(m: Map, points: list[tuple[np.ndarray, np.ndarray]]) -> list[int]:
+    """Most plausible lane sequence through per-point candidates (ids [C], heading error [C]).
+
+    Cost = heading error + transition cost (same lane 0, successor, adjacent lane, successor
+    of a successor (its middle lane is inserted), anything else); sequential over points.
+    """
+    if not points:
+        return []
+    cost = points[0][1].astype(float)
+    back: list[np.ndarray] = []
+    for (prev_ids, _), (cur_ids, cur_err) in zip(points[:-1], points[1:]):
+        trans = np.array([[_transition(m, int(a), int(b))[0] for b in cur_ids] for a in prev_ids])
+        total = cost[:, None] + trans  # [C_prev, C_cur]
+        back.append(np.argmin(total, axis=0))
+        cost = total.min(axis=0) + cur_err
+    k = int(np.argmin(cost))
+    path = [k]
+    for b in reversed(back):
+        k = int(b[k])
+        path.append(k)
+    lanes = [int(points[i][0][j]) for i, j in enumerate(reversed(path))]
     seq: list[int] = []
-    for k in np.unique(pi):  # sequential: each choice depends on the previous one
-        sel = pi == k
-        cands = ids[li[sel]]
-        if seq and seq[-1] in cands:
+    for lane in lanes:
+        if seq and seq[-1] == lane:
             continue
-        seq.append(int(cands[np.argmin(err[sel])]))
+        if seq:
+            mid = _transition(m, seq[-1], lane)[1]
+            if mid is not None:
+                seq.append(mid)
+        seq.append(lane)
     return seq
 
 
