@@ -389,3 +389,29 @@ def test_comfort_series_reproduce_devkit_fixtures():
     psi = np.array([-1.534863576938717] * 4 + [1.534863576938717])
     yaw = comfort_series(np.zeros(5), np.zeros(5), np.zeros(5), psi, 1.0)["yaw_rate"]
     assert np.round(yaw, 2).tolist() == pytest.approx([-1.14, -0.26, 0.61, 1.49, 2.37], abs=1e-12)
+
+
+def test_random_rollouts_give_scores_in_their_value_sets(road, rng):
+    """Random wiggly ego paths (on and off the road, any speed) with random traffic never crash
+    and every component stays in its documented value set."""
+    allowed = {"no_ego_at_fault_collisions": {0.0, 0.5, 1.0}, "drivable_area_compliance": {0.0, 1.0},
+               "ego_is_making_progress": {0.0, 1.0}, "driving_direction_compliance": {0.0, 0.5, 1.0},
+               "time_to_collision_within_bound": {0.0, 1.0}, "ego_is_comfortable": {0.0, 1.0}}
+    n = 80
+    for _ in range(8):
+        v = np.abs(rng.normal(10, 6)) + np.cumsum(rng.normal(0, 0.3, n))
+        v = np.maximum(v, 0.0)
+        h = rng.normal(0, 0.3) + np.cumsum(rng.normal(0, 0.03, n))
+        x = rng.uniform(0, 250) + np.concatenate([[0], np.cumsum(v[:-1] * np.cos(h[:-1]) * 0.1)])
+        y = rng.uniform(-4, 12) + np.concatenate([[0], np.cumsum(v[:-1] * np.sin(h[:-1]) * 0.1)])
+        ego = np.stack([x, y, h, v], -1)
+        others = [ego_line(rng.uniform(0, 300), rng.choice([1.75, 5.25, 8.75]), rng.uniform(0, 15), n,
+                           heading=rng.choice([0.0, np.pi])) for _ in range(6)]
+        types = rng.choice([AgentType.CAR, AgentType.PEDESTRIAN, AgentType.STATIC], 6)
+        expert = ego_line(x[0], 1.75, rng.uniform(0, 15), n)
+        got = run_metrics(make_rollout(ego, others, expert=expert, map_=road, types=types))
+        for k, vals in allowed.items():
+            assert got[k] in vals, (k, got[k])
+        for k in ("ego_progress_along_expert_route", "speed_limit_compliance", "score"):
+            assert 0.0 <= got[k] <= 1.0, (k, got[k])
+        assert got["score"] == pytest.approx(scenario_score(got))
