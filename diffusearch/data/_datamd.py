@@ -47,9 +47,11 @@ problem vehicle of the files is never used. The ego's own track is not in `Scene
 agents are kept if they come within 80 m of the ego at some step of the window. The time axis
 runs from current - 20 to current + 230 steps (cut at the recording end), so a 15 s closed
 loop with an 8 s horizon fits where the recording allows; the ego is valid where it was
-recorded. Route = the lanes the recorded path is map-matched to (every 0.5 s: lanes containing
-the point with a centre-line direction within 90 deg of the heading, keeping the previous lane
-while possible), extended 200 m ahead along the straightest successor. `Scene.vehicle =
+recorded. Route = the lanes the recorded path is map-matched to (every 0.5 s the lanes containing
+the point with a centre-line direction within 90 deg of the heading are candidates; a Viterbi
+decoder picks the sequence minimising heading error plus a transition cost that is low along
+successors / same-direction neighbours and high for jumps), extended 200 m ahead along the
+straightest successor. `Scene.vehicle =
 VehicleParams.from_box(length, width)` of the ego; `Scene.name = <recording>/ego<id>/t<step>`.
 `max_scenes` draws uniformly over all eligible (ego, start) pairs with `seed`.
 

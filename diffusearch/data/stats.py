@@ -67,7 +67,17 @@ def roundtrip_by_dataset(data_dir, n: int, cache: bool) -> dict[str, dict]:
                              max_future_steps=80, cache=cache)
         if scenes:
             out[ds] = summarize(roundtrip_errors(scenes))
+            out[ds].update(route_stats(scenes))
     return out
+
+
+def route_stats(scenes) -> dict[str, float]:
+    """Share of scenes with a route, mean route length, share of graph-linked lane pairs."""
+    pairs = [(s.map.lanes[a], b) for s in scenes for a, b in zip(s.route[:-1], s.route[1:])]
+    linked = [b in ln.successors or b in (ln.adjacent_left, ln.adjacent_right) for ln, b in pairs]
+    return {"routed": float(np.mean([bool(s.route) for s in scenes])),
+            "route_lanes": float(np.mean([len(s.route) for s in scenes])),
+            "linked": float(np.mean(linked)) if linked else float("nan")}
 
 
 def _pct(c: Counter) -> str:
@@ -132,6 +142,13 @@ def render(stats: list[dict], rt: dict[str, dict], load, cmd: str) -> str:
     for ds, r in rt.items():
         L.append(f"| {ds} | {r['n']} | {r['median_m']:.3f} | {r['p90_m']:.3f} | {r['max_m']:.3f} | "
                  f"{100 * r['share_within']:.1f}% |")
+    L += ["", "SinD is sampled at 0.5 s and its recorded headings deviate from the direction of "
+          "motion, which the bicycle model cannot follow exactly; highD and exiD are at 0.2 s.", "",
+          "## Routes (same scenes)", "",
+          "| dataset | scenes with a route | lanes per route | consecutive lanes linked in the lane graph |",
+          "|---|---|---|---|"]
+    for ds, r in rt.items():
+        L.append(f"| {ds} | {100 * r['routed']:.1f}% | {r['route_lanes']:.1f} | {100 * r['linked']:.1f}% |")
     return "\n".join(L) + "\n"
 
 
