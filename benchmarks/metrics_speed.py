@@ -104,12 +104,13 @@ def main() -> None:
                  "|---|---|---|---|---|---|---|"]
         lines += [f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]:.1f} | {r[5]:.1f} | {r[6]:.1f} |" for r in rows]
         lines.append(f"| **median** | | | | {med[0]:.1f} | {med[1]:.1f} | {med[2]:.1f} |")
-        _write(args.markdown, "\n".join(lines))
+        _write_between(args.markdown, "\n".join(lines))
 
 
-def _write(path: str, text: str) -> None:
-    """Replace the text between the bench markers of ``path`` (or write the file)."""
-    start, end = "<!-- bench:start -->", "<!-- bench:end -->"
+def _write_between(path: str, text: str, tag: str = "bench") -> None:
+    """Replace the text between ``<!-- {tag}:start -->`` and ``<!-- {tag}:end -->`` of ``path``
+    (append the block if the markers are missing)."""
+    start, end = f"<!-- {tag}:start -->", f"<!-- {tag}:end -->"
     try:
         doc = open(path).read()
     except FileNotFoundError:
@@ -117,7 +118,7 @@ def _write(path: str, text: str) -> None:
     if start in doc and end in doc:
         doc = doc[:doc.index(start) + len(start)] + "\n" + text + "\n" + doc[doc.index(end):]
     else:
-        doc = text + "\n"
+        doc = doc + f"\n{start}\n{text}\n{end}\n"
     with open(path, "w") as f:
         f.write(doc)
 
