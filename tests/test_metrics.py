@@ -415,3 +415,10 @@ def test_random_rollouts_give_scores_in_their_value_sets(road, rng):
         for k in ("ego_progress_along_expert_route", "speed_limit_compliance", "score"):
             assert 0.0 <= got[k] <= 1.0, (k, got[k])
         assert got["score"] == pytest.approx(scenario_score(got))
+
+
+def test_metrics_config_rejects_unknown_lateral_mode():
+    from diffusearch.metrics import MetricsConfig
+
+    with pytest.raises(ValueError, match="lateral_accel"):
+        MetricsConfig(lateral_accel="magic")

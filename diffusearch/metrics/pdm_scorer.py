@@ -99,9 +99,9 @@ def _footprint(index: mp.LaneIndex, corners: np.ndarray, centers: np.ndarray, on
     n_l = index.num_lanes
     g_n = k_n * h_n
     pi, li = mp.membership_pairs(index, corners.reshape(-1, 2))
-    key = np.unique((pi // 4) * n_l + li)  # distinct (footprint, lane) with >= 1 corner
+    # distinct (footprint, lane) pairs with >= 1 corner, and how many corners each holds
+    key, cnt = np.unique((pi // 4) * n_l + li, return_counts=True)
     lanes_hit = np.bincount(key // n_l, minlength=g_n)
-    _, cnt = np.unique((pi // 4) * n_l + li, return_counts=True)
     single = np.zeros(g_n, bool)
     single[key[cnt == 4] // n_l] = True  # one lane holds all four corners
     multiple = (lanes_hit > 1) & ~single
