@@ -41,6 +41,8 @@ from diffusearch.types import Budget, PlanningContext, Prediction, Refinement
 
 __all__ = ["CasadiConfig", "CasadiRefiner"]
 
+_DEFAULT_ESDF = ((481, 481), 0.25)  # planning_context's default grid: 120 m at 0.25 m
+
 
 @dataclass(frozen=True, slots=True)
 class CasadiConfig:
@@ -50,6 +52,8 @@ class CasadiConfig:
         horizon_steps: T, 10 Hz steps of the trajectory (must match the proposal's).
         substeps: 0.1 s Euler steps per shooting interval (nlp_dt_s = 0.1 * substeps).
         max_agents: agents in the NLP (nearest to the proposal; fewer are padded as invalid).
+        esdf_stride: keep every n-th ESDF grid value as a spline control point (0.5 m at the
+            default 0.25 m grid: 4x fewer parameters).
         max_jerk_mps3: bound on |da/dt| between consecutive controls [m/s^3].
         proposal_weight: weight of the mean squared distance to the proposal [1/m^2].
         max_iter: IPOPT iteration limit.
@@ -61,10 +65,11 @@ class CasadiConfig:
     horizon_steps: int = 80
     substeps: int = 2
     max_agents: int = 10
+    esdf_stride: int = 2
     max_jerk_mps3: float = 8.0
-    proposal_weight: float = 1e-2
-    max_iter: int = 60
-    max_wall_time_s: float = 1.0
+    proposal_weight: float = 1e-4
+    max_iter: int = 80
+    max_wall_time_s: float = 0.5
     tol: float = 1e-4
     acceptable_iter: int = 5
 
@@ -78,6 +83,8 @@ class CasadiConfig:
         if self.substeps < 1 or self.horizon_steps < 1 or self.horizon_steps % self.substeps:
             raise ValueError(f"CasadiConfig: horizon_steps={self.horizon_steps} must be a positive "
                              f"multiple of substeps={self.substeps}")
+        if self.esdf_stride < 1:
+            raise ValueError(f"CasadiConfig.esdf_stride must be >= 1, got {self.esdf_stride}")
         if self.max_agents < 1:
             raise ValueError(f"CasadiConfig.max_agents must be >= 1, got {self.max_agents}")
         for name in ("max_jerk_mps3", "max_wall_time_s", "tol"):
@@ -100,6 +107,7 @@ class _Nlp:
     copies: dict  # wall-time limit [s] -> Opti copy with that solver option
     agents: int
     vehicle: Any
+    expandable: bool  # the whole graph has SX twins: expand=True and an exact Hessian
 
 
 class CasadiRefiner:
@@ -133,13 +141,16 @@ class CasadiRefiner:
 
         self._default_vehicle = vehicle or VehicleParams()
         self._get_nlp(objectives or ObjectiveSet.default(), self._default_vehicle,
-                      cfg.horizon_steps)
+                      cfg.horizon_steps, _DEFAULT_ESDF)
 
     # ------------------------------------------------------------------ build (once per key)
-    def _get_nlp(self, objectives, vehicle, horizon: int) -> _Nlp:
-        key = (_objectives_key(objectives), vehicle, horizon)
+    def _get_nlp(self, objectives, vehicle, horizon: int, esdf: tuple) -> _Nlp:
+        """The NLP for this objective set, vehicle, horizon and ESDF grid (shape, resolution)."""
+        key = (_objectives_key(objectives), vehicle, horizon, esdf)
         if key not in self._nlps:
-            self._nlps[key] = _build_nlp(objectives, vehicle, horizon, self.config)
+            if len(self._nlps) >= 4:  # bound the cache (each NLP holds its own solvers)
+                self._nlps.pop(next(iter(self._nlps)))
+            self._nlps[key] = _build_nlp(objectives, vehicle, horizon, esdf, self.config)
         return self._nlps[key]
 
     # ------------------------------------------------------------------ solve (every call)
@@ -167,8 +178,10 @@ class CasadiRefiner:
             raise ValueError("CasadiRefiner: context.ego_state0 must be a finite [4] array")
         vehicle = context.vehicle
         try:
+            _check_agents(context, proposal.shape[0])
             reward_fn = _reward_fn(objectives, context)
-            nlp = self._get_nlp(objectives, vehicle, proposal.shape[0])
+            grid = (tuple(np.shape(context.esdf.values)), float(context.esdf.resolution_m))
+            nlp = self._get_nlp(objectives, vehicle, proposal.shape[0], grid)
             wall = self.config.max_wall_time_s
             if budget is not None and budget.deadline_s is not None:
                 # leave room for the set-up and the final rollout/compare (about 10 ms)
@@ -183,7 +196,7 @@ class CasadiRefiner:
 
 
 # ----------------------------------------------------------------------------- NLP building
-def _build_nlp(objectives, vehicle, horizon: int, cfg: CasadiConfig) -> _Nlp:
+def _build_nlp(objectives, vehicle, horizon: int, esdf: tuple, cfg: CasadiConfig) -> _Nlp:
     """Build the Opti stack (variables, parameters, dynamics, bounds, cost) once."""
     import casadi as ca
 
@@ -194,7 +207,8 @@ def _build_nlp(objectives, vehicle, horizon: int, cfg: CasadiConfig) -> _Nlp:
     opti = ca.Opti()
     x, u = opti.variable(4, n + 1), opti.variable(2, n)
     p_state0, p_prop = opti.parameter(4), opti.parameter(horizon, 2)
-    cctx = casadi_context(opti, _template_context(vehicle, horizon, cfg.max_agents))
+    cctx = casadi_context(opti, _template_context(vehicle, horizon, cfg.max_agents, esdf),
+                          max_agents=cfg.max_agents, esdf_stride=cfg.esdf_stride)
 
     # initial node = current state converted to the rear axle
     opti.subject_to(x[0, 0] == p_state0[0] - off * ca.cos(p_state0[2]))
@@ -234,9 +248,24 @@ def _build_nlp(objectives, vehicle, horizon: int, cfg: CasadiConfig) -> _Nlp:
     reg = cfg.proposal_weight * ca.sumsqr(ego[:, :2] - p_prop) / horizon
     opti.minimize(casadi_cost(objectives, ego, cctx) + reg)
     nlp = _Nlp(opti=opti, x=x, u=u, p_state0=p_state0, p_proposal=p_prop, cctx=cctx, copies={},
-               agents=cfg.max_agents, vehicle=vehicle)
+               agents=cfg.max_agents, vehicle=vehicle, expandable=_expandable(opti))
     _opti_with_limit(nlp, cfg, cfg.max_wall_time_s)
     return nlp
+
+
+def _expandable(opti) -> bool:
+    """Whether the NLP's cost and constraints can be expanded to SX (fast IPOPT callbacks).
+
+    Some terms (e.g. a parametric b-spline ESDF) have no SX evaluation; the NLP then runs on MX
+    with a limited-memory Hessian (slower per iteration, see docs/CONSISTENCY.md).
+    """
+    import casadi as ca
+
+    try:
+        ca.Function("probe", [opti.x, opti.p], [opti.f, opti.g]).expand()
+        return True
+    except RuntimeError:
+        return False
 
 
 def _opti_with_limit(nlp: _Nlp, cfg: CasadiConfig, wall_s: float):
@@ -246,24 +275,26 @@ def _opti_with_limit(nlp: _Nlp, cfg: CasadiConfig, wall_s: float):
         if len(nlp.copies) >= 8:  # bound the cache; rebuilding a copy costs ~0.1-0.3 s
             nlp.copies.pop(next(iter(nlp.copies)))
         opti = nlp.opti.copy()
-        opti.solver("ipopt", {"expand": True, "print_time": False},
+        expand = nlp.expandable
+        opti.solver("ipopt", {"expand": expand, "print_time": False},
                     {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter,
                      "max_wall_time": max(key, 1e-3), "tol": cfg.tol,
                      "acceptable_tol": 10 * cfg.tol, "acceptable_iter": cfg.acceptable_iter,
-                     "mu_strategy": "adaptive", "warm_start_init_point": "no"})
+                     "mu_strategy": "adaptive", "warm_start_init_point": "no",
+                     "hessian_approximation": "limited-memory"})
         nlp.copies[key] = opti
     return nlp.copies[key]
 
 
-def _template_context(vehicle, horizon: int, agents: int) -> PlanningContext:
-    """Shape-only context (``agents`` invalid agents, T steps) for building the NLP."""
+def _template_context(vehicle, horizon: int, agents: int, esdf: tuple) -> PlanningContext:
+    """Shape-only context (``agents`` invalid agents, T steps, ESDF grid) to build the NLP."""
     from diffusearch.types import EsdfGrid
 
     boxes = np.zeros((agents, horizon, 5))
     boxes[..., 0] = 1e4
     boxes[..., 3:] = 1.0
-    grid = EsdfGrid(origin_xy=np.zeros(2), resolution_m=0.25,
-                    values=-np.ones((481, 481), np.float32))
+    (h, w), res = esdf
+    grid = EsdfGrid(origin_xy=np.zeros(2), resolution_m=res, values=-np.ones((h, w), np.float32))
     return PlanningContext(ego_state0=np.zeros(4), vehicle=vehicle, agent_boxes=boxes,
                            agent_valid=np.zeros((agents, horizon), bool), esdf=grid,
                            speed_limit_mps=15.0,
@@ -317,14 +348,19 @@ def _rear_nodes(state0, u_nodes, vehicle, k: int) -> np.ndarray:
     return rear
 
 
+def _check_agents(context: PlanningContext, t: int) -> None:
+    """Raise ValueError unless agent boxes [M, T, 5] and validity [M, T] match T steps."""
+    boxes, valid = np.shape(context.agent_boxes), np.shape(context.agent_valid)
+    if len(boxes) != 3 or boxes[1:] != (t, 5) or valid != boxes[:2]:
+        raise ValueError(f"context.agent_boxes {boxes} / agent_valid {valid} do not match the "
+                         f"proposal's {t} steps")
+
+
 def _fit_agents(context: PlanningContext, proposal: np.ndarray, m: int) -> PlanningContext:
     """Context with exactly ``m`` agents: the ones closest to the proposal, padded as invalid."""
     boxes = np.asarray(context.agent_boxes, np.float64)
     valid = np.asarray(context.agent_valid, bool)
     t = proposal.shape[0]
-    if boxes.shape[1:] != (t, 5) or valid.shape != boxes.shape[:2]:
-        raise ValueError(f"context.agent_boxes {boxes.shape} / agent_valid {valid.shape} do not "
-                         f"match the proposal's {t} steps")
     if boxes.shape[0] > m:
         d = np.hypot(boxes[..., 0] - proposal[None, :, 0], boxes[..., 1] - proposal[None, :, 1])
         d = np.where(valid, d, np.inf).min(axis=1)  # [M] closest approach
@@ -414,6 +450,9 @@ def _refinement(traj, actions, objectives, context, t_start, *, failed, message,
 
 def _objectives_key(objectives) -> Any:
     """Hashable identity of an objective set (its names, weights and params)."""
+    key = getattr(objectives, "key", None)
+    if callable(key):
+        return key()
     try:
         hash(objectives)
         return objectives

@@ -136,7 +136,8 @@ class PlutoRefiner:
         # 3. rule-based score + closeness to the proposal
         speed, kinds = _agent_speed_type(prediction, context)
         scores = score_candidates(states, context.scene, context.agent_boxes, context.agent_valid,
-                                  speed, kinds, variant="pluto")
+                                  speed, kinds, variant="pluto",
+                                  route_centerline=context.route_centerline)
         dist = np.hypot(*(states[..., :2] - proposal[None, :, :2]).transpose(2, 0, 1)).mean(-1)
         total = (np.asarray(scores.total, np.float64)
                  + cfg.closeness_weight * np.exp(-dist / cfg.closeness_m))

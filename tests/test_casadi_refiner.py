@@ -1,0 +1,216 @@
+"""CasADi/IPOPT refiner: avoids a stopped car, exact dynamics and bounds, failure flags.
+
+The tiny hand-built road scene below (``road_scene``/``cv_prediction``) is also used by
+tests/test_pluto.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+
+from diffusearch.types import Budget, Lane, Map, Prediction, Scene, Tracks
+
+T_ALL, CURRENT, HORIZON = 101, 20, 80
+
+
+# ----------------------------------------------------------------------------- tiny world
+def _lane(i: int, y: float, left=None, right=None) -> Lane:
+    xs = np.linspace(-100.0, 400.0, 51)
+    c = np.stack([xs, np.full_like(xs, y)], 1)
+    return Lane(id=i, centerline=c, left=c + [0, 1.75], right=c - [0, 1.75],
+                adjacent_left=left, adjacent_right=right, speed_limit_mps=15.0)
+
+
+def _tracks(ids, states, length=4.7, width=1.9) -> Tracks:
+    st = np.asarray(states, np.float64)
+    n, t = st.shape[:2]
+    return Tracks(ids=np.asarray(ids, np.int64), x=st[..., 0], y=st[..., 1], heading=st[..., 2],
+                  speed=st[..., 3], vx=st[..., 3] * np.cos(st[..., 2]),
+                  vy=st[..., 3] * np.sin(st[..., 2]), length=np.full(n, length),
+                  width=np.full(n, width), agent_type=np.zeros(n, np.int8),
+                  valid=np.ones((n, t), bool))
+
+
+def road_scene(gap_m: float | None = 30.0, ego_speed: float = 10.0) -> Scene:
+    """Straight two-lane road along +x (lanes at y = 0 and 3.5 m, 3.5 m wide, limit 15 m/s);
+    the ego at x = 0 in the right lane; a stopped car ``gap_m`` ahead in its lane (or none)."""
+    import shapely
+
+    lanes = {1: _lane(1, 0.0, left=2), 2: _lane(2, 3.5, right=1)}
+    area = shapely.union_all([ln.polygon() for ln in lanes.values()])
+    t = (np.arange(T_ALL) - CURRENT) * 0.1
+    ego = np.stack([ego_speed * t, 0 * t, 0 * t, np.full_like(t, ego_speed)], -1)[None]
+    if gap_m is None:
+        agents = Tracks.empty(T_ALL)
+    else:
+        agents = _tracks([7], np.stack([np.full_like(t, gap_m), 0 * t, 0 * t, 0 * t], -1)[None])
+    scene = Scene(map=Map(lanes=lanes, drivable_area=area, name="f_road"), agents=agents,
+                  ego=_tracks([0], ego), current=CURRENT, route=(1,), name=f"f_road_{gap_m}")
+    scene.validate()
+    return scene
+
+
+def cv_prediction(scene: Scene, steps: int = HORIZON) -> Prediction:
+    """Constant-velocity ego proposal; agents = their recorded futures."""
+    s0 = scene.ego_state
+    t = np.arange(1, steps + 1) * 0.1
+    ego = np.stack([s0[0] + s0[3] * np.cos(s0[2]) * t, s0[1] + s0[3] * np.sin(s0[2]) * t,
+                    np.full_like(t, s0[2]), np.full_like(t, s0[3])], -1)
+    fut = scene.agents_future(steps)
+    return Prediction(ego=ego, agents=fut.states(), agent_ids=fut.ids,
+                      agent_size=np.stack([fut.length, fut.width], -1),
+                      agent_type=fut.agent_type, agent_valid=fut.valid, source="test_cv")
+
+
+def setup(gap_m=30.0, ego_speed=10.0):
+    from diffusearch.objectives import ObjectiveSet, planning_context
+
+    scene = road_scene(gap_m, ego_speed)
+    pred = cv_prediction(scene)
+    return scene, pred, planning_context(scene, pred), ObjectiveSet.default()
+
+
+def cost(objs, ctx, traj) -> float:
+    from diffusearch.objectives import mcts_reward
+
+    return float(-np.asarray(mcts_reward(objs, ctx)(np.asarray(traj)[None]))[0])
+
+
+def collides(traj, ctx) -> bool:
+    from diffusearch.geometry import fcl_first_collision
+
+    v = ctx.vehicle
+    ego = np.concatenate([traj[:, :3], np.broadcast_to([v.length_m, v.width_m],
+                                                       (traj.shape[0], 2))], 1)
+    return fcl_first_collision(ego, ctx.agent_boxes, ctx.agent_valid) >= 0
+
+
+@pytest.fixture(scope="module")
+def refiner():
+    from diffusearch.refiners import get_refiner
+
+    return get_refiner("casadi")  # the NLP is built here, once
+
+
+# ----------------------------------------------------------------------------- behaviour
+def _check_dynamics_and_bounds(out, ctx, cfg):
+    from diffusearch.dynamics import rollout
+
+    traj, acts, v = out.trajectory, out.actions, ctx.vehicle
+    assert traj.shape == (HORIZON, 4) and acts.shape == (HORIZON, 2)
+    # the plan is the exact bicycle rollout of its actions, within the physical and rate bounds
+    np.testing.assert_allclose(rollout(ctx.ego_state0[None], acts[None], v)[0], traj, atol=1e-6)
+    assert np.all(acts[:, 0] >= -v.max_decel_mps2 - 1e-6)
+    assert np.all(acts[:, 0] <= v.max_accel_mps2 + 1e-6)
+    assert np.all(np.abs(acts[:, 1]) <= v.max_steer_rad + 1e-6)
+    h = cfg.nlp_dt_s
+    assert np.all(np.abs(np.diff(acts[:, 0])) <= cfg.max_jerk_mps3 * h + 1e-5)
+    assert np.all(np.abs(np.diff(acts[:, 1])) <= v.max_steer_rate_radps * h + 1e-5)
+    assert np.all(traj[:, 3] >= -1e-6)
+
+
+def test_speeds_up_a_slow_proposal_with_exact_dynamics_and_bounds(refiner):
+    scene, pred, ctx, objs = setup(gap_m=None, ego_speed=2.0)  # band 7.5-15 m/s
+    out = refiner.refine(pred, ctx, objs, Budget())
+    assert not out.info["kept_proposal"], out.info["message"]
+    assert cost(objs, ctx, out.trajectory) < 0.5 * cost(objs, ctx, pred.ego)
+    assert out.trajectory[:, 3].mean() > pred.ego[:, 3].mean() + 2.0
+    assert out.info["reward"] == pytest.approx(-cost(objs, ctx, out.trajectory), rel=1e-6)
+    _check_dynamics_and_bounds(out, ctx, refiner.config)
+
+
+def test_keeps_clear_of_a_car_parked_close_to_the_lane(refiner):
+    from diffusearch.objectives import breakdown
+
+    scene, pred, ctx, objs = setup(gap_m=30.0)
+    ctx = dataclasses.replace(ctx, agent_boxes=ctx.agent_boxes + [0.0, 2.7, 0.0, 0.0, 0.0])
+    before = breakdown(objs, ctx, pred.ego[None])["collision"][0]
+    assert before > 0 and not collides(pred.ego, ctx)  # a near miss (gap 0.8 m < radius)
+    out = refiner.refine(pred, ctx, objs, Budget())
+    after = breakdown(objs, ctx, out.trajectory[None])["collision"][0]
+    assert after < 0.5 * before and not collides(out.trajectory, ctx)
+    assert cost(objs, ctx, out.trajectory) < cost(objs, ctx, pred.ego)
+    _check_dynamics_and_bounds(out, ctx, refiner.config)
+
+
+def test_free_road_stays_close_to_a_good_proposal(refiner):
+    scene, pred, ctx, objs = setup(gap_m=None)
+    out = refiner.refine(pred, ctx, objs, Budget())
+    d = np.hypot(*(out.trajectory[:, :2] - pred.ego[:, :2]).T)
+    assert d.mean() < 1.0
+    assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_never_worse_than_the_proposal_on_its_objective(refiner, seed):
+    rng = np.random.default_rng(seed)
+    scene, pred, ctx, objs = setup(gap_m=float(rng.uniform(20, 60)))
+    t = np.arange(1, HORIZON + 1) * 0.1
+    ego = pred.ego.copy()  # a wiggly, slowing proposal
+    ego[:, 1] += rng.uniform(0.3, 1.5) * np.sin(rng.uniform(0.5, 2.0) * t)
+    ego[:, 0] = np.cumsum(np.full(HORIZON, 0.1 * rng.uniform(4, 12)))
+    ego[:, 3] = np.gradient(ego[:, 0], 0.1)
+    pred = dataclasses.replace(pred, ego=ego)
+    out = refiner.refine(pred, ctx, objs, Budget())
+    assert np.all(np.isfinite(out.trajectory))
+    assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, ego) + 1e-9
+
+
+# ----------------------------------------------------------------------------- failures
+def test_iteration_limit_is_flagged_and_returns_the_better_of_iterate_and_proposal():
+    from diffusearch.refiners import get_refiner
+
+    scene, pred, ctx, objs = setup(gap_m=None, ego_speed=2.0)
+    out = get_refiner("casadi", max_iter=2).refine(pred, ctx, objs, Budget())
+    assert out.info["failed"] is True
+    assert "Maximum_Iterations_Exceeded" in out.info["message"]
+    assert np.all(np.isfinite(out.trajectory))
+    assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
+
+
+def test_deadline_is_respected_and_flagged(refiner):
+    scene, pred, ctx, objs = setup(gap_m=30.0)
+    refiner.refine(pred, ctx, objs, Budget(deadline_s=0.02))  # builds the solver for this limit
+    t0 = time.perf_counter()
+    out = refiner.refine(pred, ctx, objs, Budget(deadline_s=0.02))
+    assert time.perf_counter() - t0 < 0.15
+    assert out.info["failed"] is True and "WallTime" in out.info["message"]
+    assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
+
+
+def test_infeasible_problem_returns_flagged_result(refiner):
+    # the current speed (60 m/s) is above the vehicle's limit (45 m/s): no feasible point
+    scene, pred, ctx, objs = setup(gap_m=None, ego_speed=60.0)
+    out = refiner.refine(pred, ctx, objs, Budget())
+    assert out.info["failed"] is True
+    assert np.all(np.isfinite(out.trajectory)) and out.trajectory.shape == (HORIZON, 4)
+    assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
+
+
+def test_broken_context_never_raises(refiner):
+    scene, pred, ctx, objs = setup(gap_m=30.0)
+    bad = dataclasses.replace(ctx, agent_boxes=np.zeros((1, 7, 5)))  # wrong time axis
+    out = refiner.refine(pred, bad, objs, Budget())
+    assert out.info["failed"] is True and "agent_boxes" in out.info["message"]
+    np.testing.assert_array_equal(out.trajectory, pred.ego)
+
+
+def test_malformed_proposal_raises_naming_the_field(refiner):
+    scene, pred, ctx, objs = setup(gap_m=30.0)
+    ego = pred.ego.copy()
+    ego[3, 1] = np.nan
+    with pytest.raises(ValueError, match="prediction.ego"):
+        refiner.refine(dataclasses.replace(pred, ego=ego), ctx, objs, Budget())
+
+
+def test_config_is_validated():
+    from diffusearch.refiners.casadi_refiner import CasadiConfig, CasadiRefiner
+
+    with pytest.raises(ValueError, match="horizon_steps"):
+        CasadiRefiner(CasadiConfig(substeps=3))
+    with pytest.raises(ValueError, match="max_wall_time_s"):
+        CasadiRefiner(CasadiConfig(max_wall_time_s=0.0))

@@ -1,0 +1,85 @@
+"""PLUTO-style rule-based refiner: candidates, selection by the PDM/PLUTO scorer, failure flag."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from diffusearch.types import Budget
+from test_casadi_refiner import HORIZON, collides, setup  # the tiny hand-built road scene
+
+
+def test_candidates_start_with_the_proposal_and_apply_offsets_and_scalings():
+    from diffusearch.refiners.pluto import perturb_candidates
+
+    scene, pred, ctx, objs = setup(gap_m=None)
+    plans, off, sc = perturb_candidates(ctx.ego_state0, pred.ego, (0.0, -1.0, 1.0),
+                                        (1.0, 0.5, 0.0), ramp_s=3.0)
+    assert plans.shape == (9, HORIZON, 4) and off.shape == sc.shape == (9,)
+    np.testing.assert_array_equal(plans[0], pred.ego)
+    for k in range(9):
+        # the lateral offset is fully applied after the ramp (the road runs along +x)
+        np.testing.assert_allclose(plans[k, -1, 1], pred.ego[-1, 1] + off[k], atol=1e-9)
+        travelled = plans[k, -1, 0] - ctx.ego_state0[0]
+        np.testing.assert_allclose(travelled, sc[k] * (pred.ego[-1, 0] - ctx.ego_state0[0]),
+                                   atol=1e-9)
+        np.testing.assert_allclose(plans[k, :, 3], sc[k] * pred.ego[:, 3])
+
+
+@pytest.fixture(scope="module")
+def refiner():
+    from diffusearch.refiners import get_refiner
+
+    return get_refiner("pluto")
+
+
+def test_avoids_the_stopped_car_and_never_scores_below_the_proposal(refiner):
+    scene, pred, ctx, objs = setup(gap_m=30.0)
+    assert collides(pred.ego, ctx)
+    out = refiner.refine(pred, ctx, objs, Budget())
+    assert out.trajectory.shape == (HORIZON, 4) and out.actions.shape == (HORIZON, 2)
+    assert not out.info["failed"], out.info["message"]
+    assert not collides(out.trajectory, ctx)
+    assert out.info["candidate"] != 0  # the (colliding) proposal lost
+    assert out.info["score"] >= out.info["proposal_score"]
+    assert out.info["score_terms"]  # the scorer's terms are reported
+    assert np.all(np.isfinite(out.trajectory))
+
+
+def test_free_road_keeps_the_proposal(refiner):
+    scene, pred, ctx, objs = setup(gap_m=None)
+    out = refiner.refine(pred, ctx, objs, Budget())
+    assert not out.info["failed"], out.info["message"]
+    assert out.info["candidate"] == 0 and not out.info["emergency_brake"]
+    # the tracked proposal: close to, not identical with, the proposal
+    assert np.hypot(*(out.trajectory[:, :2] - pred.ego[:, :2]).T).mean() < 0.5
+
+
+def test_emergency_brake_when_every_candidate_collides():
+    from diffusearch.refiners import get_refiner
+
+    scene, pred, ctx, objs = setup(gap_m=12.0)  # 1.2 s ahead at 10 m/s
+    # only forward candidates in the own lane: none avoids the car
+    r = get_refiner("pluto", lateral_offsets_m=(0.0,), speed_scales=(1.0, 0.9))
+    out = r.refine(pred, ctx, objs, Budget())
+    assert out.info["emergency_brake"] is True
+    assert out.trajectory[-1, 3] < 1e-6  # braked to a stop
+    assert np.all(np.diff(out.trajectory[:, 3]) <= 1e-9)
+
+
+def test_missing_scene_is_flagged_and_returns_the_proposal(refiner):
+    scene, pred, ctx, objs = setup(gap_m=30.0)
+    out = refiner.refine(pred, dataclasses.replace(ctx, scene=None), objs, Budget())
+    assert out.info["failed"] is True and "scene" in out.info["message"]
+    np.testing.assert_array_equal(out.trajectory, pred.ego)
+
+
+def test_config_is_validated():
+    from diffusearch.refiners.pluto import PlutoConfig, PlutoRefiner
+
+    with pytest.raises(ValueError, match="speed_scales"):
+        PlutoRefiner(PlutoConfig(speed_scales=(1.0, -0.5)))
+    with pytest.raises(ValueError, match="lateral_offsets_m"):
+        PlutoRefiner(PlutoConfig(lateral_offsets_m=()))
