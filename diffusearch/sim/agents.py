@@ -158,16 +158,13 @@ class IDMAgents:
 
     # ------------------------------------------------------------------ queries
     def _pose_at(self, s: np.ndarray, rows: np.ndarray | None = None):
-        """Path position and heading at arc length ``s`` [N] -> (x, y, heading) [N]."""
-        path, head = self._path, self._path_heading
-        if rows is not None:
-            path, head = path[rows], head[rows]
-        g = np.clip(s / self.p.path_step_m, 0.0, path.shape[1] - 1.000001)
+        """Path position and heading at arc length ``s`` [K] of agents ``rows`` [K] (default: all)."""
+        rows = np.arange(len(s)) if rows is None else rows
+        g = np.clip(s / self.p.path_step_m, 0.0, self._path.shape[1] - 1.000001)
         j = np.floor(g).astype(np.int64)
-        f = g - j
-        r = np.arange(len(s))
-        xy = (1 - f)[:, None] * path[r, j] + f[:, None] * path[r, j + 1]
-        return xy[:, 0], xy[:, 1], head[r, j]
+        f = (g - j)[:, None]
+        xy = (1 - f) * self._path[rows, j] + f * self._path[rows, j + 1]
+        return xy[:, 0], xy[:, 1], self._path_heading[rows, j]
 
     def states(self, i: int) -> AgentStates:
         if i != self._i:
