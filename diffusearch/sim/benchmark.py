@@ -225,7 +225,7 @@ def run_jobs(jobs: list[Job], scenes: list[Scene], store: ResultStore, cfg: RunC
         it = _run_pool(todo, scenes, hard, cfg, int(workers))
     n = errors = 0
     bar = tqdm(total=len(todo), desc="simulations", unit="sim", disable=not progress,
-               dynamic_ncols=True)
+               dynamic_ncols=True, mininterval=1.0)
     for row in it:
         store.append(row)
         n += 1
@@ -281,8 +281,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"{len(scenes)} scenes ({short} skipped: < 8 s of logged ego future); "
           f"{len(rows_names)} planners x {len(modes)} agent modes")
     hard = [hard_reason(s, args.duration) for s in scenes]
-    jobs = [Job(p, m, i, s.name, args.seed) for p in rows_names for m in modes
-            for i, s in enumerate(scenes)]
+    jobs = [Job(p, m, i, s.name, args.seed) for i, s in enumerate(scenes) for m in modes
+            for p in rows_names]  # scene-major: the ETA sees every planner early
     workers = "ray" if args.workers == "ray" else int(args.workers)
     cfg = RunConfig(duration_s=args.duration,
                     rollout_dir=str(out / "rollouts") if args.save_rollouts else None)
