@@ -156,7 +156,10 @@ def track(state0: np.ndarray, plan: np.ndarray, vehicle: VehicleParams = Vehicle
         t_i = i * dt_s
         ref = poses[:, min(i, t_plan)]  # [B, 3] the plan's pose at t_i
         ex, ey = x - ref[:, 0], y - ref[:, 1]
-        lat = np.stack([-ex * np.sin(ref[:, 2]) + ey * np.cos(ref[:, 2]), psi - ref[:, 2], delta], -1)
+        # heading error wrapped: nuPlan subtracts raw headings, which only differ from this
+        # when the two straddle +-pi (our plan headings are unwrapped, so it matters here)
+        e_psi = wrap_angle(psi - ref[:, 2])
+        lat = np.stack([-ex * np.sin(ref[:, 2]) + ey * np.cos(ref[:, 2]), e_psi, delta], -1)
         v_ref = _interp_uniform(vel, np.array([t_i + n_h * dt_s]), dt_s)[:, 0]
         k_ref = _interp_uniform(kappa, t_i + dt_s * np.arange(n_h), dt_s)  # [B, N]
         stop = (v_ref <= config.stopping_velocity_mps) & (v <= config.stopping_velocity_mps)

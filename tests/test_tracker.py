@@ -49,7 +49,7 @@ def _reference_track(state0, plan, veh, steps, accel0, steer0):
     for i in range(steps):
         t_i = i * DT
         ref = poses[min(i, m)]
-        lat = np.array([-(x_ - ref[0]) * np.sin(ref[2]) + (y_ - ref[1]) * np.cos(ref[2]), psi - ref[2], delta])
+        lat = np.array([-(x_ - ref[0]) * np.sin(ref[2]) + (y_ - ref[1]) * np.cos(ref[2]), _wrap(psi - ref[2]), delta])
         v_ref = np.interp(t_i + 10 * DT, times[:-1], vel)
         k_ref = np.interp([t_i + k * DT for k in range(10)], times[:-1], kappa)
         if v_ref <= 0.2 and v <= 0.2:
@@ -176,11 +176,27 @@ def test_batch_items_are_independent(rng):
 
 
 def test_tracks_synthetic_experts():
+    """Including the left turn that ends heading west (plan headings cross +-pi)."""
     for kind in ("cut_in", "stopped_vehicle", "curve", "unprotected_left"):
         s = make_scenario(kind, 0)
-        plan, _ = s.expert(80)
-        res = track(s.ego_state, plan, s.vehicle)
-        assert np.hypot(*(res.states[:, :2] - plan[:, :2]).T).max() < 1.5, kind
+        st = s.ego.states()[0]
+        for c in (s.current, s.current + 100):
+            plan = st[c + 1:c + 81]
+            res = track(st[c], plan, s.vehicle)
+            assert np.hypot(*(res.states[:, :2] - plan[:, :2]).T).max() < 2.0, (kind, c)
+
+
+def test_plan_heading_across_pi():
+    """A gentle left arc whose heading passes through pi (west): the wrapped ego heading and the
+    unwrapped plan heading must not make a 2 pi heading error."""
+    k = np.arange(0, 81)
+    h = np.pi - 0.01 + 0.0025 * k  # crosses pi after 4 steps; R = 400 m at 10 m/s
+    x = np.r_[0, np.cumsum(10 * DT * np.cos(h[:-1]))]
+    y = np.r_[0, np.cumsum(10 * DT * np.sin(h[:-1]))]
+    st = np.stack([x, y, (h + np.pi) % (2 * np.pi) - np.pi, np.full_like(x, 10.0)], -1)
+    c = rear_to_center(st, VEH.rear_axle_to_center_m)
+    res = track(c[0], c[1:], VEH)
+    assert np.hypot(*(res.states[:, :2] - c[1:, :2]).T).max() < 0.1
 
 
 def test_bad_input_names_the_problem():

@@ -42,6 +42,11 @@ CURRENT = HISTORY_STEPS
 FUTURE_STEPS = 230
 NUM_STEPS = HISTORY_STEPS + 1 + FUTURE_STEPS
 _EXPERT_MARGIN_M = 0.3
+# strongest expert braking [m/s^2] accepted per kind ("sensible" experts brake hard only where
+# the kind is about hard braking); draws and manoeuvre timings that need more are rejected
+EXPERT_MAX_DECEL: dict[str, float] = {
+    "free_road": 2.5, "stopped_vehicle": 4.0, "lead_brake": 7.5, "cut_in": 7.5, "merge_gap": 4.0,
+    "unprotected_left": 3.5, "pedestrian_crossing": 7.0, "dense_lane_change": 4.5, "curve": 3.0}
 _MAX_DRAWS = 25
 _EGO = VehicleParams()
 _EGO_IDM = dict(s0=2.0, T=1.5, a=1.5, b=2.5, max_decel=7.0)
@@ -68,12 +73,17 @@ def _car(rng, path, s0, v, d=0.0, **kw) -> VehicleSpec:
 
 
 def _lane_fill(rng, k, width_m, s_lo, s_hi, spacing, v, keep_out=(), path="road", **kw):
-    """Cars in lane ``k`` every ~``spacing`` m over [s_lo, s_hi], skipping ``keep_out`` intervals."""
+    """Cars in lane ``k`` every ~``spacing`` m over [s_lo, s_hi], skipping ``keep_out`` intervals.
+
+    The spacing is at least the IDM equilibrium at speed ``v`` (7 m + 1.5 s * v), so the
+    traffic starts settled instead of braking in a compression wave.
+    """
+    spacing = max(spacing, 7.0 + 1.5 * v)
     out, s = [], s_lo + rng.uniform(0, spacing)
     while s < s_hi:
         if not any(a <= s <= b for a, b in keep_out):
-            out.append(_car(rng, path, s, v * rng.uniform(0.95, 1.05), k * width_m, **kw))
-        s += spacing * rng.uniform(0.8, 1.25)
+            out.append(_car(rng, path, s, v * rng.uniform(0.97, 1.03), k * width_m, **kw))
+        s += spacing * rng.uniform(0.95, 1.3)
     return out
 
 
@@ -85,8 +95,14 @@ def _clear(res: TrafficResult, extra: Tracks | None, margin: float) -> bool:
     return checks.min_clearance(b[0], v[0], ab, av) >= margin
 
 
-def _search(layout, make_specs, candidates, extra=None, done_lc=False) -> TrafficResult | None:
-    """First candidate whose simulation keeps the ego clear of everyone (None if none does)."""
+def _brakes_ok(res: TrafficResult, max_decel: float | None) -> bool:
+    return max_decel is None or (np.diff(res.v[0]) / 0.1).min() >= -max_decel
+
+
+def _search(layout, make_specs, candidates, extra=None, done_lc=False,
+            max_decel: float | None = None) -> TrafficResult | None:
+    """First candidate whose simulation keeps the ego clear of everyone without braking harder
+    than ``max_decel`` [m/s^2] (None if no candidate does)."""
     for c in candidates:
         specs = make_specs(c)
         res = simulate(layout.paths, specs, NUM_STEPS, abort_on_ego_overlap=True)
@@ -96,7 +112,7 @@ def _search(layout, make_specs, candidates, extra=None, done_lc=False) -> Traffi
             st, _, ln = specs[0].lane_change
             if st >= NUM_STEPS or res.s[0, -1] < res.s[0, st] + ln:
                 continue
-        if _clear(res, extra, _EXPERT_MARGIN_M):
+        if _brakes_ok(res, max_decel) and _clear(res, extra, _EXPERT_MARGIN_M):
             return res
     return None
 
@@ -155,7 +171,8 @@ def _stopped_vehicle(rng, density):
         lc = None if step is None else (step, w, lc_len)
         return [_ego_spec("road", se, v, v, d=k * w, lane_change=lc), stopped, *others, *follower]
 
-    res = _search(lay, make, range(CURRENT + 5, CURRENT + 80, 4), done_lc=True)
+    res = _search(lay, make, range(CURRENT + 5, CURRENT + 80, 4), done_lc=True,
+                  max_decel=EXPERT_MAX_DECEL["stopped_vehicle"])
     return None if res is None else _Draft(lay, res)
 
 
@@ -198,7 +215,9 @@ def _cut_in(rng, density):
     lc = (CURRENT + int(rng.integers(3, 12)), (k - kc) * w, vc * rng.uniform(2.5, 3.5))
     cutter = _car(rng, "road", sc, vc, kc * w, lane_change=lc)
     cutter.length, cutter.width = rng.uniform(4.3, 4.9), 1.85
-    specs = [_ego_spec("road", se, v, v, d=k * w), cutter,
+    ego = _ego_spec("road", se, v, v, d=k * w)
+    ego.lat_margin_m = 1.5  # reacts as soon as the cutter starts moving over
+    specs = [ego, cutter,
              _car(rng, "road", se + rng.uniform(70, 100), v, k * w)]
     for j in range(n):
         if j not in (k,):
@@ -215,27 +234,29 @@ def _merge_gap(rng, density):
     a0, a1 = info["accel_start_s"], info["accel_end_s"]
     vm = rng.uniform(16, 22)
     se, ve = rng.uniform(30, 60), vm - rng.uniform(1.0, 3.0)
-    t_x = (0.5 * (a0 + a1) - se) / ve
-    gap = rng.uniform(42, 55)
-    g0 = 0.5 * (a0 + a1) - vm * t_x + rng.uniform(-8, 8)
-    spacing = rng.uniform(22, 30)
+    ramp = lambda s: ramp_offset(s, info["ramp_start_s"], a0, w)  # noqa: E731
+    lc_len = max(3.0 * vm, 30.0)
+    alone = simulate(lay.paths, [_ego_spec("road", se, ve, vm, d=ramp)], NUM_STEPS).s[0]
+    t_x = int(np.searchsorted(alone, 0.5 * (a0 + a1 - lc_len)))  # mid lane-change window
+    spacing = (7.0 + 1.5 * vm) * rng.uniform(1.0, 1.2)  # IDM equilibrium or a bit more
+    gap = 2.0 * spacing + rng.uniform(5, 15)  # room for the ego at equilibrium on both sides
+    g0 = alone[t_x] + 0.5 * lc_len - vm * 0.1 * t_x + rng.uniform(-6, 6)
     main = []
     for side in (-1, 1):
         s = g0 + side * 0.5 * gap
         while -50 < s < 700:
             main.append(_car(rng, "road", s, vm, 0.0))
-            s += side * spacing * rng.uniform(0.9, 1.2)
+            s += side * spacing * rng.uniform(1.0, 1.15)
     main += _lane_fill(rng, 1, w, 0, 700, rng.uniform(30, 45), vm + 1.0)
-    ramp = lambda s: ramp_offset(s, info["ramp_start_s"], a0, w)  # noqa: E731
-    probe = simulate(lay.paths, [_ego_spec("road", se, ve, vm, d=ramp)], NUM_STEPS).s[0]
-    lc_len = max(3.0 * vm, 30.0)
+    probe = alone
     cands = [t for t in range(CURRENT, NUM_STEPS, 3) if probe[t] >= a0 + 2 and probe[t] + lc_len <= a1 - 5]
 
     def make(step):
         lc = None if step is None else (step, w, lc_len)
         return [_ego_spec("road", se, ve, vm, d=ramp, lane_change=lc), *main]
 
-    res = _search(lay, make, _by_gap(lay, make, cands, 0.0), done_lc=True)
+    res = _search(lay, make, _by_gap(lay, make, cands, 0.0), done_lc=True,
+                  max_decel=EXPERT_MAX_DECEL["merge_gap"])
     return None if res is None else _Draft(lay, res)
 
 
@@ -260,7 +281,7 @@ def _unprotected_left(rng, density):
 
     cands = [0] + list(range(CURRENT, NUM_STEPS - 80, 5))
     for c in cands:  # stricter margin for the turn across traffic
-        res = _search(lay, make, [c])
+        res = _search(lay, make, [c], max_decel=EXPERT_MAX_DECEL["unprotected_left"])
         if res is not None and _clear(res, None, 1.0):
             return _Draft(lay, res)
     return None
@@ -318,7 +339,7 @@ def _dense_lane_change(rng, density):
         return [_ego_spec("road", se, vv, vv * 1.05, d=0.0, lane_change=lc), *traffic]
 
     cands = _by_gap(lay, make, range(CURRENT + 5, CURRENT + 120, 3), w)
-    res = _search(lay, make, cands, done_lc=True)
+    res = _search(lay, make, cands, done_lc=True, max_decel=EXPERT_MAX_DECEL["dense_lane_change"])
     return None if res is None else _Draft(lay, res)
 
 
@@ -411,6 +432,8 @@ def scene_problems(kind: str, scene: Scene) -> list[str]:
         out.append("expert leaves the drivable area")
     if not scene.ego.valid.all():
         out.append("ego leaves its path")
+    if (np.diff(scene.ego.speed[0]) / scene.dt_s).min() < -EXPERT_MAX_DECEL[kind] - 0.2:
+        out.append("expert brakes too hard")
     if kind in CV_COLLIDES and checks.cv_first_collision(scene) < 0:
         out.append("constant velocity does not collide")
     if kind in CV_SAFE and checks.cv_first_collision(scene) >= 0:
