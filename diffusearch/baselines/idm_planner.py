@@ -101,10 +101,27 @@ def _lane_chain(scene: Scene, max_len_m: float = 400.0) -> list[int]:
     return chain
 
 
-def reference_path(scene: Scene, extend_m: float = 150.0, smooth_m: float = 30.0) -> RefPath:
-    """Reference path of the ego (see module docstring); a straight line if no lane is found."""
+def reference_path(scene: Scene, extend_m: float = 150.0, smooth_m: float = 30.0,
+                   cache: dict | None = None) -> RefPath:
+    """Reference path of the ego (see module docstring); a straight line if no lane is found.
+
+    ``cache`` (a dict owned by the caller) reuses the path of the same lane chain on the same map.
+    """
     lanes = scene.map.lanes
     chain = _lane_chain(scene)
+    key = (id(scene.map), tuple(chain), extend_m, smooth_m)
+    if cache is not None and chain and key in cache and cache[key][0] is scene.map:
+        return cache[key][1]
+    path = _build_path(scene, chain, extend_m, smooth_m)
+    if cache is not None and chain:
+        if len(cache) > 64:
+            cache.clear()
+        cache[key] = (scene.map, path)
+    return path
+
+
+def _build_path(scene: Scene, chain: list[int], extend_m: float, smooth_m: float) -> RefPath:
+    lanes = scene.map.lanes
     x, y, h = scene.ego_state[:3]
     pts, lim = [], []
     for lid in chain:
@@ -223,9 +240,10 @@ class IDMPlanner:
     def __init__(self, horizon: int = HORIZON_STEPS, decel_mps2: float = 3.0):
         self.horizon = int(horizon)
         self.decel_mps2 = float(decel_mps2)
+        self._paths: dict = {}
 
     def plan(self, scene: Scene) -> Plan:
-        path = reference_path(scene)
+        path = reference_path(scene, cache=self._paths)
         s_e, _ = path.project(scene.ego_state[:2])
         v0 = target_speed(scene, path, float(s_e))
         traj = idm_rollout(scene, path, np.array([v0]), np.zeros(1), steps=self.horizon,

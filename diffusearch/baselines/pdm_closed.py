@@ -64,13 +64,14 @@ class PDMClosedPlanner:
         if not 0 < self.score_steps <= self.horizon:
             raise ValueError(f"PDMClosedPlanner.score_steps={score_steps} must be in 1..{horizon}")
         self.brake_mps2, self.variant = float(brake_mps2), variant
+        self._paths: dict = {}
 
     def plan(self, scene: Scene) -> Plan:
         from diffusearch.metrics.pdm_scorer import score_candidates
         from diffusearch.tracker import track
 
         # 1. reference path and desired speed
-        path = reference_path(scene)
+        path = reference_path(scene, cache=self._paths)
         s_e, _ = path.project(scene.ego_state[:2])
         v_lim = target_speed(scene, path, float(s_e))
         # 2. proposals: target speeds x lateral offsets, IDM over the full horizon
