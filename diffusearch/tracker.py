@@ -20,6 +20,7 @@ Per simulated step i (time t_i = i dt on the plan's clock, the plan's point 0 be
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,13 +78,9 @@ def fit_profiles(poses: np.ndarray, dt_s: float, cfg: LQRConfig = LQRConfig()):
     h = poses[:, :-1, 2]
     # Velocity: displacement_k ~ dt (cos, sin)(h_k) (v0 + dt sum_{j<k} a_j). With c_k the row
     # [dt, dt^2 1(j <= k)], A^T A = sum_k c_k c_k^T (cos^2 + sin^2 = 1) is the same for all B.
-    c = np.zeros((m, m))
-    c[:, 0] = dt_s
-    c[:, 1:] = dt_s ** 2 * np.tri(m, m - 1, -1) if m > 1 else 0.0
-    band = -np.eye(m - 1, m - 1)[:-1] + np.eye(m - 1, m - 1, 1)[:-1] if m > 2 else np.zeros((0, m - 1))
-    r = np.hstack([np.zeros((band.shape[0], 1)), band])
+    c, solve_v = _velocity_fit_matrices(m, float(dt_s), float(cfg.jerk_penalty))
     proj = disp[..., 0] * np.cos(h) + disp[..., 1] * np.sin(h)  # [B, M]
-    x = np.linalg.solve(c.T @ c + cfg.jerk_penalty * r.T @ r, (proj @ c).T).T  # [B, M]
+    x = proj @ solve_v.T  # [B, M] = (A^T A + lambda R^T R)^-1 A^T y per row
     accel = x[:, 1:]
     vel = x[:, :1] + np.concatenate([np.zeros((b, 1)), np.cumsum(accel * dt_s, axis=1)], 1)
     # Curvature: heading displacement_k ~ v_k dt kappa0 + v_k dt^2 sum_{j<k} kappa_dot_j.
@@ -97,6 +94,23 @@ def fit_profiles(poses: np.ndarray, dt_s: float, cfg: LQRConfig = LQRConfig()):
     kdot = xk[:, 1:]
     kappa = xk[:, :1] + np.concatenate([np.zeros((b, 1)), np.cumsum(kdot * dt_s, axis=1)], 1)
     return vel, accel, kappa, kdot
+
+
+@functools.lru_cache(maxsize=16)
+def _velocity_fit_matrices(m: int, dt_s: float, jerk_penalty: float):
+    """(C [M, M], (C^T C + lambda R^T R)^-1 C^T [M, M]) of nuPlan's velocity fit (cached)."""
+    c = np.zeros((m, m))
+    c[:, 0] = dt_s
+    if m > 1:
+        c[:, 1:] = dt_s ** 2 * np.tri(m, m - 1, -1)
+    band = (-np.eye(m - 1, m - 1)[:-1] + np.eye(m - 1, m - 1, 1)[:-1]) if m > 2 else np.zeros((0, m - 1))
+    r = np.hstack([np.zeros((band.shape[0], 1)), band])
+    ct = np.ascontiguousarray(c.T)
+    lhs = np.einsum("ij,jk->ik", ct, c) + jerk_penalty * np.einsum("ji,jk->ik", r, r)
+    solve = np.linalg.solve(lhs, ct)
+    c.setflags(write=False)
+    solve.setflags(write=False)
+    return c, solve
 
 
 def _interp_uniform(profile: np.ndarray, t_s: np.ndarray, dt_s: float) -> np.ndarray:
