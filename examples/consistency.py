@@ -33,6 +33,7 @@ import numpy as np
 
 REFINERS = ("none", "mcts", "casadi", "pluto")
 DRIVABLE_TOL_M = 0.3  # nuPlan's drivable_area_compliance max_violation_threshold
+ESDF_RESOLUTION_M = 0.5  # drivable-area grid of the planning context (0.25 m costs 4x the time)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -40,7 +41,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--data", default=None,
                    help="CommonRoad data dir, or 'shared' for the default one (val split); "
                         "default: the embedded synthetic suite")
-    p.add_argument("--n", type=int, default=40, help="number of scenes")
+    p.add_argument("--n", type=int, default=30, help="number of scenes")
     p.add_argument("--seed", type=int, default=0, help="scene sampling and diffusion seed")
     p.add_argument("--out", default="out/consistency", help="output directory")
     p.add_argument("--refiners", default=",".join(REFINERS), help="comma-separated names")
@@ -228,6 +229,10 @@ def draw_figure(examples: list[tuple], max_scenes: int):
     fig, axes = plt.subplots(rows, cols, figsize=(7 * cols, 5.5 * rows), squeeze=False)
     for ax, (scene, trajs, _) in zip(axes.ravel(), examples):
         plot_scene(ax, scene, trajectories=trajs, radius_m=60)
+        pts = np.concatenate([t[:, :2] for t in trajs.values()] + [scene.ego_state[None, :2]])
+        lo, hi = pts.min(0) - 12.0, pts.max(0) + 12.0
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
         ax.set_title(scene.name, fontsize=9)
     for ax in axes.ravel()[len(examples):]:
         ax.axis("off")
@@ -262,7 +267,7 @@ def run(args) -> dict:
     warmed = False
     for scene in it:
         prediction = propose(scene, objs, args.seed)  # ONE proposal for all refiners
-        ctx = planning_context(scene, prediction)
+        ctx = planning_context(scene, prediction, esdf_resolution_m=ESDF_RESOLUTION_M)
         if not warmed:  # first calls build NLPs / compile kernels: not part of the runtime
             for r in refiners.values():
                 r.refine(prediction, ctx, objs, budget)
@@ -284,7 +289,8 @@ def run(args) -> dict:
         "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
         "source": source, "scenes": len(scenes), "seed": args.seed, "proposal": proposal_kind,
         "refiners": names, "mcts_simulations": args.simulations,
-        "drivable_tolerance_m": DRIVABLE_TOL_M, "objectives": list(objs.names),
+        "drivable_tolerance_m": DRIVABLE_TOL_M, "esdf_resolution_m": ESDF_RESOLUTION_M,
+        "objectives": list(objs.names),
     }
     figure = draw_figure(examples, args.figure_scenes)
     write_outputs(Path(args.out), rows, summary, meta, figure)

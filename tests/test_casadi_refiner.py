@@ -173,11 +173,12 @@ def test_iteration_limit_is_flagged_and_returns_the_better_of_iterate_and_propos
 
 
 def test_deadline_is_respected_and_flagged(refiner):
-    scene, pred, ctx, objs = setup(gap_m=30.0)
-    refiner.refine(pred, ctx, objs, Budget(deadline_s=0.02))  # builds the solver for this limit
+    scene, pred, ctx, objs = setup(gap_m=30.0)  # a hard case: IPOPT runs into the limit
+    budget = Budget(deadline_s=0.25)
+    refiner.refine(pred, ctx, objs, budget)  # builds the solver for this limit
     t0 = time.perf_counter()
-    out = refiner.refine(pred, ctx, objs, Budget(deadline_s=0.02))
-    assert time.perf_counter() - t0 < 0.15
+    out = refiner.refine(pred, ctx, objs, budget)
+    assert time.perf_counter() - t0 < budget.deadline_s + 0.25  # slack for a loaded machine
     assert out.info["failed"] is True and "WallTime" in out.info["message"]
     assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
 

@@ -42,6 +42,7 @@ from diffusearch.types import Budget, PlanningContext, Prediction, Refinement
 __all__ = ["CasadiConfig", "CasadiRefiner"]
 
 _DEFAULT_ESDF = ((481, 481), 0.25)  # planning_context's default grid: 120 m at 0.25 m
+_SCORING_RESERVE_S = 0.05  # deadline share kept for the rollout and the final scoring [s]
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,8 +53,11 @@ class CasadiConfig:
         horizon_steps: T, 10 Hz steps of the trajectory (must match the proposal's).
         substeps: 0.1 s Euler steps per shooting interval (nlp_dt_s = 0.1 * substeps).
         max_agents: agents in the NLP (nearest to the proposal; fewer are padded as invalid).
-        esdf_stride: keep every n-th ESDF grid value as a spline control point (0.5 m at the
-            default 0.25 m grid: 4x fewer parameters).
+        esdf_resolution_m: target spacing of the ESDF spline control points in the NLP [m]
+            (every n-th grid value is kept, n = round(this / grid resolution) >= 1); the
+            numpy objective that accepts the result uses the full grid.
+        min_improvement: the solution replaces the proposal only if it lowers the numpy
+            objective by more than this fraction (and 1e-9 absolute): no change for no gain.
         max_jerk_mps3: bound on |da/dt| between consecutive controls [m/s^3].
         proposal_weight: weight of the mean squared distance to the proposal [1/m^2].
         max_iter: IPOPT iteration limit.
@@ -65,7 +69,8 @@ class CasadiConfig:
     horizon_steps: int = 80
     substeps: int = 2
     max_agents: int = 10
-    esdf_stride: int = 2
+    esdf_resolution_m: float = 1.0
+    min_improvement: float = 1e-6
     max_jerk_mps3: float = 8.0
     proposal_weight: float = 1e-4
     max_iter: int = 80
@@ -83,11 +88,9 @@ class CasadiConfig:
         if self.substeps < 1 or self.horizon_steps < 1 or self.horizon_steps % self.substeps:
             raise ValueError(f"CasadiConfig: horizon_steps={self.horizon_steps} must be a positive "
                              f"multiple of substeps={self.substeps}")
-        if self.esdf_stride < 1:
-            raise ValueError(f"CasadiConfig.esdf_stride must be >= 1, got {self.esdf_stride}")
         if self.max_agents < 1:
             raise ValueError(f"CasadiConfig.max_agents must be >= 1, got {self.max_agents}")
-        for name in ("max_jerk_mps3", "max_wall_time_s", "tol"):
+        for name in ("max_jerk_mps3", "max_wall_time_s", "tol", "esdf_resolution_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"CasadiConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.proposal_weight < 0 or self.max_iter < 1:
@@ -176,23 +179,23 @@ class CasadiRefiner:
                              f"got shape {proposal.shape}")
         if state0.shape != (4,) or not np.all(np.isfinite(state0)):
             raise ValueError("CasadiRefiner: context.ego_state0 must be a finite [4] array")
-        vehicle = context.vehicle
+        vehicle, scorer = context.vehicle, None
         try:
             _check_agents(context, proposal.shape[0])
-            reward_fn = _reward_fn(objectives, context)
+            scorer = _Scorer(objectives, context)
             grid = (tuple(np.shape(context.esdf.values)), float(context.esdf.resolution_m))
             nlp = self._get_nlp(objectives, vehicle, proposal.shape[0], grid)
             wall = self.config.max_wall_time_s
             if budget is not None and budget.deadline_s is not None:
-                # leave room for the set-up and the final rollout/compare (about 10 ms)
-                wall = max(min(wall, budget.deadline_s - 0.015), 1e-3)
+                # the rest of the deadline after the set-up, less a reserve for scoring
+                spent = time.perf_counter() - t_start
+                wall = max(min(wall, budget.deadline_s - spent - _SCORING_RESERVE_S), 1e-3)
             opti = _opti_with_limit(nlp, self.config, wall)
             result = _solve(opti, nlp, state0, proposal, context, self.config)
         except Exception as exc:  # noqa: BLE001 -- never raise into the planning loop
-            return _fallback(proposal, state0, vehicle, objectives, context, t_start,
+            return _fallback(proposal, state0, vehicle, scorer, t_start,
                              f"CasadiRefiner failed before/while solving: {exc!r}")
-        return _finish(result, proposal, state0, vehicle, reward_fn, objectives, context,
-                       t_start, self.config)
+        return _finish(result, proposal, state0, vehicle, scorer, t_start, self.config)
 
 
 # ----------------------------------------------------------------------------- NLP building
@@ -208,7 +211,8 @@ def _build_nlp(objectives, vehicle, horizon: int, esdf: tuple, cfg: CasadiConfig
     x, u = opti.variable(4, n + 1), opti.variable(2, n)
     p_state0, p_prop = opti.parameter(4), opti.parameter(horizon, 2)
     cctx = casadi_context(opti, _template_context(vehicle, horizon, cfg.max_agents, esdf),
-                          max_agents=cfg.max_agents, esdf_stride=cfg.esdf_stride)
+                          max_agents=cfg.max_agents,
+                          esdf_stride=max(1, round(cfg.esdf_resolution_m / esdf[1])))
 
     # initial node = current state converted to the rear axle
     opti.subject_to(x[0, 0] == p_state0[0] - off * ca.cos(p_state0[2]))
@@ -388,60 +392,68 @@ def _far_boxes(proposal, boxes):
 
 
 # ----------------------------------------------------------------------------- results
-def _reward_fn(objectives, context):
-    from diffusearch.objectives import mcts_reward
+class _Scorer:
+    """The shared numpy objective of one planning context (its torch mirror built once)."""
 
-    return mcts_reward(objectives, context)
+    def __init__(self, objectives, context):
+        from diffusearch.objectives import breakdown, mcts_reward, torch_context
+
+        self._objs, self._tctx = objectives, torch_context(context)
+        self._reward = mcts_reward(objectives, self._tctx, compile=False)
+        self._breakdown = breakdown
+
+    def costs(self, trajs: np.ndarray) -> np.ndarray:
+        """[B] objective values (>= 0) of trajectories [B, T, 4]."""
+        return -np.asarray(self._reward(np.asarray(trajs, np.float64)), np.float64).reshape(-1)
+
+    def breakdown(self, traj: np.ndarray) -> dict[str, float]:
+        bd = self._breakdown(self._objs, self._tctx, np.asarray(traj, np.float64)[None])
+        return {k: float(np.asarray(v).reshape(-1)[0]) for k, v in bd.items()}
 
 
-def _cost(reward_fn, traj: np.ndarray) -> float:
-    """Numpy objective value (>= 0) of one trajectory [T, 4]."""
-    return float(-np.asarray(reward_fn(traj[None]), np.float64).reshape(-1)[0])
-
-
-def _finish(result: _Solved, proposal, state0, vehicle, reward_fn, objectives, context,
-            t_start: float, cfg: CasadiConfig) -> Refinement:
-    """Roll the solution out exactly, keep the proposal if it is better, fill ``info``."""
+def _finish(result: _Solved, proposal, state0, vehicle, scorer: _Scorer, t_start: float,
+            cfg: CasadiConfig) -> Refinement:
+    """Roll the solution out exactly, keep the proposal unless it improves, fill ``info``."""
     actions = result.actions
     traj = rollout(state0[None], actions[None], vehicle)[0]
-    cost_ref = _cost(reward_fn, traj) if np.all(np.isfinite(traj)) else np.inf
-    cost_prop = _cost(reward_fn, proposal)
-    kept = not cost_ref <= cost_prop
+    if np.all(np.isfinite(traj)):
+        cost_ref, cost_prop = (float(c) for c in scorer.costs(np.stack([traj, proposal])))
+    else:
+        cost_ref, cost_prop = np.inf, float(scorer.costs(proposal[None])[0])
+    kept = not cost_ref < cost_prop - max(1e-9, cfg.min_improvement * cost_prop)
     message = f"ipopt: {result.status} after {result.iterations} iterations"
     if kept:
         traj = proposal.copy()
         actions = actions_from_trajectory(state0[None], proposal[None], vehicle)[0]
-        message += f"; solution cost {cost_ref:.4g} > proposal {cost_prop:.4g}: kept the proposal"
-    return _refinement(traj, actions, objectives, context, t_start, failed=not result.success,
+        message += (f"; solution cost {cost_ref:.4g} is no improvement on the proposal's "
+                    f"{cost_prop:.4g}: kept the proposal")
+    return _refinement(traj, actions, scorer, t_start, failed=not result.success,
                        message=message, status=result.status, iterations=result.iterations,
                        kept_proposal=kept, cost=min(cost_ref, cost_prop))
 
 
-def _fallback(proposal, state0, vehicle, objectives, context, t_start, message) -> Refinement:
+def _fallback(proposal, state0, vehicle, scorer, t_start, message) -> Refinement:
     """The proposal, flagged as failed (used when the solve itself could not run)."""
     try:
         actions = actions_from_trajectory(state0[None], proposal[None], vehicle)[0]
     except Exception:  # noqa: BLE001
         actions = np.zeros((proposal.shape[0], 2))
-    return _refinement(proposal.copy(), actions, objectives, context, t_start, failed=True,
-                       message=message, status="exception", iterations=0, kept_proposal=True,
-                       cost=None)
+    return _refinement(proposal.copy(), actions, scorer, t_start, failed=True, message=message,
+                       status="exception", iterations=0, kept_proposal=True, cost=None)
 
 
-def _refinement(traj, actions, objectives, context, t_start, *, failed, message, status,
+def _refinement(traj, actions, scorer: _Scorer | None, t_start, *, failed, message, status,
                 iterations, kept_proposal, cost) -> Refinement:
     info: dict = {"failed": bool(failed), "message": message, "status": status,
                   "iterations": int(iterations), "kept_proposal": bool(kept_proposal),
                   "emergency_brake": False}
-    try:
-        from diffusearch.objectives import breakdown
-
-        bd = breakdown(objectives, context, traj[None])
-        info["breakdown"] = {k: float(np.asarray(v).reshape(-1)[0]) for k, v in bd.items()}
-        if cost is None:
-            cost = _cost(_reward_fn(objectives, context), traj)
-    except Exception as exc:  # noqa: BLE001
-        info["message"] += f"; scoring failed: {exc!r}"
+    if scorer is not None:
+        try:
+            info["breakdown"] = scorer.breakdown(traj)
+            if cost is None:
+                cost = float(scorer.costs(traj[None])[0])
+        except Exception as exc:  # noqa: BLE001
+            info["message"] += f"; scoring failed: {exc!r}"
     info["reward"] = -float(cost) if cost is not None else float("nan")
     info["time_s"] = time.perf_counter() - t_start
     return Refinement(trajectory=np.asarray(traj, np.float64),
