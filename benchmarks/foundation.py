@@ -54,23 +54,23 @@ def main() -> None:
     s = make_scenario("curve", 0)
     plan, _ = s.expert(80)
     speed = []
-    for b in (1, 64, 256):
+    for b, steps in ((1, 1), (1, 80), (64, 80), (256, 80)):
         x0 = np.repeat(s.ego_state[None], b, 0)
         pl = np.repeat(plan[None], b, 0)
         ts = []
-        for _ in range(5):
+        for _ in range(9):
             t0 = time.perf_counter()
-            track(x0, pl, s.vehicle)
+            track(x0, pl, s.vehicle, steps=steps)
             ts.append(time.perf_counter() - t0)
-        speed.append((b, np.median(ts)))
+        speed.append((b, steps, np.median(ts)))
     date = subprocess.run(["date", "-u"], capture_output=True, text=True).stdout.strip()
     lines = [f"Measured {date} on {platform.node() or 'host'} (2-core KVM Xeon, 24 GB, no GPU) with "
              f"`python benchmarks/foundation.py --seeds {args.seeds}`.", "",
              f"| kind | round trip median [m] | round trip max [m] | tracker median [m] | tracker max [m] | make_scenario median [s] |",
              "|---|---|---|---|---|---|"]
     lines += [f"| {r[0]} | {r[1]:.4f} | {r[2]:.4f} | {r[3]:.3f} | {r[4]:.3f} | {r[5]:.2f} |" for r in rows]
-    lines += ["", "| track() batch B (80 steps) | median time [ms] |", "|---|---|"]
-    lines += [f"| {b} | {1e3 * t:.1f} |" for b, t in speed]
+    lines += ["", "| track(): batch B | steps | median time [ms] |", "|---|---|---|"]
+    lines += [f"| {b} | {n} | {1e3 * t:.2f} |" for b, n, t in speed]
     text = "\n".join(lines)
     print(text)
     if args.markdown:
