@@ -33,12 +33,15 @@ class MCTSConfig:
         c_puct: PUCT exploration constant (Q min-max normalised to [0, 1]).
         prior_sigma_accel_mps2, prior_sigma_steer_rad: std of the Gaussian prior around the grid
             action closest to the proposal's action at each depth.
-        selections_per_batch: selections per reward call (virtual loss between them).
+        selections_per_batch: selections per reward call (virtual visits between them).
         backup: value of one simulation: best ("max") or mean child reward of the expanded leaf.
+        q_normalization: min-max range of Q in PUCT: all rewards of the tree ("tree") or the
+            children of the node being expanded ("siblings").
         emergency_brake: brake if the refined plan collides with the predicted agents.
         emergency_horizon_s: horizon of that check [s].
         emergency_decel_mps2: braking deceleration (positive) [m/s^2].
         deadline_margin_s: stop this much before ``Budget.deadline_s`` (final rollout, brake check).
+        compile_reward: ``compile`` of ``objectives.mcts_reward`` (None: its default policy).
         seed: tie-break seed (the search is deterministic for a given seed).
     """
 
@@ -49,14 +52,16 @@ class MCTSConfig:
     max_steer_change_rad: float = _STEER_STEP_RAD
     max_lat_accel_mps2: float = 4.0
     c_puct: float = 1.5
-    prior_sigma_accel_mps2: float = 1.0
-    prior_sigma_steer_rad: float = 0.0075
+    prior_sigma_accel_mps2: float = 2.0
+    prior_sigma_steer_rad: float = _STEER_STEP_RAD
     selections_per_batch: int = 8
     backup: Literal["max", "mean"] = "max"
+    q_normalization: Literal["tree", "siblings"] = "siblings"
     emergency_brake: bool = True
     emergency_horizon_s: float = 3.0
     emergency_decel_mps2: float = 6.0
     deadline_margin_s: float = 0.002
+    compile_reward: bool | None = None
     seed: int = 0
 
     def validate(self) -> None:
@@ -73,6 +78,9 @@ class MCTSConfig:
                 raise ValueError(f"MCTSConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.selections_per_batch < 1:
             raise ValueError(f"MCTSConfig.selections_per_batch must be >= 1, got {self.selections_per_batch}")
+        if self.q_normalization not in ("tree", "siblings"):
+            raise ValueError(f"MCTSConfig.q_normalization must be 'tree' or 'siblings', "
+                             f"got {self.q_normalization!r}")
         if self.backup not in ("max", "mean"):
             raise ValueError(f"MCTSConfig.backup must be 'max' or 'mean', got {self.backup!r}")
         if not self.accel_grid_mps2 or not self.steer_grid_rad:
@@ -124,7 +132,8 @@ class MCTSRefiner:
             steps_per_action=max(1, int(round(c.action_interval_s / dt_s))),
             num_simulations=budget.simulations, deadline=deadline, c_puct=c.c_puct,
             prior_sigma=(c.prior_sigma_accel_mps2, c.prior_sigma_steer_rad),
-            selections_per_batch=c.selections_per_batch, backup=c.backup, vehicle=vehicle,
+            selections_per_batch=c.selections_per_batch, backup=c.backup,
+            q_normalization=c.q_normalization, vehicle=vehicle,
             dt_s=dt_s, seed=c.seed)
 
     def refine(self, prediction: Prediction, context: PlanningContext, objectives,
@@ -140,7 +149,7 @@ class MCTSRefiner:
 
         t0 = time.perf_counter()
         c = self.config
-        reward_fn = obj.mcts_reward(objectives, context)
+        reward_fn = obj.mcts_reward(objectives, context, compile=c.compile_reward)
         res = self.search(context.ego_state0, prediction.ego, reward_fn, context.vehicle, budget,
                           context.dt_s, t0)
         traj, acts, braked = res.trajectory, res.actions, False

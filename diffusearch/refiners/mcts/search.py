@@ -3,7 +3,7 @@
 One *simulation* = selection (PUCT from the root to an unexpanded node) -> expansion (all
 feasible children) -> simulation (each child's full-horizon trajectory by the kinematic bicycle,
 scored with the reward) -> backup of one value along the path (``eq:mcts_backup``). Several
-selections are collected per reward call with a virtual loss (``selections_per_batch``) so the
+selections are collected per reward call with virtual visits (``selections_per_batch``) so the
 children of all their leaves are scored as ONE batch.
 
 Completion (how every evaluated trajectory covers the full horizon): a node at depth ``d`` fixes
@@ -16,8 +16,11 @@ Details that the paper leaves open (and are documented in docs/MCTS.md):
   it is the running mean of eq:mcts_backup.
 * The value backed up by a simulation is the best (``backup="max"``) or mean reward of the
   expanded leaf's children (a terminal leaf backs up its own reward).
-* Q is min-max normalised with the smallest/largest reward evaluated so far, so ``c_puct`` is
-  scale free: argmax((Q - r_min) / (r_max - r_min) + c U) = argmax(Q + c (r_max - r_min) U).
+* Q is min-max normalised so ``c_puct`` is scale free. Default ("siblings"): over the children
+  of the node being selected from, because one colliding branch (reward ~ -1e4) would otherwise
+  squash every other difference in the tree to ~0 and leave the prior in charge. Option "tree":
+  over all rewards evaluated so far, argmax((Q - r_min) / (r_max - r_min) + c U) =
+  argmax(Q + c (r_max - r_min) U).
 * The root is expanded before the first simulation, so the root's children's visits sum to
   the number of simulations.
 """
@@ -179,16 +182,25 @@ class _Search:
 
     # ------------------------------------------------------------------ selection
     def select(self, c_puct_scaled: float) -> list[int]:
-        """PUCT descent from the root to an unexpanded (or terminal) node; returns the path."""
+        """PUCT descent from the root to an unexpanded (or terminal) node; returns the path.
+
+        ``c_puct_scaled`` is c_puct * (r_max - r_min) for tree-wide normalisation (Q is then
+        used unnormalised, which is the same argmax), or c_puct for sibling normalisation.
+        """
         tr = self.tree
         cs, cc, q, prior, visits, cvis = (tr.child_start, tr.child_count, tr.q, tr.prior,
                                           tr.visits, tr.child_visits)
+        siblings = self.q_normalization == "siblings"
         node, path = 0, [0]
         s = int(cs[0])
         while s >= 0:  # sequential axis: tree depth; children are one vector op
             e = s + int(cc[node])
+            qs = q[s:e]
             u = (c_puct_scaled * np.sqrt(cvis[node])) * prior[s:e] / (1.0 + visits[s:e])
-            node = s + int(np.argmax(q[s:e] + u))
+            if siblings:  # min-max over the children of this node
+                lo, hi = qs.min(), qs.max()
+                qs = (qs - lo) / (hi - lo) if hi > lo else 0.0 * qs
+            node = s + int(np.argmax(qs + u))
             path.append(node)
             s = int(cs[node])
         return path
@@ -198,7 +210,8 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
            grid: ActionGrid, *, steps_per_action: int = 5, num_simulations: int | None = 256,
            deadline: float | None = None, c_puct: float = 1.5,
            prior_sigma: tuple[float, float] = (1.0, 0.0075), selections_per_batch: int = 8,
-           backup: Literal["max", "mean"] = "max", vehicle: VehicleParams = VehicleParams(),
+           backup: Literal["max", "mean"] = "max",
+           q_normalization: Literal["tree", "siblings"] = "siblings", vehicle: VehicleParams = VehicleParams(),
            dt_s: float = DT_S, seed: int = 0) -> SearchResult:
     """Run the MCTS refinement around a proposal.
 
@@ -213,8 +226,11 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
         deadline: absolute ``time.perf_counter()`` time to stop by (anytime), or None.
         c_puct: exploration constant on min-max normalised Q.
         prior_sigma: (acceleration [m/s^2], steering [rad]) std of the Gaussian prior.
-        selections_per_batch: selections per reward call (virtual loss between them).
+        selections_per_batch: selections per reward call (virtual visits between them: a
+            selected path counts as visited at its current Q until its value is backed up).
         backup: value of a simulation: "max" or "mean" reward of the new children.
+        q_normalization: min-max normalise Q over all rewards in the tree ("tree") or over
+            the children of each node ("siblings").
         seed: seeds the tie-break jitter of the priors (the search is deterministic).
     Returns:
         :class:`SearchResult`.
@@ -229,24 +245,27 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
     cap = 1 + k * (1 + (limit if num_simulations is not None else 512))
     st = _Search(state0, proposal_actions, reward_fn, grid, steps_per_action, cap, prior_sigma,
                  vehicle, dt_s, seed)
-    st.backup = backup
+    st.backup, st.q_normalization = backup, q_normalization
     st.init_root()
     tr, sims, batch_s = st.tree, 0, 0.0
     while sims < limit:  # sequential axis: simulations (in batches of selections)
         now = time.perf_counter()
         if deadline is not None and now + batch_s > deadline:
             break
-        scale = c_puct * (st.r_max - st.r_min if st.r_max > st.r_min else 1.0)
-        paths, leaves, vl = [], [], st.r_min
+        tree_range = st.r_max - st.r_min if st.r_max > st.r_min else 1.0
+        scale = c_puct * (tree_range if q_normalization == "tree" else 1.0)
+        paths, leaves, held = [], [], []
         for _ in range(min(selections_per_batch, limit - sims)):
             p = np.asarray(st.select(scale))
-            # virtual loss: count the visit now with the worst reward seen, corrected at backup
+            # virtual visit: count the visit now at the node's current Q (so Q is unchanged and
+            # only the exploration bonus shrinks); the backup below replaces it by the value
+            vq = tr.q[p].copy()
             tr.visits[p] += 1
             tr.child_visits[p[:-1]] += 1
-            tr.value_sum[p] += vl
-            tr.q[p[1:]] = tr.value_sum[p[1:]] / tr.visits[p[1:]]
+            tr.value_sum[p] += vq
             paths.append(p)
             leaves.append(p[-1])
+            held.append(vq)
         leaves_a = np.asarray(leaves)
         uniq = np.unique(leaves_a)
         values = tr.init_value[uniq].copy()  # terminal leaves back up their own reward
@@ -255,7 +274,7 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
             values[np.searchsorted(uniq, grow)] = st.expand(grow)
         v = values[np.searchsorted(uniq, leaves_a)]  # [selections]
         nodes = np.concatenate(paths)
-        np.add.at(tr.value_sum, nodes, np.repeat(v - vl, [len(p) for p in paths]))
+        np.add.at(tr.value_sum, nodes, np.repeat(v, [len(p) for p in paths]) - np.concatenate(held))
         tr.q[nodes] = tr.value_sum[nodes] / tr.visits[nodes]
         sims += len(paths)
         dt = time.perf_counter() - now

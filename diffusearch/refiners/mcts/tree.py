@@ -85,10 +85,14 @@ class Tree:
         return np.arange(s, s + int(self.child_count[node])) if s >= 0 else np.zeros(0, np.int64)
 
     def principal_variation(self) -> np.ndarray:
-        """Nodes from the root following the most-visited child (ties: higher Q) to a leaf."""
+        """Nodes from the root following the most-visited child to a leaf.
+
+        Ties (frequent deep in the tree, where counts are small) go to the higher Q, then to the
+        higher prior (the proposal's action), so an indifferent search keeps the proposal.
+        """
         nodes = [0]
         while self.child_start[nodes[-1]] >= 0:  # sequential axis: tree depth
             c = self.children(nodes[-1])
-            best = np.lexsort((-self.q[c], -self.visits[c]))[0]
+            best = np.lexsort((-self.prior[c], -self.q[c], -self.visits[c]))[0]
             nodes.append(int(c[best]))
         return np.asarray(nodes)
