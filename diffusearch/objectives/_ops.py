@@ -10,18 +10,28 @@ FOOTPRINT_UNITS = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5],
 FAR_M = 1.0e5  # where invalid agents are parked (local frame) so that they never count
 
 
-def psi1_torch(x):
-    """Psi(x) - 1 = e^x - x - 1 (>= 0, = 0 and flat at 0), precise near 0."""
-    import torch
+PSI_LINEAR_FROM = 10.0  # Psi' continues linearly (C1) beyond this argument: finite in float32
 
-    return torch.expm1(x) - x
+
+def psi1_torch(x):
+    """Psi(x) - 1 = e^x - x - 1 for x >= 0 (= 0 and flat at 0, precise near 0), continued
+    linearly with slope e^10 - 1 beyond x = 10 so that far-off trajectories stay finite."""
+    import math
+
+    xm = PSI_LINEAR_FROM
+    xc = x.clamp_max(xm)
+    return (xc.expm1() - xc) + (math.expm1(xm)) * (x - xm).clamp_min(0.0)
 
 
 def psi1_casadi(x):
     """CasADi twin of :func:`psi1_torch`."""
+    import math
+
     import casadi as ca
 
-    return ca.expm1(x) - x
+    xm = PSI_LINEAR_FROM
+    xc = ca.fmin(x, xm)
+    return ca.expm1(xc) - xc + math.expm1(xm) * ca.fmax(x - xm, 0.0)
 
 
 def with_current(ego, state0):
@@ -43,30 +53,36 @@ def footprint_points_torch(ego, size):
     return torch.stack([x, y], dim=-1)
 
 
-def esdf_lookup_torch(values, origin, inv_res, xy):
+def esdf_corners(values):
+    """[H, W] grid -> [H * W, 4] (v[i,j], v[i,j+1], v[i+1,j], v[i+1,j+1]) for one-gather lookups
+    (last row/column repeated; the lookup never reads past them)."""
+    import torch
+
+    v = torch.cat([values, values[-1:]], 0)
+    v = torch.cat([v, v[:, -1:]], 1)
+    return torch.stack([v[:-1, :-1], v[:-1, 1:], v[1:, :-1], v[1:, 1:]], -1).reshape(-1, 4)
+
+
+def esdf_lookup_torch(quad, shape, origin, inv_res, xy):
     """Bilinear lookup (as :meth:`EsdfGrid.lookup`, clamped at the border), differentiable.
 
     Args:
-        values: [H, W] signed distance [m]; origin: [2] position of values[0, 0];
-        inv_res: [] 1 / resolution; xy: [..., 2] query points (same frame as origin).
+        quad: [H * W, 4] from :func:`esdf_corners`; shape: (H, W);
+        origin: [2] position of values[0, 0]; inv_res: [] 1 / resolution;
+        xy: [..., 2] query points (same frame as origin).
     Returns:
         [...] signed distance [m].
     """
-    import torch
-
-    h, w = values.shape
+    h, w = shape
     g = (xy - origin) * inv_res
     gx = g[..., 0].clamp(0.0, w - 1.000001)
     gy = g[..., 1].clamp(0.0, h - 1.000001)
     j0 = gx.detach().floor()
     i0 = gy.detach().floor()
     fx, fy = gx - j0, gy - i0
-    j0, i0 = j0.long(), i0.long()
-    flat = values.reshape(-1)
-    k = i0 * w + j0
-    v00, v01 = flat[k], flat[k + 1]
-    v10, v11 = flat[k + w], flat[k + w + 1]
-    return (1 - fy) * ((1 - fx) * v00 + fx * v01) + fy * ((1 - fx) * v10 + fx * v11)
+    q = quad[(i0 * w + j0).long()]  # [..., 4]
+    return ((1 - fy) * ((1 - fx) * q[..., 0] + fx * q[..., 1])
+            + fy * ((1 - fx) * q[..., 2] + fx * q[..., 3]))
 
 
 def smooth_max_casadi(terms, k: float):

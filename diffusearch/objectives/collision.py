@@ -1,8 +1,10 @@
 """Collision objective (paper eq:guidance_collision).
 
 For every valid agent M and step tau, D = exact signed distance between the ego box and the
-agent box (:func:`diffusearch.geometry.box_signed_distance_torch`: Euclidean gap when separated,
-minus the SAT penetration depth when overlapping). With u = max(1 - D / r, 0)::
+agent box (the definition of :func:`diffusearch.geometry.box_signed_distance_torch`: Euclidean
+gap when separated, minus the SAT penetration depth when overlapping; computed by the equivalent
+closed-form :func:`box_signed_distance_fast`, only for pairs a bounding-circle test cannot rule
+out of the sensitivity radius). With u = max(1 - D / r, 0)::
 
     O = sum_{0<D<r} Psi'(g u) / (#{0<D<r} + eps)  +  sum_{D<=0} Psi'(g u) / (#{D<=0} + eps)
 
@@ -10,7 +12,7 @@ Deviations from the paper's literal equation, for a cost that is >= 0 and exactl
 is within the sensitivity radius:
 
 * Psi'(x) = Psi(x) - 1 = e^x - x - 1 (the paper's Psi(0) = 1 would make an ideal trajectory
-  cost 2);
+  cost 2), continued linearly (C1) beyond x = 10 so that float32 never overflows;
 * the first normaliser counts only pairs inside the radius (0 < D < r) rather than every pair
   with D > 0, so far-away agents do not dilute the penalty; touching (D = 0) counts as overlap;
 * ``g`` (``CollisionParams.gain``) is the paper's w_collision *inside* Psi; the outer weight of
@@ -43,15 +45,13 @@ class CollisionParams(ObjectiveParams):
             raise ValueError("CollisionParams: radius_m, gain and eps must be > 0")
 
 
-def signed_distances(ego, tctx):
-    """Ego-vs-agent signed distance ``[B, M, T]`` [m] and validity ``[B|1, M, T]`` (torch)."""
+def _boxes(ego, tctx):
+    """Ego boxes ``[B, T, 5]``, agents ``[B|1, M, T, 5]`` (invalid parked far) and validity."""
     import torch
-
-    from diffusearch.geometry import box_signed_distance_torch
 
     b, t = ego.shape[0], ego.shape[1]
     size = tctx.ego_size.to(ego.dtype).expand(b, t, 2)
-    ego_boxes = torch.cat([ego[..., :3], size], dim=-1)[:, None]  # [B, 1, T, 5]
+    ego_boxes = torch.cat([ego[..., :3], size], dim=-1)
     agents = tctx.agent_boxes[..., :t, :].to(ego.dtype)  # [M, T, 5] or [B, M, T, 5]
     valid = tctx.agent_valid[..., :t]
     if agents.shape[-2] < t:
@@ -61,19 +61,97 @@ def signed_distances(ego, tctx):
     agents = torch.where(valid[..., None], agents, far)
     if agents.dim() == 3:
         agents, valid = agents[None], valid[None]
-    return box_signed_distance_torch(ego_boxes, agents), valid
+    return ego_boxes, agents, valid
+
+
+def signed_distances(ego, tctx):
+    """Dense ego-vs-agent signed distance ``[B, M, T]`` [m] and validity ``[B|1, M, T]``."""
+    from diffusearch.geometry import box_signed_distance_torch
+
+    ego_boxes, agents, valid = _boxes(ego, tctx)
+    return box_signed_distance_torch(ego_boxes[:, None], agents), valid
+
+
+def box_signed_distance_fast(a, b):
+    """Exact signed distance of oriented boxes ``[..., 5]`` (broadcasting) -> ``[...]`` (torch).
+
+    Same definition as :func:`diffusearch.geometry.box_signed_distance_torch` (Euclidean gap when
+    separated, minus the SAT penetration depth otherwise; parity tested), with ~5x fewer
+    operations: the OBB separating-axis test in closed form, and for separated boxes the minimum
+    of the 8 corner-to-box distances (two disjoint convex polygons are closest at a vertex).
+    """
+    import torch
+
+    ca, sa = torch.cos(a[..., 2]), torch.sin(a[..., 2])
+    cb, sb = torch.cos(b[..., 2]), torch.sin(b[..., 2])
+    hla, hwa, hlb, hwb = 0.5 * a[..., 3], 0.5 * a[..., 4], 0.5 * b[..., 3], 0.5 * b[..., 4]
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    cosd, sind = ca * cb + sa * sb, ca * sb - sa * cb  # cos / sin of (heading_b - heading_a)
+    ac, as_ = cosd.abs(), sind.abs()
+    ua, va = dx * ca + dy * sa, -dx * sa + dy * ca  # centre of b in a's frame
+    ub, vb = -(dx * cb + dy * sb), dx * sb - dy * cb  # centre of a in b's frame
+    def overlap(h, p, d):  # intersection length of the intervals [-h, h] and [d - p, d + p]
+        return torch.minimum(h, d + p) - torch.maximum(-h, d - p)
+
+    ov = torch.minimum(
+        torch.minimum(overlap(hla, hlb * ac + hwb * as_, ua), overlap(hwa, hlb * as_ + hwb * ac, va)),
+        torch.minimum(overlap(hlb, hla * ac + hwa * as_, ub), overlap(hwb, hla * as_ + hwa * ac, vb)))
+    s1 = a.new_tensor([1.0, -1.0, -1.0, 1.0])
+    s2 = a.new_tensor([1.0, 1.0, -1.0, -1.0])
+    # corners of b in a's frame and of a in b's frame: [..., 4]
+    bu = ua[..., None] + (hlb * cosd)[..., None] * s1 - (hwb * sind)[..., None] * s2
+    bv = va[..., None] + (hlb * sind)[..., None] * s1 + (hwb * cosd)[..., None] * s2
+    au = ub[..., None] + (hla * cosd)[..., None] * s1 + (hwa * sind)[..., None] * s2
+    av = vb[..., None] - (hla * sind)[..., None] * s1 + (hwa * cosd)[..., None] * s2
+    d_b = ((bu.abs() - hla[..., None]).clamp_min(0).square()
+           + (bv.abs() - hwa[..., None]).clamp_min(0).square())
+    d_a = ((au.abs() - hlb[..., None]).clamp_min(0).square()
+           + (av.abs() - hwb[..., None]).clamp_min(0).square())
+    dist = torch.minimum(d_b.amin(-1), d_a.amin(-1)).clamp_min(1e-18).sqrt()
+    return torch.where(ov < 0, dist, -ov)
+
+
+def near_pairs(ego, tctx, radius_m: float):
+    """Candidate (batch, agent, step) pairs and their exact signed distance ``d`` [N] [m].
+
+    Every valid pair with D < ``radius_m`` is among the candidates: pairs whose centres are
+    farther apart than ``radius_m`` + both half-diagonals cannot be within the radius (D >= centre
+    distance - half-diagonals), so the exact distance runs only on the rest (differentiable).
+    Returns (bi, mi, ti, d), index tensors [N] and distances [N].
+    """
+    import torch
+
+    ego_boxes, agents, valid = _boxes(ego, tctx)
+    with torch.no_grad():  # the candidate mask needs no gradient
+        reach = (radius_m + 0.5 * torch.hypot(agents[..., 3], agents[..., 4])
+                 + 0.5 * torch.hypot(tctx.ego_size[0], tctx.ego_size[1]).to(ego.dtype))
+        dx = ego_boxes[:, None, :, 0] - agents[..., 0]  # [B, M, T]
+        dy = ego_boxes[:, None, :, 1] - agents[..., 1]
+        cand = valid & (dx * dx + dy * dy < reach * reach)
+    bi, mi, ti = cand.nonzero(as_tuple=True)
+    d = box_signed_distance_fast(ego_boxes[bi, ti],
+                                 agents[bi if agents.shape[0] > 1 else 0 * bi, mi, ti])
+    return bi, mi, ti, d
+
+
+def near_signed_distances(ego, tctx, radius_m: float):
+    """Dense ``[B, M, T]`` version of :func:`near_pairs` (exact where < radius, else >= radius)."""
+    bi, mi, ti, d = near_pairs(ego, tctx, radius_m)
+    _, agents, valid = _boxes(ego, tctx)
+    full = ego.new_full((ego.shape[0], agents.shape[1], ego.shape[1]), 2.0 * radius_m + 1.0)
+    return full.index_put((bi, mi, ti), d), valid
 
 
 @objective("collision", weight=100.0, params=CollisionParams, casadi_rtol=1.0)
 def collision(ego, tctx, p: CollisionParams):
     """Proximity/overlap penalty against valid agents (eq:guidance_collision) -> [B] >= 0."""
-    d, valid = signed_distances(ego, tctx)  # [B, M, T]
+    bi, _, _, d = near_pairs(ego, tctx, p.radius_m)  # only these pairs can have D < r
     phi = psi1_torch(p.gain * (1.0 - d / p.radius_m).clamp_min(0.0))
-    near = valid & (d > 0) & (d < p.radius_m)
-    hit = valid & (d <= 0)
-    zero = phi.new_zeros(())
-    near_cost = phi.where(near, zero).sum((-1, -2)) / (near.sum((-1, -2)) + p.eps)
-    hit_cost = phi.where(hit, zero).sum((-1, -2)) / (hit.sum((-1, -2)) + p.eps)
+    near = ((d > 0) & (d < p.radius_m)).to(d.dtype)
+    hit = (d <= 0).to(d.dtype)
+    z = ego.new_zeros(ego.shape[0])
+    near_cost = z.index_add(0, bi, phi * near) / (z.index_add(0, bi, near) + p.eps)
+    hit_cost = z.index_add(0, bi, phi * hit) / (z.index_add(0, bi, hit) + p.eps)
     return near_cost + hit_cost
 
 

@@ -180,7 +180,9 @@ def mcts_reward(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, *,
     w = _weights(objs, tctx.ego_state0)
 
     def reward(ego) -> np.ndarray:
-        with torch.inference_mode():
+        # no_grad rather than inference_mode: dynamo's guards on numpy constants converted inside
+        # geometry (torch.as_tensor(_CORNER_SIGNS)) fail under inference_mode (torch 2.13)
+        with torch.no_grad():
             e = _check_input(objs, torch.as_tensor(ego), "mcts_reward")
             local = _to_local(e, tctx)
             fn = None

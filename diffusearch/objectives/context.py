@@ -145,6 +145,7 @@ class TorchContext:
         agent_boxes: [M, T, 5] or [B, M, T, 5] agent boxes, local frame.
         agent_valid: [M, T] or [B, M, T] bool.
         esdf_values: [H, W] signed distance [m] (negative inside the drivable area).
+        esdf_quad: [H * W, 4] the four bilinear neighbours of each cell (one gather per lookup).
         esdf_origin: [2] local position of ``esdf_values[0, 0]`` [m].
         esdf_inv_res: [] 1 / resolution [1/m].
         speed_limit_mps: [] speed limit [m/s].
@@ -159,6 +160,7 @@ class TorchContext:
     agent_boxes: "object"
     agent_valid: "object"
     esdf_values: "object"
+    esdf_quad: "object"
     esdf_origin: "object"
     esdf_inv_res: "object"
     speed_limit_mps: "object"
@@ -199,11 +201,14 @@ def torch_context(ctx: PlanningContext, dtype=None, device=None) -> TorchContext
     boxes[~valid] = 0.0
     s0 = np.asarray(ctx.ego_state0, np.float64).copy()
     s0[:2] -= o
+    from diffusearch.objectives._ops import esdf_corners
+
     g: EsdfGrid = ctx.esdf
+    values = t(g.values)
     return TorchContext(
         origin_xy=o, ego_state0=t(s0), ego_size=t([ctx.vehicle.length_m, ctx.vehicle.width_m]),
         agent_boxes=t(boxes), agent_valid=torch.as_tensor(valid, device=device),
-        esdf_values=t(g.values), esdf_origin=t(np.asarray(g.origin_xy, np.float64) - o),
+        esdf_values=values, esdf_quad=esdf_corners(values), esdf_origin=t(np.asarray(g.origin_xy, np.float64) - o),
         esdf_inv_res=t(1.0 / g.resolution_m), speed_limit_mps=t(ctx.speed_limit_mps),
         route_centerline=t(np.asarray(ctx.route_centerline, np.float64) - o),
         dt_s=float(ctx.dt_s), source=ctx)

@@ -5,6 +5,7 @@ the signed distance to the drivable-area boundary (negative inside; bilinear loo
 ``ctx.esdf``, clamped at the grid border)::
 
     O = sum_tau Psi'(g C_tau) / (#{C_tau > 0} + eps),    Psi'(x) = e^x - x - 1
+                                                         (linear, C1, beyond x = 10)
 
 Deviations from the paper: Psi' = Psi - 1 so that a trajectory inside the area costs exactly 0;
 the footprint (not only the centre) is tested; ``g`` (``DrivableParams.gain``) is the paper's
@@ -40,8 +41,8 @@ class DrivableParams(ObjectiveParams):
 def violation(ego, tctx):
     """C_tau ``[B, T]`` [m]: worst footprint distance outside the drivable area (>= 0)."""
     pts = footprint_points_torch(ego, tctx.ego_size)  # [B, T, 8, 2]
-    sd = esdf_lookup_torch(tctx.esdf_values.to(ego.dtype), tctx.esdf_origin.to(ego.dtype),
-                           tctx.esdf_inv_res.to(ego.dtype), pts)
+    sd = esdf_lookup_torch(tctx.esdf_quad.to(ego.dtype), tuple(tctx.esdf_values.shape),
+                           tctx.esdf_origin.to(ego.dtype), tctx.esdf_inv_res.to(ego.dtype), pts)
     return sd.amax(-1).clamp_min(0.0)
 
 
