@@ -77,8 +77,12 @@ def test_expert_is_collision_free_and_on_the_road(kind, seed):
 @pytest.mark.parametrize("kind", sorted(CV_COLLIDES))
 @pytest.mark.parametrize("seed", SEEDS)
 def test_constant_velocity_collides(kind, seed):
-    """The 'stress' kinds: driving on at constant velocity hits an agent within 8 s (fcl)."""
-    assert checks.cv_first_collision(_scene(kind, seed)) >= 0
+    """The 'stress' kinds: driving on at constant velocity hits an agent within 8 s (fcl),
+    while braking in lane at some constant 2..8 m/s^2 (within the vehicle limit) does not."""
+    s = _scene(kind, seed)
+    assert checks.cv_first_collision(s) >= 0
+    safe = checks.safe_braking_decels(s)
+    assert [d for d in safe if 2.0 <= d <= s.vehicle.max_decel_mps2], safe
 
 
 @pytest.mark.parametrize("seed", SEEDS)

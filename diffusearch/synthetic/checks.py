@@ -79,3 +79,30 @@ def cv_first_collision(scene: Scene, steps: int = HORIZON_STEPS) -> int:
         [scene.vehicle.length_m, scene.vehicle.width_m], (steps, 2))], -1)
     fut = scene.agents_future(steps)
     return fcl_first_collision(ego, fut.boxes(), fut.valid)
+
+
+def braking_future(scene: Scene, decel_mps2: float, steps: int = HORIZON_STEPS) -> np.ndarray:
+    """[steps, 4] ego states braking at a constant ``decel_mps2`` along the current heading."""
+    x, y, h, v = scene.ego_state
+    t = scene.dt_s * np.arange(1, steps + 1)
+    t_stop = v / decel_mps2
+    tt = np.minimum(t, t_stop)
+    dist = v * tt - 0.5 * decel_mps2 * tt ** 2
+    speed = np.maximum(v - decel_mps2 * t, 0.0)
+    return np.stack([x + dist * np.cos(h), y + dist * np.sin(h), np.full_like(t, h), speed], -1)
+
+
+def safe_braking_decels(scene: Scene, decels=(1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0),
+                        steps: int = HORIZON_STEPS) -> list[float]:
+    """Constant decelerations [m/s^2] (within the vehicle's limit) whose straight braking
+    future is collision-free against the agents' recorded futures (exact, python-fcl)."""
+    fut = scene.agents_future(steps)
+    size = np.broadcast_to([scene.vehicle.length_m, scene.vehicle.width_m], (steps, 2))
+    out = []
+    for d in decels:
+        if d > scene.vehicle.max_decel_mps2:
+            continue
+        ego = np.concatenate([braking_future(scene, d, steps)[:, :3], size], -1)
+        if fcl_first_collision(ego, fut.boxes(), fut.valid) < 0:
+            out.append(float(d))
+    return out

@@ -36,6 +36,8 @@ KIND_NOTES: dict[str, str] = {
     "dense_lane_change": "lane change into dense traffic (density low/medium/high)",
     "curve": "curved multi-lane road; lane following is safe, CV leaves the lane",
 }
+# CV collides within 8 s, while braking in lane at some constant 2..8 m/s^2 is collision-free
+# (no follower in the ego lane: the recorded, non-reactive one would rear-end a braking ego)
 CV_COLLIDES = frozenset({"stopped_vehicle", "lead_brake", "cut_in", "pedestrian_crossing"})
 CV_SAFE = frozenset({"free_road"})
 CURRENT = HISTORY_STEPS
@@ -164,12 +166,11 @@ def _stopped_vehicle(rng, density):
     s_block = se + 2.0 * v + rng.uniform(45, 75)
     stopped = _car(rng, "road", s_block, 0.0, k * w, static=True)
     others = _lane_fill(rng, k + 1, w, 20, 700, rng.uniform(35, 55), lim * 0.9)
-    follower = [_car(rng, "road", se - rng.uniform(30, 45), v, k * w)] if rng.random() < 0.6 else []
     lc_len = max(3.0 * v, 25.0)
 
     def make(step):
         lc = None if step is None else (step, w, lc_len)
-        return [_ego_spec("road", se, v, v, d=k * w, lane_change=lc), stopped, *others, *follower]
+        return [_ego_spec("road", se, v, v, d=k * w, lane_change=lc), stopped, *others]
 
     res = _search(lay, make, range(CURRENT + 5, CURRENT + 80, 4), done_lc=True,
                   max_decel=EXPERT_MAX_DECEL["stopped_vehicle"])
@@ -193,8 +194,6 @@ def _lead_brake(rng, density):
     lead = _car(rng, "road", se + gap + 4.7, v, k * w, forced_accel=forced)
     lead.length = min(lead.length, 5.0)
     specs = [_ego_spec("road", se, v, v, d=k * w), lead]
-    if rng.random() < 0.6:
-        specs.append(_car(rng, "road", se - rng.uniform(25, 40), v, k * w))
     for j in range(n):
         if j != k:
             specs += _lane_fill(rng, j, w, 20, 700, rng.uniform(30, 45), lim * rng.uniform(0.8, 1.0))
@@ -313,8 +312,6 @@ def _pedestrian_crossing(rng, density):
     specs = [_ego_spec("road", se, ve, ve, stops=stop)]
     specs += _lane_fill(rng, 1, w, 20, 500, rng.uniform(30, 45), ve * 0.95, stops=stop,
                         keep_out=[(xc - 10, xc + 10)])
-    if rng.random() < 0.5:
-        specs.append(_car(rng, "road", se - rng.uniform(25, 40), ve, 0.0, stops=stop))
     res = simulate(lay.paths, specs, NUM_STEPS)
     return _Draft(lay, res, ped)
 
@@ -436,6 +433,8 @@ def scene_problems(kind: str, scene: Scene) -> list[str]:
         out.append("expert brakes too hard")
     if kind in CV_COLLIDES and checks.cv_first_collision(scene) < 0:
         out.append("constant velocity does not collide")
+    if kind in CV_COLLIDES and not [d for d in checks.safe_braking_decels(scene) if d >= 2.0]:
+        out.append("no constant in-lane braking is collision-free")
     if kind in CV_SAFE and checks.cv_first_collision(scene) >= 0:
         out.append("constant velocity collides")
     return out
