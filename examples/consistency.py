@@ -51,6 +51,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="proposal source (model falls back to constant velocity if absent)")
     p.add_argument("--figure-scenes", type=int, default=4, help="scenes drawn in the PNG")
     p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
+    p.add_argument("--markdown", default=None,
+                   help="also write the result into this markdown file, between the markers "
+                        "<!-- consistency:SECTION --> and <!-- /consistency:SECTION -->")
+    p.add_argument("--section", default="synthetic", help="marker name for --markdown")
     return p.parse_args(argv)
 
 
@@ -240,6 +244,40 @@ def draw_figure(examples: list[tuple], max_scenes: int):
     return fig
 
 
+def _machine() -> str:
+    """A short description of this computer (CPU model, cores, memory)."""
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
+        with open("/proc/meminfo") as f:
+            mem = int(next(ln.split()[1] for ln in f if ln.startswith("MemTotal"))) / 2**20
+        return f"{os.cpu_count()}-core {cpu}, {mem:.0f} GB"
+    except (OSError, StopIteration, ValueError):
+        return f"{os.cpu_count()}-core {cpu}"
+
+
+def write_markdown(path: Path, section: str, doc: dict) -> None:
+    """Replace the block between the section's markers (appended if absent) with the result."""
+    body = "\n".join([
+        f"Command: `{doc['command']}`  ",
+        f"Date: {doc['date_utc']} UTC; machine: {doc['machine']}  ",
+        f"Scenes: {doc['scenes']} from {doc['source']}; proposal: {doc['proposal']} "
+        f"(seed {doc['seed']}); MCTS budget: {doc['mcts_simulations']} simulations; "
+        f"wall time {doc['wall_s']:.0f} s",
+        "", doc["table"], ""])
+    start, end = f"<!-- consistency:{section} -->", f"<!-- /consistency:{section} -->"
+    text = path.read_text() if path.exists() else ""
+    block = f"{start}\n{body}\n{end}"
+    if start in text and end in text:
+        text = text[:text.index(start)] + block + text[text.index(end) + len(end):]
+    else:
+        text = text.rstrip() + "\n\n" + block + "\n"
+    path.write_text(text)
+
+
 # ----------------------------------------------------------------------------- main
 def run(args) -> dict:
     """Run the comparison; returns the JSON document (also written to ``args.out``)."""
@@ -248,6 +286,7 @@ def run(args) -> dict:
     from diffusearch.objectives import ObjectiveSet, planning_context
     from diffusearch.types import Budget
 
+    t_start = time.perf_counter()
     torch.set_num_threads(1)
     names = [n.strip() for n in args.refiners.split(",") if n.strip()]
     scenes, source = load_scenes(args)
@@ -288,13 +327,17 @@ def run(args) -> dict:
         "command": "python examples/consistency.py " + " ".join(sys.argv[1:]),
         "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
         "source": source, "scenes": len(scenes), "seed": args.seed, "proposal": proposal_kind,
-        "refiners": names, "mcts_simulations": args.simulations,
+        "machine": _machine(), "refiners": names, "mcts_simulations": args.simulations,
         "drivable_tolerance_m": DRIVABLE_TOL_M, "esdf_resolution_m": ESDF_RESOLUTION_M,
         "objectives": list(objs.names),
     }
+    meta["wall_s"] = time.perf_counter() - t_start
     figure = draw_figure(examples, args.figure_scenes)
     write_outputs(Path(args.out), rows, summary, meta, figure)
-    return {**meta, "summary": summary, "rows": rows}
+    doc = {**meta, "summary": summary, "table": format_table(summary), "rows": rows}
+    if args.markdown:
+        write_markdown(Path(args.markdown), args.section, doc)
+    return doc
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -231,8 +231,10 @@ def _add_objective_info(info: dict, objectives, context, traj: np.ndarray) -> No
     try:
         from diffusearch import objectives as obj
 
-        info["reward"] = float(np.asarray(obj.mcts_reward(objectives, context)(traj[None]))[0])
+        tctx = obj.torch_context(context)  # built once for both calls
+        reward = obj.mcts_reward(objectives, tctx, compile=False)(traj[None])
+        info["reward"] = float(np.asarray(reward).reshape(-1)[0])
         info["breakdown"] = {k: float(np.asarray(v).reshape(-1)[0])
-                             for k, v in obj.breakdown(objectives, context, traj[None]).items()}
+                             for k, v in obj.breakdown(objectives, tctx, traj[None]).items()}
     except Exception as exc:  # noqa: BLE001
         info["message"] = (info.get("message", "") + f"; objective scoring failed: {exc!r}")
