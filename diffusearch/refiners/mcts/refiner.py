@@ -37,6 +37,8 @@ class MCTSConfig:
         backup: value of one simulation: best ("max") or mean child reward of the expanded leaf.
         q_normalization: min-max range of Q in PUCT: all rewards of the tree ("tree") or the
             children of the node being expanded ("siblings").
+        value_transform: "log" keeps sign(R) log(1 + |R|) in the tree (monotone; tames the
+            collision penalty's tail before averaging), "none" the reward itself.
         emergency_brake: brake if the refined plan collides with the predicted agents.
         emergency_horizon_s: horizon of that check [s].
         emergency_decel_mps2: braking deceleration (positive) [m/s^2].
@@ -57,6 +59,7 @@ class MCTSConfig:
     selections_per_batch: int = 8
     backup: Literal["max", "mean"] = "max"
     q_normalization: Literal["tree", "siblings"] = "siblings"
+    value_transform: Literal["log", "none"] = "log"
     emergency_brake: bool = True
     emergency_horizon_s: float = 3.0
     emergency_decel_mps2: float = 6.0
@@ -81,6 +84,9 @@ class MCTSConfig:
         if self.q_normalization not in ("tree", "siblings"):
             raise ValueError(f"MCTSConfig.q_normalization must be 'tree' or 'siblings', "
                              f"got {self.q_normalization!r}")
+        if self.value_transform not in ("log", "none"):
+            raise ValueError(f"MCTSConfig.value_transform must be 'log' or 'none', "
+                             f"got {self.value_transform!r}")
         if self.backup not in ("max", "mean"):
             raise ValueError(f"MCTSConfig.backup must be 'max' or 'mean', got {self.backup!r}")
         if not self.accel_grid_mps2 or not self.steer_grid_rad:
@@ -133,7 +139,7 @@ class MCTSRefiner:
             num_simulations=budget.simulations, deadline=deadline, c_puct=c.c_puct,
             prior_sigma=(c.prior_sigma_accel_mps2, c.prior_sigma_steer_rad),
             selections_per_batch=c.selections_per_batch, backup=c.backup,
-            q_normalization=c.q_normalization, vehicle=vehicle,
+            q_normalization=c.q_normalization, value_transform=c.value_transform, vehicle=vehicle,
             dt_s=dt_s, seed=c.seed)
 
     def refine(self, prediction: Prediction, context: PlanningContext, objectives,

@@ -12,7 +12,11 @@ the actions of intervals ``0..d-1``; every later step ``k`` replays the proposal
 prefix has left the ego. With an empty prefix this reproduces the proposal.
 
 Details that the paper leaves open (and are documented in docs/MCTS.md):
-* Q of an unvisited child is its own evaluated reward (``init_value``); after the first backup
+* Values: the tree stores ``v = g(R)`` with ``g = sign(R) log(1 + |R|)`` by default
+  (``value_transform="log"``; "none" keeps R). g is monotone, so every comparison of single
+  trajectories is unchanged; it compresses the heavy tail of collision penalties (R ~ -1e4 next
+  to R ~ -1 for a merely uncomfortable plan) before Q is averaged and normalised.
+* Q of an unvisited child is its own evaluated value (``init_value``); after the first backup
   it is the running mean of eq:mcts_backup.
 * The value backed up by a simulation is the best (``backup="max"``) or mean reward of the
   expanded leaf's children (a terminal leaf backs up its own reward).
@@ -130,6 +134,8 @@ class _Search:
         self.trajectories += traj.shape[0]
         if not np.all(np.isfinite(r)):
             raise ValueError(f"MCTS reward_fn returned {np.sum(~np.isfinite(r))} non-finite rewards")
+        if self.log_values:
+            r = np.sign(r) * np.log1p(np.abs(r))
         self.r_min, self.r_max = min(self.r_min, float(r.min())), max(self.r_max, float(r.max()))
         return r
 
@@ -209,9 +215,11 @@ class _Search:
 def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn,
            grid: ActionGrid, *, steps_per_action: int = 5, num_simulations: int | None = 256,
            deadline: float | None = None, c_puct: float = 1.5,
-           prior_sigma: tuple[float, float] = (1.0, 0.0075), selections_per_batch: int = 8,
+           prior_sigma: tuple[float, float] = (2.0, 0.015), selections_per_batch: int = 8,
            backup: Literal["max", "mean"] = "max",
-           q_normalization: Literal["tree", "siblings"] = "siblings", vehicle: VehicleParams = VehicleParams(),
+           q_normalization: Literal["tree", "siblings"] = "siblings",
+           value_transform: Literal["log", "none"] = "log",
+           vehicle: VehicleParams = VehicleParams(),
            dt_s: float = DT_S, seed: int = 0) -> SearchResult:
     """Run the MCTS refinement around a proposal.
 
@@ -231,6 +239,7 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
         backup: value of a simulation: "max" or "mean" reward of the new children.
         q_normalization: min-max normalise Q over all rewards in the tree ("tree") or over
             the children of each node ("siblings").
+        value_transform: "log": the tree holds sign(R) log(1 + |R|); "none": R itself.
         seed: seeds the tie-break jitter of the priors (the search is deterministic).
     Returns:
         :class:`SearchResult`.
@@ -246,6 +255,7 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
     st = _Search(state0, proposal_actions, reward_fn, grid, steps_per_action, cap, prior_sigma,
                  vehicle, dt_s, seed)
     st.backup, st.q_normalization = backup, q_normalization
+    st.log_values = value_transform == "log"
     st.init_root()
     tr, sims, batch_s = st.tree, 0, 0.0
     while sims < limit:  # sequential axis: simulations (in batches of selections)
@@ -278,14 +288,15 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
         tr.q[nodes] = tr.value_sum[nodes] / tr.visits[nodes]
         sims += len(paths)
         dt = time.perf_counter() - now
-        batch_s = dt if batch_s == 0.0 else 0.5 * (batch_s + dt)
+        batch_s = max(dt, 0.5 * (batch_s + dt))  # conservative estimate of the next batch
     tr.q[0] = tr.init_value[0]
     pv = tr.principal_variation()
+    raw = (lambda v: float(np.sign(v) * np.expm1(abs(v)))) if st.log_values else float
     traj, idx = st.rollout_paths(tr.path[pv[-1]][None])
     acts = np.stack([st.accel_table[idx[0]].astype(np.float64), st.steer_table[idx[0]]], -1)
     return SearchResult(
-        actions=acts, trajectory=traj[0], reward=float(tr.init_value[pv[-1]]),
-        proposal_reward=float(tr.init_value[0]), best_reward=float(tr.init_value[: tr.size].max()),
+        actions=acts, trajectory=traj[0], reward=raw(tr.init_value[pv[-1]]),
+        proposal_reward=raw(tr.init_value[0]), best_reward=raw(tr.init_value[: tr.size].max()),
         principal_variation=pv, tree=tr, simulations=sims, trajectories=st.trajectories,
         reward_calls=st.reward_calls, reward_time_s=st.reward_time_s,
         time_s=time.perf_counter() - t_start)
