@@ -64,11 +64,13 @@ def main() -> None:
             ts.append(time.perf_counter() - t0)
         speed.append((b, steps, np.median(ts)))
     date = subprocess.run(["date", "-u"], capture_output=True, text=True).stdout.strip()
-    lines = [f"Measured {date} on {platform.node() or 'host'} (2-core KVM Xeon, 24 GB, no GPU) with "
-             f"`python benchmarks/foundation.py --seeds {args.seeds}`.", "",
-             f"| kind | round trip median [m] | round trip max [m] | tracker median [m] | tracker max [m] | make_scenario median [s] |",
+    lines = [f"Measured {date} on {platform.node() or 'host'} (2-core KVM Xeon, 24 GB, no GPU) "
+             f"with `python benchmarks/foundation.py --seeds {args.seeds}`.", "",
+             "| kind | round trip median [m] | round trip max [m] | tracker median [m] "
+             "| tracker max [m] | make_scenario median [s] |",
              "|---|---|---|---|---|---|"]
-    lines += [f"| {r[0]} | {r[1]:.4f} | {r[2]:.4f} | {r[3]:.3f} | {r[4]:.3f} | {r[5]:.2f} |" for r in rows]
+    lines += [f"| {r[0]} | {r[1]:.4f} | {r[2]:.4f} | {r[3]:.3f} | {r[4]:.3f} | {r[5]:.2f} |"
+              for r in rows]
     lines += ["", "| track(): batch B | steps | median time [ms] |", "|---|---|---|"]
     lines += [f"| {b} | {n} | {1e3 * t:.2f} |" for b, n, t in speed]
     text = "\n".join(lines)

@@ -103,7 +103,10 @@ def _velocity_fit_matrices(m: int, dt_s: float, jerk_penalty: float):
     c[:, 0] = dt_s
     if m > 1:
         c[:, 1:] = dt_s ** 2 * np.tri(m, m - 1, -1)
-    band = (-np.eye(m - 1, m - 1)[:-1] + np.eye(m - 1, m - 1, 1)[:-1]) if m > 2 else np.zeros((0, m - 1))
+    if m > 2:
+        band = -np.eye(m - 1, m - 1)[:-1] + np.eye(m - 1, m - 1, 1)[:-1]
+    else:
+        band = np.zeros((0, m - 1))
     r = np.hstack([np.zeros((band.shape[0], 1)), band])
     ct = np.ascontiguousarray(c.T)
     lhs = np.einsum("ij,jk->ik", ct, c) + jerk_penalty * np.einsum("ji,jk->ik", r, r)
@@ -145,7 +148,8 @@ def track(state0: np.ndarray, plan: np.ndarray, vehicle: VehicleParams = Vehicle
     plan = np.asarray(plan, np.float64)
     plan = plan[None] if plan.ndim == 2 else plan
     if plan.ndim != 3 or plan.shape[-1] != 4 or plan.shape[0] != s0.shape[0] or s0.shape[-1] != 4:
-        raise ValueError(f"track: need state0 [B, 4] and plan [B, T, 4], got {s0.shape} and {plan.shape}")
+        raise ValueError(f"track: need state0 [B, 4] and plan [B, T, 4], "
+                         f"got {s0.shape} and {plan.shape}")
     if not (np.isfinite(s0).all() and np.isfinite(plan).all()):
         raise ValueError("track: state0 or plan contains NaN/inf")
     bsz, t_plan = plan.shape[:2]
@@ -159,7 +163,8 @@ def track(state0: np.ndarray, plan: np.ndarray, vehicle: VehicleParams = Vehicle
         vel, kappa = np.repeat(plan[:, -1:, 3], max(t_plan, 1), 1), np.zeros((bsz, max(t_plan, 1)))
     rear = center_to_rear(s0, off)
     x, y, psi, v = (rear[:, k].copy() for k in range(4))
-    acc = np.zeros(bsz) if accel0 is None else np.broadcast_to(np.asarray(accel0, np.float64), (bsz,)).copy()
+    acc = (np.zeros(bsz) if accel0 is None
+           else np.broadcast_to(np.asarray(accel0, np.float64), (bsz,)).copy())
     delta = (np.arctan(wb * kappa[:, 0]) if steer0 is None
              else np.broadcast_to(np.asarray(steer0, np.float64), (bsz,)).copy())
     q_lat = np.asarray(config.q_lateral, np.float64)
@@ -180,7 +185,8 @@ def track(state0: np.ndarray, plan: np.ndarray, vehicle: VehicleParams = Vehicle
         a_lqr = (b_lon * config.q_longitudinal * (v_ref - v)
                  / (b_lon * config.q_longitudinal * b_lon + config.r_longitudinal))
         a_cmd = np.where(stop, -config.stopping_proportional_gain * (v - v_ref), a_lqr)
-        u = np.where(stop, 0.0, _lateral_lqr(lat, v, a_cmd, k_ref, wb, dt_s, q_lat, config.r_lateral))
+        u_lqr = _lateral_lqr(lat, v, a_cmd, k_ref, wb, dt_s, q_lat, config.r_lateral)
+        u = np.where(stop, 0.0, u_lqr)
         # motion model: actuator lag, then Euler step with the old v and delta
         acc = acc + dt_s / (dt_s + config.accel_time_constant_s) * (a_cmd - acc)
         d_new = delta + dt_s / (dt_s + config.steering_time_constant_s) * (dt_s * u)
@@ -188,12 +194,15 @@ def track(state0: np.ndarray, plan: np.ndarray, vehicle: VehicleParams = Vehicle
         x, y = x + v * np.cos(psi) * dt_s, y + v * np.sin(psi) * dt_s
         psi = wrap_angle(psi + v * np.tan(delta) / wb * dt_s)
         v = v + acc * dt_s
-        delta = np.clip(delta + rate * dt_s, -config.max_steering_angle_rad, config.max_steering_angle_rad)
+        lim = config.max_steering_angle_rad
+        delta = np.clip(delta + rate * dt_s, -lim, lim)
         out[:, i] = np.stack([x, y, psi, v], -1)
         out_a[:, i], out_d[:, i], out_r[:, i] = acc, delta, rate
     out = rear_to_center(out, off)
     res = TrackResult(states=out, accel=out_a, steer=out_d, steer_rate=out_r)
-    return TrackResult(*(a[0] for a in (res.states, res.accel, res.steer, res.steer_rate))) if single else res
+    if single:
+        return TrackResult(*(a[0] for a in (res.states, res.accel, res.steer, res.steer_rate)))
+    return res
 
 
 def _lateral_lqr(x0, v0, a_cmd, kappa, wb, dt_s, q, r) -> np.ndarray:

@@ -5,9 +5,9 @@ procedural map (:mod:`.maps`) with IDM traffic (:mod:`.traffic`); ``suite(n, see
 deterministic list. See ``KIND_NOTES`` for what each kind stresses.
 """
 
-from diffusearch.synthetic.scenarios import (CV_COLLIDES, CV_SAFE, CURRENT, DENSITIES, KIND_NOTES,
-                                             NUM_STEPS, SCENARIO_KINDS, make_scenario, scene_problems,
-                                             suite)
+from diffusearch.synthetic.scenarios import (CURRENT, CV_COLLIDES, CV_SAFE, DENSITIES,
+                                             EXPERT_MAX_DECEL, KIND_NOTES, NUM_STEPS,
+                                             SCENARIO_KINDS, make_scenario, scene_problems, suite)
 
 __all__ = ["SCENARIO_KINDS", "DENSITIES", "KIND_NOTES", "CV_COLLIDES", "CV_SAFE", "CURRENT",
-           "NUM_STEPS", "make_scenario", "suite", "scene_problems"]
+           "NUM_STEPS", "EXPERT_MAX_DECEL", "make_scenario", "suite", "scene_problems"]

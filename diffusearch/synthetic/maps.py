@@ -1,4 +1,4 @@
-"""Procedural road maps for the synthetic scenarios, as the package's :class:`~diffusearch.types.Map`.
+"""Procedural road maps for the synthetic scenarios, as :class:`~diffusearch.types.Map`.
 
 Every road is built from a dense reference polyline (:class:`RefPath`, 0.5 m spacing) and
 lateral offsets ``d`` [m] (positive to the left of the driving direction). A lane is the band
@@ -145,7 +145,8 @@ def curve_road(num_lanes: int = 2, radius_m: float = 150.0, angle_rad: float = n
                speed_limit_mps: float = 15.0, width_m: float = LANE_WIDTH_M) -> Layout:
     """Straight, constant-radius arc (left turn if ``angle_rad`` > 0), straight.
 
-    ``radius_m`` is the radius of the reference (lane 0 centreline); segments: lead-in, arc, lead-out.
+    ``radius_m`` is the radius of the reference (lane 0 centreline); segments: lead-in, arc,
+    lead-out.
     """
     arc_len = abs(angle_rad) * radius_m
     sgn = np.sign(angle_rad)
@@ -174,7 +175,8 @@ def on_ramp(num_lanes: int = 2, length_m: float = 1200.0, *, ramp_start_s: float
             speed_limit_mps: float = 25.0, width_m: float = LANE_WIDTH_M) -> Layout:
     """Main road along +x with an on-ramp joining from the right into an acceleration lane.
 
-    Lanes: main road segments 0.. (ids ``100 g + k``), ramp ``9000`` (s in [ramp_start, accel_start]),
+    Lanes: main road segments 0.. (ids ``100 g + k``), ramp ``9000`` (s in [ramp_start,
+    accel_start]),
     acceleration lane ``9001`` (adjacent right of main lane 0 in segment 1, which spans it).
     """
     ref = RefPath.from_points(np.array([[0.0, 0.0], [length_m, 0.0]]))
@@ -216,7 +218,8 @@ def _connector(p0, h0, p1, h1, n: int = 60):
     c0 = p0 + k * np.array([np.cos(h0), np.sin(h0)])
     c1 = p1 - k * np.array([np.cos(h1), np.sin(h1)])
     t = np.linspace(0.0, 1.0, n)[:, None]
-    return ((1 - t) ** 3) * p0 + 3 * ((1 - t) ** 2) * t * c0 + 3 * (1 - t) * t * t * c1 + t ** 3 * p1
+    u = 1 - t
+    return u ** 3 * p0 + 3 * u ** 2 * t * c0 + 3 * u * t * t * c1 + t ** 3 * p1
 
 
 def intersection(arm_length_m: float = 150.0, inner_m: float = 10.0, *,

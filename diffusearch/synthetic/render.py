@@ -38,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
     cols = 3 if len(kinds) > 1 else 1
     rows = -(-len(kinds) // cols)
     ratio = 0.5 if args.frame == "ego" else 1.0
-    fig, axes = plt.subplots(rows, cols, figsize=(6.4 * cols, 6.4 * ratio * rows + 0.6), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(6.4 * cols, 6.4 * ratio * rows + 0.6),
+                             squeeze=False)
     for ax in axes.ravel()[len(kinds):]:
         ax.axis("off")
     for ax, kind in zip(axes.ravel(), kinds):

@@ -73,7 +73,8 @@ class TrafficResult:
     def boxes(self) -> np.ndarray:
         """[V, T, 5] boxes."""
         v, t = self.x.shape
-        return np.stack([self.x, self.y, self.heading, np.broadcast_to(self.length[:, None], (v, t)),
+        return np.stack([self.x, self.y, self.heading,
+                         np.broadcast_to(self.length[:, None], (v, t)),
                          np.broadcast_to(self.width[:, None], (v, t))], -1)
 
     def tracks(self, rows, ids) -> Tracks:
@@ -158,8 +159,8 @@ def simulate(paths: dict[str, RefPath], specs: list[VehicleSpec], num_steps: int
         S[:, t], V[:, t], D[:, t] = s, v, d
         on_path = (s >= 0.0) & (s <= plen)
         ds = s[None, :] - s[:, None]  # [i, j] = s_j - s_i
-        lead = (same & (ds > 0) & on_path[None, :]
-                & (np.abs(d[None, :] - d[:, None]) < 0.5 * (W[:, None] + W[None, :]) + margin[:, None]))
+        band = 0.5 * (W[:, None] + W[None, :]) + margin[:, None]
+        lead = same & (ds > 0) & on_path[None, :] & (np.abs(d[None, :] - d[:, None]) < band)
         gaps = np.where(lead, ds - 0.5 * (L[:, None] + L[None, :]), np.inf)
         if abort_on_ego_overlap and np.any(
                 same[0] & on_path & (np.abs(ds[0]) < 0.5 * (L[0] + L))
