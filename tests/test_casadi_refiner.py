@@ -137,12 +137,13 @@ def test_keeps_clear_of_a_car_parked_close_to_the_lane(refiner):
     _check_dynamics_and_bounds(out, ctx, refiner.config)
 
 
-def test_free_road_stays_close_to_a_good_proposal(refiner):
-    scene, pred, ctx, objs = setup(gap_m=None)
+def test_a_proposal_with_zero_objective_is_returned_unchanged(refiner):
+    scene, pred, ctx, objs = setup(gap_m=None)  # free road, 10 m/s inside the speed band
+    assert cost(objs, ctx, pred.ego) == 0.0
     out = refiner.refine(pred, ctx, objs, Budget())
-    d = np.hypot(*(out.trajectory[:, :2] - pred.ego[:, :2]).T)
-    assert d.mean() < 1.0
-    assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
+    assert not out.info["failed"] and out.info["status"] == "skipped"
+    np.testing.assert_array_equal(out.trajectory, pred.ego)
+    assert out.info["reward"] == 0.0
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

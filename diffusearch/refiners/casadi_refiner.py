@@ -183,6 +183,11 @@ class CasadiRefiner:
         try:
             _check_agents(context, proposal.shape[0])
             scorer = _Scorer(objectives, context)
+            if scorer.costs(proposal[None])[0] <= 1e-12:  # nothing to improve: skip the solve
+                return _refinement(proposal.copy(), _proposal_actions(proposal, state0, vehicle),
+                                   scorer, t_start, failed=False, status="skipped",
+                                   message="proposal has objective 0: nothing to refine",
+                                   iterations=0, kept_proposal=True, cost=0.0)
             grid = (tuple(np.shape(context.esdf.values)), float(context.esdf.resolution_m))
             nlp = self._get_nlp(objectives, vehicle, proposal.shape[0], grid)
             wall = self.config.max_wall_time_s
@@ -432,14 +437,19 @@ def _finish(result: _Solved, proposal, state0, vehicle, scorer: _Scorer, t_start
                        kept_proposal=kept, cost=min(cost_ref, cost_prop))
 
 
+def _proposal_actions(proposal, state0, vehicle) -> np.ndarray:
+    """[T, 2] actions that make the bicycle follow the proposal (zeros if that fails)."""
+    try:
+        return actions_from_trajectory(state0[None], proposal[None], vehicle)[0]
+    except Exception:  # noqa: BLE001
+        return np.zeros((proposal.shape[0], 2))
+
+
 def _fallback(proposal, state0, vehicle, scorer, t_start, message) -> Refinement:
     """The proposal, flagged as failed (used when the solve itself could not run)."""
-    try:
-        actions = actions_from_trajectory(state0[None], proposal[None], vehicle)[0]
-    except Exception:  # noqa: BLE001
-        actions = np.zeros((proposal.shape[0], 2))
-    return _refinement(proposal.copy(), actions, scorer, t_start, failed=True, message=message,
-                       status="exception", iterations=0, kept_proposal=True, cost=None)
+    return _refinement(proposal.copy(), _proposal_actions(proposal, state0, vehicle), scorer,
+                       t_start, failed=True, message=message, status="exception", iterations=0,
+                       kept_proposal=True, cost=None)
 
 
 def _refinement(traj, actions, scorer: _Scorer | None, t_start, *, failed, message, status,
