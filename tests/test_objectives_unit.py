@@ -1,0 +1,267 @@
+"""Unit tests of the objective registry's parts: geometry kernels, ESDF lookups, the CasADi
+approximations' error bounds, planning_context and ObjectiveSet."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import shapely
+import torch
+
+from diffusearch import objectives as ob
+from diffusearch.geometry import box_signed_distance_torch, esdf_grid
+from diffusearch.objectives._ops import esdf_corners, esdf_lookup_torch
+from diffusearch.objectives.casadi_context import cubic_bspline
+from diffusearch.objectives.collision import (box_signed_distance_fast, casadi_signed_distances,
+                                              disc_cover, near_signed_distances, signed_distances)
+from diffusearch.types import Lane, Map, Prediction, Scene, Tracks
+
+
+def _random_boxes(rng, n, size_lo=(0.5, 0.3)):
+    return np.c_[rng.uniform(-6, 6, (n, 2)), rng.uniform(-np.pi, np.pi, n),
+                 rng.uniform(size_lo[0], 7, n), rng.uniform(size_lo[1], 3, n)]
+
+
+def test_fast_signed_distance_equals_geometry_sat(rng):
+    a, b = torch.tensor(_random_boxes(rng, 20_000)), torch.tensor(_random_boxes(rng, 20_000))
+    ref = box_signed_distance_torch(a, b)
+    assert (ref < 0).any() and (ref > 0).any()
+    a.requires_grad_(True)
+    fast = box_signed_distance_fast(a, b)
+    torch.testing.assert_close(fast, ref, atol=1e-9, rtol=0)
+    fast.sum().backward()
+    assert torch.isfinite(a.grad).all()
+
+
+# ----------------------------------------------------------------------------- a tiny world
+def _tracks(states):
+    n, t = states.shape[:2]
+    return Tracks(ids=np.arange(n) + 1, x=states[..., 0], y=states[..., 1], heading=states[..., 2],
+                  speed=states[..., 3], vx=states[..., 3] * np.cos(states[..., 2]),
+                  vy=states[..., 3] * np.sin(states[..., 2]), length=np.full(n, 4.7),
+                  width=np.full(n, 1.9), agent_type=np.zeros(n, np.int8), valid=np.ones((n, t), bool))
+
+
+def _world(limit=15.0, ego_speed=10.0, route=(1,)):
+    xs = np.linspace(-60, 400, 47)
+    lanes = {}
+    for k in (0, 1):
+        c = np.c_[xs, np.full_like(xs, 3.5 * k)]
+        lanes[k + 1] = Lane(id=k + 1, centerline=c, left=c + [0, 1.75], right=c - [0, 1.75],
+                            speed_limit_mps=limit)
+    m = Map(lanes=lanes, drivable_area=shapely.union_all([ln.polygon() for ln in lanes.values()]))
+    t = 101
+    k = np.arange(t) * 0.1
+    ego = np.stack([-20 + ego_speed * k, 0 * k, 0 * k, ego_speed + 0 * k], -1)[None]
+    ag = np.stack([np.stack([x + v * k, y + 0 * k, 0 * k, v + 0 * k], -1)
+                   for x, y, v in [(10, 0.0, 4.0), (-5, 3.5, 8.0), (40, 3.5, 8.0)]])
+    scene = Scene(map=m, agents=_tracks(ag), ego=_tracks(ego), current=20, route=route)
+    fut = scene.agents.window(21, 101)
+    pred = Prediction(ego=scene.ego.window(21, 101).states()[0], agents=fut.states(),
+                      agent_ids=fut.ids, agent_size=np.c_[fut.length, fut.width],
+                      agent_type=fut.agent_type, agent_valid=fut.valid)
+    return scene, pred
+
+
+SCENE, PRED = _world()
+CTX = ob.planning_context(SCENE, PRED)
+
+
+def test_sparse_collision_distances_exact_inside_radius(rng):
+    tctx = ob.torch_context(CTX, dtype=torch.float64)
+    ego = torch.tensor(PRED.ego[None] + rng.normal(0, 1.0, (32, 80, 4)) * [1, 1, 0.1, 0])
+    ego = ego - torch.tensor([*tctx.origin_xy, 0, 0])
+    dense, _ = signed_distances(ego, tctx)
+    near, _ = near_signed_distances(ego, tctx, 1.5)
+    inside = dense < 1.5
+    assert inside.any() and (~inside).any()
+    torch.testing.assert_close(near[inside], dense[inside])
+    assert (near[~inside] >= 1.5).all()
+
+
+def test_torch_esdf_lookup_matches_numpy_grid(rng):
+    g = CTX.esdf
+    xy = CTX.ego_state0[:2] + rng.uniform(-70, 70, (5000, 2))  # includes points off the grid
+    ref = g.lookup(xy)
+    v = torch.tensor(g.values, dtype=torch.float64)
+    got = esdf_lookup_torch(esdf_corners(v), v.shape, torch.tensor(g.origin_xy),
+                            torch.tensor(1 / g.resolution_m), torch.tensor(xy))
+    np.testing.assert_allclose(got.numpy(), ref, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- CasADi bounds
+def test_disc_distance_bound_against_exact(rng):
+    """Separated: D - delta_a - delta_b - ln(9)/k <= D_casadi <= D; overlapping: D_casadi < 0."""
+    import casadi as ca
+
+    n, k = 400, 20.0
+    a = _random_boxes(rng, n, size_lo=(3.0, 1.5))
+    b = _random_boxes(rng, n, size_lo=(3.0, 1.5))
+    b[:, :2] = a[:, :2] + rng.uniform(-9, 9, (n, 2))
+    exact = box_signed_distance_torch(torch.tensor(a), torch.tensor(b)).numpy()
+
+    class C:  # the attributes casadi_signed_distances reads, one agent per "step"
+        horizon, max_agents = n, 1
+
+    c = C()
+    ego = ca.DM(np.c_[a[:, :3], np.zeros(n)])
+    c.ego_size = [ca.DM(a[:, 3]), ca.DM(a[:, 4])]
+    c.agent_x, c.agent_y, c.agent_h = ca.DM(b[:, 0]), ca.DM(b[:, 1]), ca.DM(b[:, 2])
+    c.agent_len, c.agent_wid = ca.DM(b[:, 3]), ca.DM(b[:, 4])
+    approx = np.asarray(ca.evalf(casadi_signed_distances(ego, c, k))).ravel()
+
+    def delta(length, width):
+        _, rho = disc_cover(length, width)
+        return rho - np.minimum(length / 6, width / 2)
+
+    lower = exact - delta(a[:, 3], a[:, 4]) - delta(b[:, 3], b[:, 4]) - math.log(9) / k
+    sep = exact > 0
+    assert sep.sum() > 50 and (~sep).sum() > 20
+    assert (approx[sep] <= exact[sep] + 1e-9).all()
+    assert (approx[sep] >= lower[sep] - 1e-9).all()
+    assert (approx[~sep] < 0).all()
+
+
+def test_esdf_spline_error_bound():
+    """Cubic b-spline ESDF vs the exact shapely distance: affine fields exactly, the ESDF within
+    one grid cell (documented bound: <= resolution)."""
+    h, w = 40, 50
+    jj, ii = np.meshgrid(np.arange(w), np.arange(h))
+    lin = 0.3 * jj - 0.7 * ii + 2.0
+    q = np.random.default_rng(1).uniform(1, [w - 2, h - 2], (2000, 2))
+    got = cubic_bspline(lin.ravel(), (h, w), q[:, 0], q[:, 1])
+    np.testing.assert_allclose(got, 0.3 * q[:, 0] - 0.7 * q[:, 1] + 2.0, atol=1e-9)
+
+    area = SCENE.map.drivable_area
+    res = 0.25
+    g = esdf_grid(area, np.array([20.0, 1.75]), 30.0, res)
+    hh, ww = g.values.shape
+    pts = np.random.default_rng(2).uniform([8.0, -12.0], [32.0, 15.0], (3000, 2))
+    qq = (pts - g.origin_xy) / res
+    spline = cubic_bspline(np.asarray(g.values, np.float64).ravel(), (hh, ww), qq[:, 0], qq[:, 1])
+    exact = shapely.distance(area.boundary, shapely.points(pts))
+    exact = np.where(shapely.contains_xy(area, pts[:, 0], pts[:, 1]), -exact, exact)
+    assert np.abs(spline - exact).max() <= res
+
+
+def test_casadi_cost_is_the_weighted_sum_and_set_values_checks_shapes():
+    import casadi as ca
+
+    objs = ob.ObjectiveSet.default().with_weights(collision=3.0, comfort=2.0)
+    bad = PRED.ego.copy()  # the ego at 10 m/s runs into the lead car (4 m/s, 13 m gap)
+    opti = ca.Opti()
+    cctx = ob.casadi_context(opti, CTX, max_agents=2)  # fewer slots than agents: nearest kept
+    x = opti.parameter(80, 4)
+    vals = cctx.values(CTX)
+    assert vals["agent_valid"].shape == (80, 2)
+    np.testing.assert_allclose(vals["agent_x"][:, 0], CTX.agent_boxes[0, :, 0])  # the lead car
+    f = ca.Function("f", [getattr(cctx, k) for k in vals] + [x], [ob.casadi_cost(objs, x, cctx)])
+    total = float(f(*vals.values(), bad))
+    parts = ob.casadi_breakdown(objs, CTX, bad, max_agents=2)
+    assert parts["collision"] > 0
+    assert total == pytest.approx(sum(objs.weights[n] * parts[n] for n in objs.names), rel=1e-9)
+    import dataclasses
+
+    other = dataclasses.replace(CTX, esdf=ob.planning_context(SCENE, PRED, esdf_size_m=60.0).esdf)
+    with pytest.raises(ValueError, match="ESDF grid"):
+        cctx.set_values(opti, other)
+    with pytest.raises(ValueError, match="ego_sym"):
+        ob.casadi_cost(objs, ca.MX.sym("x", 40, 4), cctx)
+
+
+# ----------------------------------------------------------------------------- context
+def test_planning_context_contents():
+    assert CTX.speed_limit_mps == 15.0
+    assert CTX.agent_boxes.shape == (3, 80, 5) and CTX.agent_valid.all()
+    line = CTX.route_centerline
+    assert np.allclose(line[:, 1], 0.0) and line[0, 0] <= CTX.ego_state0[0] <= line[-1, 0]
+    x0, x1, y0, y1 = CTX.esdf.extent
+    assert x0 + 10 <= CTX.ego_state0[0] <= x1 - 10 and y0 + 10 <= CTX.ego_state0[1] <= y1 - 10
+    assert CTX.esdf.lookup(CTX.ego_state0[:2]) < 0  # the ego stands on the road
+
+
+def test_speed_limit_fallback_and_invalid_agents():
+    scene, pred = _world(limit=None, ego_speed=20.0, route=())
+    ctx = ob.planning_context(scene, pred)
+    assert ctx.speed_limit_mps == pytest.approx(20.0)  # max(50 km/h, current speed)
+    scene, pred = _world(limit=None, ego_speed=5.0, route=())
+    assert ob.planning_context(scene, pred).speed_limit_mps == pytest.approx(ob.DEFAULT_SPEED_LIMIT_MPS)
+    agents = pred.agents.copy()
+    agents[0, 5] = np.nan
+    valid = pred.agent_valid.copy()
+    valid[1, 7] = False
+    bad = Prediction(ego=pred.ego, agents=agents, agent_ids=pred.agent_ids, agent_size=pred.agent_size,
+                     agent_type=pred.agent_type, agent_valid=valid)
+    ctx = ob.planning_context(scene, bad)
+    assert not ctx.agent_valid[0, 5] and not ctx.agent_valid[1, 7]
+    assert np.isfinite(ctx.agent_boxes).all() and (ctx.agent_boxes[0, 5] == 0).all()
+    with pytest.raises(ValueError, match="agent_valid"):
+        ob.planning_context(scene, Prediction(ego=pred.ego, agents=pred.agents,
+                                              agent_ids=pred.agent_ids, agent_size=pred.agent_size,
+                                              agent_type=pred.agent_type,
+                                              agent_valid=pred.agent_valid[:, :10]))
+
+
+def test_guidance_agent_override_and_gradient_to_agents():
+    loss = ob.guidance_loss(ob.ObjectiveSet.default().only("collision"), CTX, dtype=torch.float64)
+    ego = torch.tensor(PRED.ego[None] + [0, 7.0, 0, 0])  # the left lane is free at first ...
+    base = loss(ego)
+    boxes = torch.tensor(PRED.ego[None, :, :3].repeat(1, 0))
+    boxes = torch.cat([boxes + torch.tensor([6.0, 7.0, 0]), torch.tensor([4.7, 1.9]).expand(1, 80, 2)],
+                      -1).requires_grad_(True)
+    over = loss(ego, agent_boxes=boxes)  # ... until the model's own agent estimate puts one there
+    assert base.item() == 0.0 and over.item() > 0
+    over.sum().backward()
+    assert torch.isfinite(boxes.grad).all() and boxes.grad.abs().sum() > 0
+
+
+def test_reward_is_minus_weighted_cost():
+    objs = ob.ObjectiveSet.default().with_weights(collision=7.0, progress=3.0)
+    batch = np.stack([PRED.ego, PRED.ego * [1, 1, 1, 0.5], PRED.ego + [0, 3.0, 0, 0]])
+    parts = ob.breakdown(objs, CTX, batch)
+    expected = -sum(objs.weights[n] * parts[n] for n in objs.names)
+    np.testing.assert_allclose(ob.mcts_reward(objs, CTX, compile=False)(batch), expected, rtol=1e-6)
+    assert (ob.mcts_reward(objs, CTX, compile=False)(batch) <= 0).all()
+
+
+# ----------------------------------------------------------------------------- ObjectiveSet
+def test_objective_set_derivations_and_errors():
+    d = ob.ObjectiveSet.default()
+    assert d.names == ("collision", "drivable", "progress", "comfort")
+    w = d.weights
+    assert w["collision"] > w["drivable"] > 10 * w["progress"] and w["progress"] == w["comfort"]
+    assert d.without("comfort").names == ("collision", "drivable", "progress")
+    assert d.only("progress", "collision").names == ("collision", "progress")
+    assert d.with_weights(progress=2.0).weights["progress"] == 2.0 and d.weights["progress"] == 0.1
+    p = d.with_params(collision={"radius_m": 3.0}).params["collision"]
+    assert p.radius_m == 3.0 and p.gain == d.params["collision"].gain
+    with pytest.raises(KeyError, match="collision"):
+        ob.get("colision")
+    with pytest.raises(KeyError, match="not in this set"):
+        d.only("lane_margin_x")
+    with pytest.raises(ValueError, match="finite"):
+        d.with_weights(progress=float("nan"))
+    with pytest.raises(ValueError, match=">= 0"):
+        d.with_weights(collision=-1.0)
+    with pytest.raises(TypeError, match="no field"):
+        d.with_params(progress={"v_mid": 3.0})
+    with pytest.raises(ValueError, match="radius_m"):
+        d.with_params(collision={"radius_m": 0.0})
+    with pytest.raises(TypeError, match="CollisionParams"):
+        d.with_params(collision=ob.ProgressParams())
+    with pytest.raises(ValueError, match="duplicate"):
+        ob.ObjectiveSet.from_names(["progress", "progress"])
+
+
+@pytest.mark.slow
+def test_compiled_reward_matches_eager():
+    """torch.compile'd MCTS evaluator (the fast path) agrees with eager to 1e-5 relative."""
+    objs = ob.ObjectiveSet.default().only("collision")
+    rng = np.random.default_rng(0)
+    batch = PRED.ego[None] + np.cumsum(rng.normal(0, 0.1, (64, 80, 4)), 1) * [1, 1, 0.02, 0.2]
+    eager = ob.mcts_reward(objs, CTX, compile=False)(batch)
+    fast = ob.mcts_reward(objs, CTX, compile=True)(batch)
+    assert (eager < 0).any()
+    np.testing.assert_allclose(fast, eager, rtol=1e-5, atol=1e-6)
