@@ -35,7 +35,8 @@ def plot_scene(ax, scene: Scene, t: int | None = None,
         radius_m: half the width of the view [m].
         show_future: draw the agents' recorded futures (faint) and the expert (dashed).
         title: axes title (default: scene name and time).
-        frame: "map" (map coordinates) or "ego" (ego at the origin, heading along +x).
+        frame: "map" (map coordinates) or "ego" (ego at step t at the origin, rotated so that
+            its heading at ``scene.current`` points along +x).
         lookahead: shift of the view centre ahead of the ego, as a fraction of ``radius_m``.
         height_ratio: view height / width (1 = square).
     Returns:
@@ -47,7 +48,7 @@ def plot_scene(ax, scene: Scene, t: int | None = None,
         raise ValueError(f"plot_scene: frame must be 'map' or 'ego', got {frame!r}")
     t = scene.current if t is None else int(t)
     p0 = np.array([scene.ego.x[0, t], scene.ego.y[0, t]])
-    h0 = float(scene.ego.heading[0, t])
+    h0 = float(scene.ego.heading[0, scene.current])  # the view keeps the heading of "now"
     if frame == "ego":
         rot = np.array([[np.cos(h0), np.sin(h0)], [-np.sin(h0), np.cos(h0)]])
         tf = lambda xy: (np.asarray(xy, np.float64)[..., :2] - p0) @ rot.T  # noqa: E731

@@ -107,6 +107,7 @@ def test_kind_specific_behaviour():
     ul = _scene("unprotected_left", 0)
     dh = np.unwrap(ul.ego.heading[0, ul.current:])
     assert abs(dh[-1] - dh[0] - np.pi / 2) < 0.1  # turned left
+    assert ul.ego.speed[0, ul.current:].min() < 0.5  # after waiting for a gap
     pc = _scene("pedestrian_crossing", 0)
     assert (pc.agents.agent_type == AgentType.PEDESTRIAN).sum() == 1
     assert pc.ego.speed[0, pc.current:].min() < 0.5 * pc.ego_state[3]  # yielded

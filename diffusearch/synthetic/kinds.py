@@ -283,8 +283,14 @@ def _unprotected_left(rng, density):
         active = np.arange(NUM_STEPS) < release
         return [_ego_spec("S->W", se, ve, 9.0, stops=[(stop_s, active)]), *oncoming]
 
-    cands = [0] + list(range(CURRENT, NUM_STEPS - 80, 5))
-    for c in cands:  # stricter margin for the turn across traffic
+    # the kind is about yielding: turning without waiting must conflict with the stream
+    free = simulate(lay.paths, make(0), NUM_STEPS)
+    if _clear(free, None, 1.0):
+        return None
+    held = simulate(lay.paths, make(NUM_STEPS), NUM_STEPS).v[0]  # waits at the line forever
+    stopped = int(np.argmax(held < 0.05)) if (held < 0.05).any() else NUM_STEPS
+    # release only once the ego has come to a stop at the line (a visible yield)
+    for c in range(max(CURRENT, stopped + 3), NUM_STEPS - 80, 5):  # strict margin across traffic
         res = _search(lay, make, [c], max_decel=EXPERT_MAX_DECEL["unprotected_left"])
         if res is not None and _clear(res, None, 1.0):
             return _Draft(lay, res)

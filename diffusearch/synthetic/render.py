@@ -8,6 +8,7 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 
@@ -45,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
     for ax, kind in zip(axes.ravel(), kinds):
         scene = make_scenario(kind, args.seed, args.density)
         t = scene.current + (0 if args.time is None else int(round(args.time / scene.dt_s)))
-        trajs = {} if args.no_cv else {"constant velocity": constant_velocity_future(scene)}
+        shown = dataclasses.replace(scene, current=t)  # CV from the state that is drawn
+        trajs = {} if args.no_cv else {"constant velocity": constant_velocity_future(shown)}
         plot_scene(ax, scene, t=t, trajectories=trajs, radius_m=args.radius, frame=args.frame,
                    height_ratio=ratio)
         ax.set_title(f"{scene.name}: {KIND_NOTES[kind]}", fontsize=8)
