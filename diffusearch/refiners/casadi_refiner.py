@@ -16,7 +16,7 @@ The NLP is built once per (objective set, horizon) and solved per call (STYLE.md
 4. Cost: ``objectives.casadi_cost(objs, ego [T, 4], cctx)`` (same terms and weights as guidance and
    MCTS) + the regulariser ``proposal_weight * mean_t |p_t - p_t^proposal|^2`` [1/m^2] that keeps
    the problem well-posed where the objectives are flat (documented in docs/CONSISTENCY.md).
-5. Warm start from the proposal (its controls recovered by :func:`dynamics.actions_from_trajectory`);
+5. Warm start from the proposal (controls recovered by :func:`dynamics.actions_from_trajectory`);
    IPOPT with ``max_iter`` and a wall-time limit (``Budget.deadline_s`` if tighter), print level 0.
 
 After the solve the controls are rolled out again with :func:`dynamics.rollout` (so the returned
@@ -258,8 +258,22 @@ def _build_nlp(objectives, vehicle, horizon: int, esdf: tuple, cfg: CasadiConfig
     opti.minimize(casadi_cost(objectives, ego, cctx) + reg)
     nlp = _Nlp(opti=opti, x=x, u=u, p_state0=p_state0, p_proposal=p_prop, cctx=cctx, copies={},
                agents=cfg.max_agents, vehicle=vehicle, expandable=_expandable(opti))
-    _opti_with_limit(nlp, cfg, cfg.max_wall_time_s)
+    _warm_up(nlp, cfg, horizon, esdf)
     return nlp
+
+
+def _warm_up(nlp: _Nlp, cfg: CasadiConfig, horizon: int, esdf: tuple) -> None:
+    """Solve once on an empty template world: CasADi builds its derivative functions on the
+    first solve (seconds), which belongs to construction, not to the first planning call."""
+    opti = _opti_with_limit(nlp, cfg, cfg.max_wall_time_s)
+    ctx = _template_context(nlp.vehicle, horizon, nlp.agents, esdf)
+    t = 0.1 * np.arange(1, horizon + 1)
+    proposal = np.stack([5.0 * t, 0 * t, 0 * t, np.full_like(t, 5.0)], -1)
+    ctx = dataclasses.replace(ctx, ego_state0=np.array([0.0, 0.0, 0.0, 5.0]))
+    try:
+        _solve(opti, nlp, ctx.ego_state0, proposal, ctx, cfg)
+    except Exception:  # noqa: BLE001 -- a failed warm-up only costs time later
+        pass
 
 
 def _expandable(opti) -> bool:
@@ -366,34 +380,16 @@ def _check_agents(context: PlanningContext, t: int) -> None:
 
 
 def _fit_agents(context: PlanningContext, proposal: np.ndarray, m: int) -> PlanningContext:
-    """Context with exactly ``m`` agents: the ones closest to the proposal, padded as invalid."""
+    """Context with at most ``m`` agents: those coming closest to the proposal (the
+    CasadiContext pads fewer with invalid agents far away)."""
     boxes = np.asarray(context.agent_boxes, np.float64)
     valid = np.asarray(context.agent_valid, bool)
-    t = proposal.shape[0]
-    if boxes.shape[0] > m:
-        d = np.hypot(boxes[..., 0] - proposal[None, :, 0], boxes[..., 1] - proposal[None, :, 1])
-        d = np.where(valid, d, np.inf).min(axis=1)  # [M] closest approach
-        keep = np.sort(np.argsort(d, kind="stable")[:m])
-        boxes, valid = boxes[keep], valid[keep]
-    pad = m - boxes.shape[0]
-    if pad:
-        far = np.zeros((pad, t, 5))
-        far[..., 0] = proposal[None, :, 0] + 1e4
-        far[..., 1] = proposal[None, :, 1]
-        far[..., 3:] = 1.0
-        boxes = np.concatenate([boxes, far])
-        valid = np.concatenate([valid, np.zeros((pad, t), bool)])
-    boxes = np.where(valid[..., None], boxes, _far_boxes(proposal, boxes))
-    return dataclasses.replace(context, agent_boxes=boxes, agent_valid=valid)
-
-
-def _far_boxes(proposal, boxes):
-    """Invalid entries moved 10 km away (so no cost term can see them)."""
-    far = boxes.copy()
-    far[..., 0] = proposal[None, :, 0] + 1e4
-    far[..., 1] = proposal[None, :, 1]
-    far[..., 3:] = np.maximum(far[..., 3:], 0.1)
-    return far
+    if boxes.shape[0] <= m:
+        return context
+    d = np.hypot(boxes[..., 0] - proposal[None, :, 0], boxes[..., 1] - proposal[None, :, 1])
+    d = np.where(valid, d, np.inf).min(axis=1)  # [M] closest approach to the proposal
+    keep = np.sort(np.argsort(d, kind="stable")[:m])
+    return dataclasses.replace(context, agent_boxes=boxes[keep], agent_valid=valid[keep])
 
 
 # ----------------------------------------------------------------------------- results
