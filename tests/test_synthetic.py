@@ -61,6 +61,12 @@ def test_scene_contract(kind):
     # expert within the vehicle's limits
     acc = np.diff(st[:, 3]) / s.dt_s
     assert acc.max() <= s.vehicle.max_accel_mps2 + 1e-6 and acc.min() >= -s.vehicle.max_decel_mps2 - 0.3
+    # ... and its path curvature asks for feasible steering angles and rates (bicycle, v > 0.5)
+    moving = st[:-1, 3] > 0.5
+    kappa = np.where(moving, np.diff(np.unwrap(st[:, 2])) / np.maximum(st[:-1, 3] * s.dt_s, 1e-3), 0)
+    steer = np.arctan(s.vehicle.wheelbase_m * kappa)
+    assert np.abs(steer).max() <= s.vehicle.max_steer_rad
+    assert np.abs(np.diff(steer)).max() / s.dt_s <= s.vehicle.max_steer_rate_radps
 
 
 @pytest.mark.parametrize("kind", SCENARIO_KINDS)

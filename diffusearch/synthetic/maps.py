@@ -56,6 +56,17 @@ class RefPath:
     def length_m(self) -> float:
         return float(self.s[-1])
 
+    def smoothed(self, sigma_m: float) -> "RefPath":
+        """Gaussian-smoothed copy (endpoints kept): turns curvature jumps into ramps, so that a
+        vehicle following it needs a finite steering rate."""
+        n = max(int(round(3 * sigma_m / _DS)), 1)
+        k = np.exp(-0.5 * (np.arange(-n, n + 1) * _DS / sigma_m) ** 2)
+        k /= k.sum()
+        xy = self.xy
+        pad = np.vstack([2 * xy[0] - xy[n:0:-1], xy, 2 * xy[-1] - xy[-2:-n - 2:-1]])  # odd reflection
+        sm = np.stack([np.convolve(pad[:, i], k, mode="valid") for i in range(2)], -1)
+        return RefPath.from_points(sm)
+
     def pose(self, s, d=0.0):
         """Points offset by ``d`` [m] to the left at arc lengths ``s`` (any shape, clamped).
 
@@ -255,7 +266,8 @@ def intersection(arm_length_m: float = 150.0, inner_m: float = 10.0, *,
             lanes[cid] = offset_lane(cid, cref, 0.0, cref.length_m, 0.0, width_m=width_m,
                                      speed_limit_mps=speed_limit_mps, in_intersection=True,
                                      successors=(10 * j + 2,), predecessors=(10 * i + 1,))
-            paths[f"{a}->{b}"] = RefPath.from_points(np.vstack([pin[:1], conn, pout[1:]]))
+            route = RefPath.from_points(np.vstack([pin[:1], conn, pout[1:]]))
+            paths[f"{a}->{b}"] = route.smoothed(1.5)  # curvature ramps in and out of the turn
     for i, arm in enumerate(arms):
         for incoming in (True, False):
             lid = 10 * i + (1 if incoming else 2)
