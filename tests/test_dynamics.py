@@ -83,3 +83,20 @@ def test_round_trip_batched_equals_single():
     batched = actions_from_trajectory(x0, fut)
     for i in range(len(scenes)):
         np.testing.assert_allclose(batched[i], actions_from_trajectory(x0[i:i + 1], fut[i:i + 1])[0])
+
+
+def test_idm_matches_the_formula_and_broadcasts():
+    from diffusearch.idm import idm_accel
+
+    v, v0 = np.array([0.0, 5.0, 10.0]), 10.0
+    np.testing.assert_allclose(idm_accel(v, v0, np.inf, 0.0), 1.0 * (1 - (v / v0) ** 4))
+    # equilibrium: gap = s* with equal speeds and v << v0 -> acceleration ~ 1 - (v/v0)^4 - 1
+    s_star = 1.0 + 8.0 * 1.5
+    assert idm_accel(8.0, 30.0, s_star, 8.0) == pytest.approx(-(8 / 30) ** 4, abs=1e-12)
+    # closing fast on a stopped leader: clipped at -b (nuPlan) or at max_decel_mps2
+    assert idm_accel(15.0, 15.0, 5.0, 0.0) == -2.0
+    assert idm_accel(15.0, 15.0, 5.0, 0.0, max_decel_mps2=7.0) == -7.0
+    # a much faster leader does not cause braking (s* floored at 0)
+    assert idm_accel(5.0, 10.0, 3.0, 30.0) == pytest.approx(1 - 0.5 ** 4)
+    out = idm_accel(np.full((4, 3), 5.0), np.array([10.0, 20.0, 30.0]), np.full((4, 1), 50.0), 5.0)
+    assert out.shape == (4, 3) and np.all(np.diff(out[0]) > 0)
