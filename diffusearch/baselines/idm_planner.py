@@ -6,7 +6,7 @@ followed along its straightest successors), resampled every 0.5 m, smoothed wher
 changes lanes, and extended straight. Along it, the IDM law (``diffusearch.idm.idm_accel``)
 produces the longitudinal profile: leaders are the agents whose current box is on the path
 (within half the ego's width plus half theirs), moving along it at their current speed
-projected on the path; the path end is a stop.
+projected on the path; the end of the mapped route lanes is a stop (drone maps are small: driving past their end leaves the drivable area).
 """
 
 from __future__ import annotations
@@ -28,11 +28,13 @@ class RefPath:
         xy: [P, 2] points every ``PATH_STEP_M`` [m], map frame.
         heading: [P] tangent heading [rad].
         speed_limit: [P] speed limit [m/s] of the lane at each point (NaN: unknown).
+        end_s: arc length [m] where the mapped lanes end (the straight extension follows).
     """
 
     xy: np.ndarray
     heading: np.ndarray
     speed_limit: np.ndarray
+    end_s: float = np.inf
 
     @property
     def length_m(self) -> float:
@@ -120,17 +122,38 @@ def reference_path(scene: Scene, extend_m: float = 150.0, smooth_m: float = 30.0
     return path
 
 
+def _lane_change(xy, sl, c, c_sl, ego, lead_s: float = 2.0, lead_m: float = 10.0):
+    """Join a route lane ``c`` [P, 2] that is not a successor (a lane change) to the path so far.
+
+    The path so far is cut at the later of (the ego's projection + ``lead_m + lead_s * v``) and
+    its point nearest to ``c``'s start; of ``c`` only the points ahead of the cut are kept (the
+    smoothing in :func:`reference_path` turns the step into a lane change).
+    """
+    seg = np.hypot(*np.diff(xy, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    j_ego = int(np.argmin(((xy - ego[:2]) ** 2).sum(1)))
+    j_lead = int(np.searchsorted(s, s[j_ego] + lead_m + lead_s * max(float(ego[3]), 0.0)))
+    j_start = int(np.argmin(((xy - c[0]) ** 2).sum(1)))
+    j = min(max(j_lead, j_start), len(xy) - 1)
+    xy, sl = xy[: j + 1], sl[: j + 1]
+    d = np.diff(c, axis=0, append=c[-1:] + (c[-1:] - c[-2:-1]))
+    ahead = ((c - xy[-1]) * d).sum(1) > 1e-6
+    return xy, sl, c[ahead], c_sl[ahead]
+
+
 def _build_path(scene: Scene, chain: list[int], extend_m: float, smooth_m: float) -> RefPath:
     lanes = scene.map.lanes
     x, y, h = scene.ego_state[:3]
-    pts, lim = [], []
-    for lid in chain:
+    xy, sl = np.zeros((0, 2)), np.zeros(0)
+    for k, lid in enumerate(chain):
         c = lanes[lid].centerline
-        sl = lanes[lid].speed_limit_mps
-        pts.append(c)
-        lim.append(np.full(len(c), np.nan if not sl else float(sl)))
+        lim = lanes[lid].speed_limit_mps
+        c_sl = np.full(len(c), np.nan if not lim else float(lim))
+        if k and lid not in lanes[chain[k - 1]].successors and len(xy) >= 2:
+            xy, sl, c, c_sl = _lane_change(xy, sl, c, c_sl, scene.ego_state)
+        xy, sl = np.concatenate([xy, c]), np.concatenate([sl, c_sl])
+    pts = len(xy) > 0
     if pts:
-        xy, sl = np.concatenate(pts), np.concatenate(lim)
         keep = np.concatenate([[True], np.hypot(*np.diff(xy, axis=0).T) > 1e-3])
         xy, sl = xy[keep], sl[keep]
         if len(xy) < 2:
@@ -158,7 +181,8 @@ def _build_path(scene: Scene, chain: list[int], extend_m: float, smooth_m: float
     gxy = np.stack([gx, gy], -1)
     d = np.diff(gxy, axis=0)
     head = np.arctan2(d[:, 1], d[:, 0])
-    return RefPath(xy=gxy, heading=np.concatenate([head, head[-1:]]), speed_limit=gl)
+    end_s = float(s[-2]) if pts else np.inf  # the last mapped point (before the extension)
+    return RefPath(xy=gxy, heading=np.concatenate([head, head[-1:]]), speed_limit=gl, end_s=end_s)
 
 
 def target_speed(scene: Scene, path: RefPath, s_ego: float, default_mps: float = 10.0) -> float:
@@ -212,7 +236,7 @@ def idm_rollout(scene: Scene, path: RefPath, v_target: np.ndarray, offset_m: np.
     v = np.full(k, max(float(ego[3]), 0.0))
     out = np.zeros((k, steps, 4))
     s_all = np.zeros((k, steps))
-    end = path.length_m - 1.0
+    end = min(path.length_m - 1.0, path.end_s)  # the route ends where the map does: stop
     for t in range(steps):  # sequential: the planning horizon
         s_lead = s_a + v_along * dt_s * t  # [M] constant speed along the path
         gap = np.where(cand, s_lead[None] - s[:, None] - 0.5 * (veh.length_m + al)[None], np.inf)

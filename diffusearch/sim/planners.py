@@ -1,6 +1,7 @@
 """Registry of the benchmark's planner rows: ``make_planner(name)``.
 
-Baselines: "expert", "idm", "pdm_closed". DiffuSearch rows (paper tables 3 and 4) are built
+Baselines: "expert", "idm", "pdm_closed"; "cv_mcts" is D's Planner with a constant-velocity
+proposal refined by MCTS (no model needed). DiffuSearch rows (paper tables 3 and 4) are built
 from D's :class:`diffusearch.planner.Planner` with E's model:
 
 ===================== ========== =========
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-BASELINES = ("expert", "idm", "pdm_closed")
+BASELINES = ("expert", "idm", "pdm_closed", "cv_mcts")
 DIFFUSEARCH_ROWS = ("diffusion_only", "diffusion_guidance", "diffusion_mcts", "diffusearch")
 _ABLATION_PREFIX = "diffusearch_no_"
 
@@ -47,7 +48,17 @@ def _pdm():
     return PDMClosedPlanner()
 
 
-_REGISTRY: dict[str, Callable[[], object]] = {"expert": _expert, "idm": _idm, "pdm_closed": _pdm}
+def _cv_mcts():
+    """D's Planner without the model: constant-velocity proposal refined by MCTS."""
+    try:
+        from diffusearch.planner import Planner
+    except Exception as e:  # noqa: BLE001
+        raise PlannerUnavailable(f"diffusearch.planner.Planner not importable ({type(e).__name__}: {e})")
+    return Planner(refiner="mcts", guidance=False, proposal="constant_velocity")
+
+
+_REGISTRY: dict[str, Callable[[], object]] = {"expert": _expert, "idm": _idm, "pdm_closed": _pdm,
+                                              "cv_mcts": _cv_mcts}
 
 
 def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = ()):
@@ -62,7 +73,7 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = ()):
         except Exception as e:  # noqa: BLE001
             raise PlannerUnavailable(f"diffusearch.objectives not importable ({e})")
         objectives = ObjectiveSet.default().without(*without)
-    kw = dict(refiner=refiner, guidance=guidance, proposal="model")
+    kw = dict(refiner=refiner, guidance=guidance)
     if objectives is not None:
         kw["objectives"] = objectives
     try:

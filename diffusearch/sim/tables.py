@@ -56,7 +56,10 @@ def breakdown_table(rows: list[dict]) -> tuple[list[str], list[list[str]]]:
     """Header and rows: planner x agent mode, score and each CLS component (mean x 100)."""
     header = ["planner", "agents", "score"] + [c for c, _ in BREAKDOWN] + ["n", "planner ms"]
     out = []
-    keys = dict.fromkeys((r["planner"], r["agents"]) for r in rows)
+    planners = list(dict.fromkeys(r["planner"] for r in rows))
+    order = list(MODE_LABEL)
+    keys = sorted(dict.fromkeys((r["planner"], r["agents"]) for r in rows),
+                  key=lambda k: (planners.index(k[0]), order.index(k[1]) if k[1] in order else 9))
     for p, m in keys:
         sel = [r for r in _ok(rows) if r["planner"] == p and r["agents"] == m]
         line = [p, MODE_LABEL.get(m, m), _fmt(_mean([r["score"] for r in sel]))]
