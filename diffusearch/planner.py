@@ -61,13 +61,15 @@ class Planner:
             the refiner did not run its own check).
         max_offroad_m: largest distance of the current ego position from the drivable area.
         sampling_steps: diffusion solver steps.
+        esdf_resolution_m: grid spacing of the drivable-area ESDF in the context [m].
     """
 
     def __init__(self, refiner: str | Refiner = "mcts", objectives=None, guidance: bool = True,
                  proposal: str | ProposalFn = "model", budget: Budget = Budget(),
                  refiner_config: dict | None = None, guidance_objectives=None, seed: int = 0, *,
                  model=None, emergency_horizon_s: float = 3.0, emergency_decel_mps2: float = 6.0,
-                 max_offroad_m: float = 5.0, sampling_steps: int = 10):
+                 max_offroad_m: float = 5.0, sampling_steps: int = 10,
+                 esdf_resolution_m: float = 0.25):
         if not (callable(proposal) or proposal in ("model", *_SCRIPTED)):
             raise ValueError(f"Planner.proposal: {proposal!r}; expected 'model', "
                              f"{', '.join(map(repr, _SCRIPTED))} or a callable scene -> Prediction")
@@ -79,7 +81,7 @@ class Planner:
         self.guidance, self.proposal, self.budget, self.seed = guidance, proposal, budget, seed
         self.model, self.sampling_steps = model, sampling_steps
         self.emergency_horizon_s, self.emergency_decel_mps2 = emergency_horizon_s, emergency_decel_mps2
-        self.max_offroad_m = max_offroad_m
+        self.max_offroad_m, self.esdf_resolution_m = max_offroad_m, esdf_resolution_m
         self.refiner = self._make_refiner(refiner, dict(refiner_config or {}), seed)
 
     @classmethod
@@ -107,7 +109,7 @@ class Planner:
         prediction = complete_prediction(scene, self.propose(scene))
         clock.lap("proposal")
         # 2. Context: agent boxes, ESDF, route and speed limit shared by all objectives
-        ctx = obj.planning_context(scene, prediction)
+        ctx = obj.planning_context(scene, prediction, esdf_resolution_m=self.esdf_resolution_m)
         clock.lap("context")
         # 3. Refine: search around the proposal with the SAME objectives as a reward
         ref = self.refiner.refine(prediction, ctx, self.objectives, self.budget)

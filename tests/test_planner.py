@@ -1,0 +1,148 @@
+"""Planner API: the four stages, bad input, user objectives, proposal sources."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from diffusearch.types import Budget, Tracks
+
+pytest.importorskip("diffusearch.synthetic", reason="needs engineer A's synthetic scenes")
+objectives = pytest.importorskip("diffusearch.objectives", reason="needs engineer C's objectives")
+
+from diffusearch.planner import Planner  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _batch1_torch(monkeypatch):
+    import torch
+
+    monkeypatch.setenv("DIFFUSEARCH_COMPILE", "0")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def free_road():
+    from diffusearch.synthetic import make_scenario
+
+    return make_scenario("free_road", 1)
+
+
+def _planner(**kw):
+    kw.setdefault("proposal", "constant_velocity")
+    return Planner(esdf_resolution_m=1.0, budget=kw.pop("budget", Budget(simulations=64)), **kw)
+
+
+def test_plan_stages_and_info(free_road):
+    plan = _planner().plan(free_road)
+    assert plan.initial.shape == plan.refined.shape == (80, 4)
+    assert np.all(np.isfinite(plan.refined))
+    assert list(plan.info["timings_s"]) == ["proposal", "context", "refine", "emergency_brake"]
+    assert set(plan.info["breakdown"]) == set(objectives.ObjectiveSet.default().names)
+    assert plan.info["refinement"]["simulations"] == 64
+    assert plan.prediction.source == "constant_velocity"
+    # the prediction holds every agent observed now (complete_prediction)
+    now = free_road.agents.valid[:, free_road.current]
+    assert set(plan.prediction.agent_ids) == set(free_road.agents.ids[now])
+
+
+def test_scene_without_agents_plans(free_road):
+    empty = dataclasses.replace(free_road, agents=Tracks.empty(free_road.ego.num_steps))
+    plan = _planner().plan(empty)
+    assert plan.prediction.agents.shape == (0, 80, 4)
+    assert not plan.info["emergency_brake"] and np.all(np.isfinite(plan.refined))
+
+
+def test_nan_ego_state_is_a_clear_error(free_road):
+    x = free_road.ego.x.copy()
+    x[0, free_road.current] = np.nan
+    bad = dataclasses.replace(free_road, ego=dataclasses.replace(free_road.ego, x=x))
+    with pytest.raises(ValueError, match=r"ego\.x.*NaN"):
+        _planner().plan(bad)
+
+
+def test_ego_outside_the_map_is_a_clear_error(free_road):
+    y = free_road.ego.y.copy()
+    y[0, :] += 500.0
+    bad = dataclasses.replace(free_road, ego=dataclasses.replace(free_road.ego, y=y))
+    with pytest.raises(ValueError, match="ego outside the map"):
+        _planner().plan(bad)
+
+
+def test_bad_configuration_rejected():
+    with pytest.raises(ValueError, match="proposal"):
+        Planner(proposal="bogus")
+    with pytest.raises(KeyError, match="registered"):
+        Planner(refiner="bogus", proposal="constant_velocity")
+    with pytest.raises(ValueError, match="budget"):
+        Planner(proposal="constant_velocity", budget=Budget(simulations=None))
+    with pytest.raises(TypeError, match="unknown option"):
+        Planner(proposal="constant_velocity", refiner_config={"bogus": 1})
+
+
+def test_user_objective_is_used_by_the_refiner(free_road):
+    """A term registered with the decorator changes the plan once it is in the set."""
+    import torch
+
+    @dataclasses.dataclass(frozen=True)
+    class CapParams(objectives.ObjectiveParams):
+        cap_mps: float = 8.0
+
+    @objectives.objective("test_speed_cap", weight=50.0, params=CapParams)
+    def speed_cap(ego, tctx, p):
+        return torch.relu(ego[..., 3] - p.cap_mps).square().mean(-1)
+
+    try:
+        base = _planner().plan(free_road)
+        objs = objectives.ObjectiveSet.default().including("test_speed_cap")
+        capped = _planner(objectives=objs).plan(free_road)
+    finally:
+        objectives.unregister("test_speed_cap")
+    assert "test_speed_cap" in capped.info["breakdown"]
+    assert capped.refined[:, 3].mean() < base.refined[:, 3].mean() - 1.0
+    base_cap_cost = np.square(np.clip(base.refined[:, 3] - 8.0, 0, None)).mean()
+    assert capped.info["breakdown"]["test_speed_cap"] < 0.8 * base_cap_cost
+
+
+def test_callable_proposal_and_same_seed_same_plan(free_road):
+    from diffusearch.proposals import expert_prediction
+
+    a = _planner(proposal=expert_prediction, seed=5).plan(free_road)
+    b = _planner(proposal=expert_prediction, seed=5).plan(free_road)
+    np.testing.assert_array_equal(a.refined, b.refined)
+    np.testing.assert_allclose(a.initial, free_road.expert(80)[0])
+
+
+def test_emergency_brake_when_the_plan_collides(free_road):
+    """The "none" refiner keeps a colliding proposal; stage 4 must brake."""
+    from diffusearch.proposals import constant_velocity_prediction
+    from diffusearch.synthetic import make_scenario
+
+    scene = make_scenario("stopped_vehicle", 0)
+
+    def colliding(sc):  # ego driving straight through the stopped car, 3x its speed
+        p = constant_velocity_prediction(sc)
+        s0 = sc.ego_state
+        t = 0.1 * np.arange(1, 81)
+        ego = p.ego.copy()
+        ego[:, 0] = s0[0] + 3 * s0[3] * np.cos(s0[2]) * t
+        ego[:, 1] = s0[1] + 3 * s0[3] * np.sin(s0[2]) * t
+        ego[:, 3] = 3 * s0[3]
+        return dataclasses.replace(p, ego=ego)
+
+    plan = _planner(refiner="none", proposal=colliding).plan(scene)
+    assert plan.info["emergency_brake"]
+    assert plan.refined[-1, 3] < plan.initial[-1, 3]
+
+
+def test_model_proposal(free_road):
+    try:
+        planner = Planner.from_pretrained(esdf_resolution_m=1.0, budget=Budget(simulations=32))
+    except (FileNotFoundError, RuntimeError) as e:
+        pytest.skip(f"no diffusion checkpoint yet (engineer E): {e}")
+    plan = planner.plan(free_road)
+    assert plan.prediction.source and np.all(np.isfinite(plan.refined))
+    assert plan.info["timings_s"]["proposal"] > 0
