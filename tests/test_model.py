@@ -25,7 +25,7 @@ def test_solver_with_oracle_x0_recovers_x0(solver):
     sched = VPSchedule()
     x0 = torch.randn(2, 3, 81, 4)
     cur = x0[:, :, 0].clone()
-    out = sample(lambda x, t: x0, cur, sched, SamplerConfig(steps=5, solver=solver),
+    out = sample(lambda x, t: x0, cur, sched, SamplerConfig(steps=5, solver=solver, smooth_degree=0),
                  torch.Generator().manual_seed(0))
     torch.testing.assert_close(out, x0, atol=1e-5, rtol=0)
 
@@ -121,3 +121,16 @@ def test_augmentation_keeps_ego_at_origin_and_past_intact():
     d0 = torch.cdist(b["agents"][:, 1:4, -1, :2], b["agents"][:, 1:4, -1, :2])
     d1 = torch.cdist(a["agents"][:, 1:4, -1, :2], a["agents"][:, 1:4, -1, :2])
     torch.testing.assert_close(d0, d1, atol=1e-3, rtol=0)
+
+
+def test_smoothing_projection_keeps_polynomials_and_the_present():
+    from diffusearch.model.sampler import smoothing_projection
+
+    p = smoothing_projection(81, 4)
+    tau = torch.linspace(0, 1, 81)
+    poly = 3.0 + 2 * tau - 5 * tau**3 + tau**4
+    torch.testing.assert_close(p @ poly, poly, atol=1e-4, rtol=0)
+    noisy = poly + 0.3 * torch.randn(81, generator=torch.Generator().manual_seed(0))
+    out = p @ noisy
+    assert float(out[0]) == pytest.approx(float(noisy[0]), abs=1e-5)  # the present is kept
+    assert float((out - poly)[1:].abs().mean()) < 0.5 * float((noisy - poly)[1:].abs().mean())

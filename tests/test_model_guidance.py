@@ -39,7 +39,7 @@ def test_guide_x0_moves_only_the_ego_and_lowers_cost():
     target = torch.tensor([[5.0, 0.5]])  # cost: squared distance of the ego to a point line y=0.5
 
     def cost(ego, boxes):
-        assert boxes.shape == (1, 2, 80, 5)
+        assert boxes.shape[1:] == (2, 80, 5) and boxes.shape[0] == ego.shape[0]
         return ((ego[..., 1] - target[:, 1:]) ** 2).sum(-1)
 
     cfg = GuidanceConfig(weight=0.2, iterations=3, max_step_m=1.0)

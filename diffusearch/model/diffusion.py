@@ -17,7 +17,7 @@ import torch
 
 from diffusearch.model.denoiser import JointModel, ModelConfig
 from diffusearch.model.guidance import GuidanceConfig, guide_x0, local_to_map_states
-from diffusearch.model.sampler import SamplerConfig, sample
+from diffusearch.model.sampler import SamplerConfig, sample, smoothing_projection
 from diffusearch.model.scheduler import VPSchedule
 from diffusearch.scene import features as ft
 from diffusearch.types import Prediction, Scene
@@ -104,12 +104,14 @@ class DiffusionModel:
             guide = None
             if cost is not None:
                 origin = batch["origin"].float()
+                smooth = smoothing_projection(ft.HORIZON_STEPS + 1, cfg.smooth_degree) \
+                    if cfg.smooth_degree else None
                 size = batch["agent_size"][:, 1: 1 + ft.PRED_NEIGHBOURS]
 
                 def guide(x0, t):
                     if not gcfg.active(t):
                         return x0
-                    return guide_x0(x0, denorm, origin, size, cost, gcfg, net.target_std)
+                    return guide_x0(x0, denorm, origin, size, cost, gcfg, net.target_std, smooth)
 
             xn = sample(x0_fn, current, self.schedule, cfg, gen, guide, ft.HORIZON_STEPS + 1)
             return net.denormalize_target(xn, batch)

@@ -187,6 +187,7 @@ def evaluate_scenes(model: DiffusionModel, scenes: list, seed: int = 0, guided: 
             r["overlap_log"] = ego_overlap(sc, pred.ego, fb)
             gt_ego, gv = sc.expert()
             r["inside_expert"] = footprint_inside(sc, gt_ego[gv]) if gv.any() else True
+            r["overlap_log_expert"] = ego_overlap(sc, gt_ego[gv], fb[:, gv]) if gv.any() else False
             rows.append(r)
     by = {d: [r for r in rows if r["dataset"] == d] for d in sorted({r["dataset"] for r in rows})}
     # guidance on vs off on a subset per dataset (one scene at a time: own context each)
@@ -209,7 +210,7 @@ def _summarise(rows: list, grows: list) -> dict:
     s = {"scenes": len(rows), "guided_scenes": len(grows)}
     for k in ("ego_ade_model", "ego_fde_model", "ego_ade_cv", "ego_fde_cv", "ego_ade_lf",
               "ego_fde_lf", "nb_ade_model", "nb_ade_cv", "inside", "inside_expert",
-              "overlap_pred", "overlap_log"):
+              "overlap_pred", "overlap_log", "overlap_log_expert"):
         s[k] = mean(k)
     for k in sorted({k for g in grows for k in g if k != "dataset"}):
         s[k] = mean(k, grows)
@@ -246,6 +247,7 @@ def markdown(res: dict, header: str) -> str:
     row("  (recorded expert, same check) [%]", "inside_expert", 1, 100)
     row("ego overlaps predicted neighbour [% scenes]", "overlap_pred", 1, 100)
     row("ego overlaps logged neighbour [% scenes]", "overlap_log", 1, 100)
+    row("  (recorded expert, same check) [%]", "overlap_log_expert", 1, 100)
     lines += ["", "Guidance on vs off (same seed; objective values from `objectives.breakdown`, "
               "context agents = the model's unguided estimate):", "",
               "| figure | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
@@ -288,7 +290,9 @@ def run(args: argparse.Namespace) -> int:
     hdr = (f"## Open-loop evaluation\n\n`diffusearch eval-openloop --max-scenes {args.max_scenes} "
            f"--guided-scenes {args.guided_scenes}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
            f", 2-core KVM Xeon, 24 GB, no GPU; {time.time() - t0:.0f} s; weights "
-           f"{args.weights or 'shipped'}; model sampled unguided, 10 DPM-Solver++ steps, seed {args.seed}.")
+           f"{args.weights or 'shipped'}; model sampled unguided ({model.sampler.solver}, "
+           f"{model.sampler.steps} steps, smoothing degree {model.sampler.smooth_degree}), seed "
+           f"{args.seed}; guidance {model.guidance}.")
     text = markdown(res, hdr)
     write_section(args.out, "openloop", text)
     if args.json:

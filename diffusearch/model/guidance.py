@@ -3,7 +3,9 @@
 At each denoising step inside a window of diffusion time, the ego rows of the predicted clean
 trajectory are moved along ``-grad O(x0)`` where ``O = objectives.guidance_loss(objs, ctx)`` is
 evaluated on the ego trajectory with the model's OWN agent estimate as obstacles. The step is
-preconditioned to metres (``w`` metres per unit gradient) and clipped per point.
+expressed in metres (its largest per-point displacement is ``w * max_step_m``) and a batched
+line search over a few fractions of it keeps the best, so the very different gradient scales
+of the exponential collision/drivable terms and the jerk term cannot make a step overshoot.
 """
 
 from __future__ import annotations
@@ -23,17 +25,18 @@ class GuidanceConfig:
     """Guidance strength and window.
 
     Attributes:
-        weight: w, step size [m per unit of cost gradient w.r.t. ego position].
+        weight: w, scales the largest per-point displacement of one step (w * max_step_m).
         t_min, t_max: diffusion-time window (t in [0, 1], 1 = pure noise) where guidance applies.
         iterations: gradient steps per denoising step.
-        max_step_m: clip of the per-point displacement of one gradient step [m].
+        max_step_m: largest per-point displacement of one full gradient step [m] (the line
+            search tries fractions of it).
     """
 
-    weight: float = 4.0
+    weight: float = 1.0
     t_min: float = 0.0
-    t_max: float = 0.8
-    iterations: int = 2
-    max_step_m: float = 1.0
+    t_max: float = 0.5
+    iterations: int = 1
+    max_step_m: float = 2.0
 
     def __post_init__(self):
         if self.weight < 0 or self.iterations < 0 or self.max_step_m <= 0:
@@ -67,39 +70,73 @@ def local_to_map_states(local: torch.Tensor, origin: torch.Tensor,
 
 def guide_x0(x0n: torch.Tensor, denorm: Callable[[torch.Tensor], torch.Tensor],
              origin: torch.Tensor, agent_size: torch.Tensor, cost: CostFn,
-             cfg: GuidanceConfig, target_std: torch.Tensor) -> torch.Tensor:
-    """Guided x0: ``cfg.iterations`` preconditioned gradient steps on the ego row.
+             cfg: GuidanceConfig, target_std: torch.Tensor,
+             smooth: torch.Tensor | None = None) -> torch.Tensor:
+    """Guided x0: ``cfg.iterations`` gradient steps on the ego row with a batched line search.
+
+    Each iteration takes ``g = grad O(ego)`` (eq:guidance; O is the weighted objective sum on the
+    ego trajectory with the model's own neighbour estimate as obstacles), scales the descent
+    direction so its largest per-point displacement is ``cfg.weight * cfg.max_step_m`` metres,
+    evaluates O at ``LINE_SEARCH`` fractions of that step in one batched call, and keeps the best
+    (possibly no move). So a guidance step never raises O of the x0 it is applied to, whatever
+    the scale of the objectives' gradients.
 
     Args:
         x0n: [B, K, T1, 4] normalised x0 prediction (row 0 = ego).
-        denorm: normalised ``[B, K, T1, 4]`` -> ego-frame (x, y, cos, sin), same shape.
+        denorm: normalised ``[B, K, T1, 4]`` -> ego-frame (x, y, cos, sin), same shape; affine
+            with scale ``target_std`` (``x * target_std + denorm(0)``).
         origin: [B, 3] ego frame in the map frame.
         agent_size: [B, K - 1, 2] (length, width) of the predicted neighbours [m].
         cost: objective cost ``(ego [B, T, 4], agent_boxes [B, K-1, T, 5]) -> [B]``.
         cfg: guidance configuration.
         target_std: [4] normalisation scale (to express the step in metres).
+        smooth: optional ``[T1, T1]`` projection applied to the step along time (keeps the
+            guided trajectory as smooth as the sampler's x0).
     Returns:
         [B, K, T1, 4] x0 with the ego row moved (neighbours untouched, detached).
     """
     x0n = x0n.detach()
+    b = x0n.shape[0]
+    rest = x0n[:, 1:]
     with torch.no_grad():
         agents = local_to_map_states(denorm(x0n)[:, 1:], origin)  # [B, M, T, 4]
         t = agents.shape[2]
         boxes = torch.cat([agents[..., :3], agent_size[:, :, None, :].expand(-1, -1, t, 2)], -1)
+    fr = torch.tensor(LINE_SEARCH, dtype=x0n.dtype)  # [S]
+    n_s = len(LINE_SEARCH)
+    base = denorm(torch.zeros_like(x0n))[:, :1]  # denorm is affine: x * std + base
+
+    def ego_states(e: torch.Tensor, rep: int = 1) -> torch.Tensor:
+        """[rep * B, 1, T1, 4] normalised ego rows (tiled batch-major) -> [rep * B, T, 4] map."""
+        loc = e * target_std + base.repeat(rep, 1, 1, 1)
+        return local_to_map_states(loc, origin.repeat(rep, 1))[:, 0]
+
     ego_n = x0n[:, :1].clone()
-    precond = 1.0 / target_std**2  # metres-step -> normalised-step
     for _ in range(cfg.iterations):
         with torch.enable_grad():
             e = ego_n.detach().requires_grad_(True)
-            ego = local_to_map_states(denorm(torch.cat([e, x0n[:, 1:]], 1))[:, :1], origin)[:, 0]
-            loss = cost(ego, boxes).sum()
-            (g,) = torch.autograd.grad(loss, e)
+            c0 = cost(ego_states(e), boxes)
+            (g,) = torch.autograd.grad(c0.sum(), e)
         g = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
         g[:, :, 0] = 0.0  # the current state is pinned
         g[..., 2:] = 0.0  # move positions only (headings stay the model's)
-        delta = -cfg.weight * g * precond  # normalised units
-        step_m = delta[..., :2] * target_std[:2]
-        norm = step_m.norm(dim=-1, keepdim=True)
-        delta = delta * torch.clamp(cfg.max_step_m / (norm + 1e-9), max=1.0)
-        ego_n = ego_n + delta
-    return torch.cat([ego_n, x0n[:, 1:]], 1).detach()
+        g_m = g[..., :2] / target_std[:2]  # gradient w.r.t. positions in metres
+        if smooth is not None:
+            g_m = torch.einsum("ts,bksc->bktc", smooth, g_m)
+        peak = g_m.norm(dim=-1).amax(dim=(1, 2)).clamp(min=1e-12)  # [B]
+        d_m = -g_m / peak[:, None, None, None] * (cfg.weight * cfg.max_step_m)  # metres
+        d_n = torch.zeros_like(g)
+        d_n[..., :2] = d_m / target_std[:2]
+        # batched line search over the step fractions (candidates [S * B], step-major)
+        cand = ego_n[None] + fr[:, None, None, None, None] * d_n[None]  # [S, B, 1, T1, 4]
+        cand = cand.reshape(n_s * b, *ego_n.shape[1:])
+        with torch.no_grad():
+            cs = cost(ego_states(cand, n_s), boxes.repeat(n_s, 1, 1, 1)).view(n_s, b)
+        cs = torch.cat([c0.detach()[None], cs], 0)  # fraction 0 = stay
+        best = cs.argmin(0)  # [B]
+        step = torch.cat([torch.zeros(1), fr])[best]
+        ego_n = ego_n + step[:, None, None, None] * d_n
+    return torch.cat([ego_n, rest], 1).detach()
+
+
+LINE_SEARCH = (1.0, 0.5, 0.25, 0.1, 0.03)  # fractions of the full guidance step tried

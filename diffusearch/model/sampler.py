@@ -22,8 +22,9 @@ class SamplerConfig:
     """Number of solver steps, the solver, and the scale of the initial noise."""
 
     steps: int = 10
-    solver: Literal["ddim", "dpmpp2m"] = "dpmpp2m"
+    solver: Literal["ddim", "dpmpp2m"] = "ddim"
     temperature: float = 1.0
+    smooth_degree: int = 6  # >0: project every x0 onto polynomials of this degree in time
 
     def __post_init__(self):
         if not 1 <= self.steps <= 1000:
@@ -32,6 +33,23 @@ class SamplerConfig:
             raise ValueError(f"SamplerConfig.solver: unknown {self.solver!r} (ddim | dpmpp2m)")
         if self.temperature < 0:
             raise ValueError("SamplerConfig.temperature must be >= 0")
+        if not 0 <= self.smooth_degree <= 20:
+            raise ValueError("SamplerConfig.smooth_degree must be in [0, 20]")
+
+
+def smoothing_projection(horizon: int, degree: int) -> torch.Tensor:
+    """``[T1, T1]`` least-squares projection onto ``c + sum_k a_k tau^k`` (k = 1..degree,
+    tau = step / (T1 - 1)) that keeps step 0 fixed: applied along the time axis it removes
+    jitter from an x0 prediction while leaving the pinned present untouched."""
+    tau = torch.linspace(0.0, 1.0, horizon, dtype=torch.float64)
+    phi = torch.stack([tau[1:] ** k for k in range(1, degree + 1)], -1)  # [T, D]
+    q, _ = torch.linalg.qr(phi)
+    p = torch.zeros(horizon, horizon, dtype=torch.float64)
+    proj = q @ q.T  # [T, T] on the increments x[1:] - x[0]
+    p[0, 0] = 1.0
+    p[1:, 1:] = proj
+    p[1:, 0] = 1.0 - proj.sum(1)  # x[t] = x0 + P (x[1:] - x0)
+    return p.float()
 
 
 def sample(x0_fn: X0Fn, current: torch.Tensor, schedule: VPSchedule, cfg: SamplerConfig,
@@ -55,9 +73,12 @@ def sample(x0_fn: X0Fn, current: torch.Tensor, schedule: VPSchedule, cfg: Sample
     x[:, :, 0] = current
     ts = schedule.timesteps(cfg.steps).tolist()
     state = SolverState()
+    proj = smoothing_projection(horizon, cfg.smooth_degree) if cfg.smooth_degree else None
     for t, s in zip(ts[:-1], ts[1:]):
         x0 = x0_fn(x, torch.full((b,), t, dtype=current.dtype))
         x0 = torch.cat([current[:, :, None], x0[:, :, 1:]], 2)
+        if proj is not None:
+            x0 = torch.einsum("ts,bksc->bktc", proj, x0)
         if guide is not None:
             x0 = guide(x0, t)
         x, state = step(schedule, x, x0, t, s, state, cfg.solver)

@@ -127,7 +127,11 @@ def ship(run_dir: Path, dest: Path | None = None) -> Path:
     from diffusearch.model.diffusion import WEIGHTS_DIR
 
     dest = dest or WEIGHTS_DIR
+    from diffusearch.model.guidance import GuidanceConfig
+    from diffusearch.model.sampler import SamplerConfig
+
     model = DiffusionModel.from_pretrained(run_dir / "best")
+    model.sampler, model.guidance = SamplerConfig(), GuidanceConfig()  # current defaults
     model.save(dest)
     info = model.info
     hist = json.loads((run_dir / "history.json").read_text()) if (run_dir / "history.json"
@@ -139,7 +143,8 @@ def ship(run_dir: Path, dest: Path | None = None) -> Path:
         "Joint guided diffusion proposal model of DiffuSearch (paper 3.1): ego + 10 nearest "
         "neighbours, 8 s at 10 Hz, ego-centric (x, y, cos h, sin h), DiT with adaLN on diffusion "
         "time, self-attention across agents, cross-attention to agent/lane tokens; VP-SDE, x0 "
-        "prediction; sampled with DPM-Solver++(2M), 10 steps, current states pinned.", "",
+        f"prediction; sampled with {model.sampler.solver}, {model.sampler.steps} steps, current "
+        f"states pinned, x0 projected on degree-{model.sampler.smooth_degree} polynomials.", "",
         "## Architecture", "",
         f"- d_model {c.d_model}, heads {c.heads}, encoder layers {c.encoder_layers}, DiT layers "
         f"{c.dit_layers}; {model.net.num_parameters():,} parameters; file {size_mb:.1f} MB "
