@@ -1,0 +1,128 @@
+"""Contract suite run over every registered refiner (``refiners.names()``).
+
+A refiner whose module does not exist yet is skipped with the reason. Every refiner must:
+return finite [T, 4] / [T, 2] arrays whose actions reproduce the trajectory through the
+kinematic bicycle model and stay within the vehicle limits, fill the common ``info`` keys,
+be deterministic, and honour a wall-clock deadline.
+"""
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+
+from diffusearch import refiners
+from diffusearch.dynamics import rollout
+from diffusearch.types import Budget, Refinement
+
+objectives = pytest.importorskip("diffusearch.objectives", reason="needs engineer C's objectives")
+pytest.importorskip("diffusearch.synthetic", reason="needs engineer A's synthetic scenes")
+
+COMMON_INFO = {"reward": float, "time_s": float, "failed": bool, "message": str}
+# contract violations found by this suite, reported to the owner (engineer F); non-strict, so a
+# fix shows up as XPASS and the entry can be dropped
+KNOWN_VIOLATIONS = {
+    ("test_shapes_limits_and_dynamics", "pluto"): "PlutoRefiner actions do not reproduce its "
+                                                  "trajectory through the bicycle model",
+    ("test_deadline", "casadi"): "CasadiRefiner overruns a 0.3 s deadline",
+}
+
+
+def _known(request, name):
+    reason = KNOWN_VIOLATIONS.get((request.node.originalname, name))
+    if reason:
+        request.applymarker(pytest.mark.xfail(reason=reason, strict=False))
+
+
+@pytest.fixture(autouse=True)
+def _batch1_torch(monkeypatch):
+    import torch
+
+    monkeypatch.setenv("DIFFUSEARCH_COMPILE", "0")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def case():
+    """A stopped-vehicle scene: CV ego proposal (collides) + recorded agents, 1 m ESDF."""
+    from diffusearch.proposals import constant_velocity_prediction, expert_prediction
+    from diffusearch.synthetic import make_scenario
+
+    scene = make_scenario("stopped_vehicle", 1)
+    pred = dataclasses.replace(expert_prediction(scene),
+                               ego=constant_velocity_prediction(scene).ego, source="cv+recorded")
+    return scene, pred, objectives.planning_context(scene, pred, esdf_resolution_m=1.0)
+
+
+def _make(name: str):
+    try:
+        refiners.refiner_class(name)
+    except ModuleNotFoundError as e:
+        pytest.skip(f"refiner {name!r} is registered but its module is not there yet ({e.name})")
+    return refiners.get_refiner(name)
+
+
+@pytest.fixture(scope="module")
+def results(case):
+    """One default-budget refinement per refiner (computed once, shared by the checks)."""
+    return {}
+
+
+def _refined(name, case, results) -> Refinement:
+    if name not in results:
+        _, pred, ctx = case
+        results[name] = _make(name).refine(pred, ctx, objectives.ObjectiveSet.default(), Budget())
+    return results[name]
+
+
+@pytest.mark.parametrize("name", refiners.names())
+def test_shapes_limits_and_dynamics(name, case, results, request):
+    _known(request, name)
+    _, pred, ctx = case
+    out = _refined(name, case, results)
+    assert isinstance(out, Refinement)
+    t = pred.ego.shape[0]
+    assert out.trajectory.shape == (t, 4) and out.actions.shape == (t, 2)
+    assert np.all(np.isfinite(out.trajectory)) and np.all(np.isfinite(out.actions))
+    v = ctx.vehicle
+    assert np.all(out.actions[:, 0] >= -v.max_decel_mps2 - 1e-6)
+    assert np.all(out.actions[:, 0] <= v.max_accel_mps2 + 1e-6)
+    assert np.all(np.abs(out.actions[:, 1]) <= v.max_steer_rad + 1e-6)
+    replay = rollout(ctx.ego_state0[None], out.actions[None], v, ctx.dt_s)[0]
+    err = np.linalg.norm(replay[:, :2] - out.trajectory[:, :2], axis=1).max()
+    assert err <= 0.5, f"{name}: actions do not reproduce the trajectory (max {err:.2f} m)"
+
+
+@pytest.mark.parametrize("name", refiners.names())
+def test_common_info(name, case, results):
+    info = _refined(name, case, results).info
+    for key, typ in COMMON_INFO.items():
+        assert key in info, f"{name}: info lacks {key!r}"
+        assert isinstance(info[key], typ) or (typ is float and np.isscalar(info[key])), (key, info[key])
+    assert info["reward"] <= 0.0 and info["time_s"] >= 0.0
+
+
+@pytest.mark.parametrize("name", refiners.names())
+def test_deterministic(name, case, results):
+    _, pred, ctx = case
+    first = _refined(name, case, results)
+    again = _make(name).refine(pred, ctx, objectives.ObjectiveSet.default(), Budget())
+    np.testing.assert_allclose(again.trajectory, first.trajectory, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", refiners.names())
+def test_deadline(name, case, request):
+    _known(request, name)
+    _, pred, ctx = case
+    refiner = _make(name)
+    deadline_s = 0.3
+    t0 = time.perf_counter()
+    out = refiner.refine(pred, ctx, objectives.ObjectiveSet.default(),
+                         Budget(simulations=None, deadline_s=deadline_s))
+    elapsed = time.perf_counter() - t0
+    assert np.all(np.isfinite(out.trajectory))
+    assert elapsed <= deadline_s + 0.05, f"{name}: {elapsed:.3f} s for a {deadline_s} s deadline"
