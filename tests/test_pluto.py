@@ -53,8 +53,7 @@ def test_free_road_keeps_the_proposal(refiner):
     out = refiner.refine(pred, ctx, objs, Budget())
     assert not out.info["failed"], out.info["message"]
     assert out.info["candidate"] == 0 and not out.info["emergency_brake"]
-    # the tracked proposal: close to, not identical with, the proposal
-    assert np.hypot(*(out.trajectory[:, :2] - pred.ego[:, :2]).T).mean() < 0.5
+    np.testing.assert_array_equal(out.trajectory, pred.ego)  # the selected plan itself
 
 
 def test_emergency_brake_when_every_candidate_collides():

@@ -6,7 +6,9 @@ As PLUTO (``src/post_processing/trajectory_evaluator.py``) post-processes its le
    own normal (ramped in with a half-cosine over ``ramp_s``) times speed scalings (the path is
    re-timed so that the distance travelled by step t is ``scale`` x the proposal's).
 2. Each candidate is forward-simulated with the nuPlan-style LQR tracker and kinematic bicycle
-   (:func:`diffusearch.tracker.track`, all candidates in one batch).
+   (:func:`diffusearch.tracker.track`, all candidates in one batch); the scores are those of the
+   simulated motion, while the output is the selected candidate plan itself (as in PLUTO and
+   PDM-Closed), so a kept proposal is returned unchanged.
 3. Score: the PDM/PLUTO rule-based scorer
    (:func:`diffusearch.metrics.pdm_scorer.score_candidates`, ``variant="pluto"``: multiplicative
    no at-fault collision, drivable area, driving direction; weighted progress 5, TTC 5, speed
@@ -93,7 +95,7 @@ class PlutoRefiner:
             objectives: the shared ObjectiveSet (only reported in ``info``, not optimised).
             budget: not used (the candidate set is fixed by the config).
         Returns:
-            Refinement (trajectory [T, 4] = tracked winner, actions [T, 2]); info has
+            Refinement (trajectory [T, 4] = the winning candidate, actions [T, 2]); info has
             ``score`` (winner), ``proposal_score``, ``candidate``, ``lateral_offset_m``,
             ``speed_scale``, ``emergency_brake``, ``reward``, ``breakdown``, ``failed``.
         """
@@ -138,11 +140,11 @@ class PlutoRefiner:
         scores = score_candidates(states, context.scene, context.agent_boxes, context.agent_valid,
                                   speed, kinds, variant="pluto",
                                   route_centerline=context.route_centerline)
-        dist = np.hypot(*(states[..., :2] - proposal[None, :, :2]).transpose(2, 0, 1)).mean(-1)
+        dist = np.hypot(*(plans[..., :2] - proposal[None, :, :2]).transpose(2, 0, 1)).mean(-1)
         total = (np.asarray(scores.total, np.float64)
                  + cfg.closeness_weight * np.exp(-dist / cfg.closeness_m))
         best = int(np.argmax(total))  # first maximum: the proposal wins ties
-        traj = states[best]
+        traj = plans[best]  # as PLUTO/PDM: the selected plan; its tracked rollout only scores
         actions = actions_from_trajectory(state0[None], traj[None], context.vehicle,
                                           context.dt_s)[0]
         # 4. emergency brake
