@@ -7,7 +7,8 @@ Measures (medians; evaluator and its floor are timed alternately so that load on
 machine hits both alike):
 * MCTS side: ``mcts_reward`` (all four terms) on B candidate trajectories x 80 steps vs 16 agents,
   eager and ``torch.compile``d, for B in --batches; floor = ``geometry.box_signed_distance_torch``
-  on all B x 16 x 80 box pairs (eager and compiled) and its numpy twin;
+  on all B x 16 x 80 box pairs (eager and compiled) and its numpy twin, plus the closed-form
+  signed distance the collision term uses (``collision.box_signed_distance_fast``) on all pairs;
 * guidance: ``guidance_loss`` + backward for one scene (B = 1); floor = SAT distance + backward.
 """
 
@@ -27,6 +28,7 @@ import torch
 from diffusearch import objectives as ob
 from diffusearch.dynamics import rollout
 from diffusearch.geometry import box_signed_distance, box_signed_distance_torch
+from diffusearch.objectives.collision import box_signed_distance_fast
 from diffusearch.types import Prediction
 
 AGENTS, T = 16, 80
@@ -106,6 +108,12 @@ def main() -> int:
                 box_signed_distance_torch(ego_boxes, agents)
 
         fns["floor SAT eager"] = floor_eager
+
+        def floor_fast():
+            with torch.no_grad():
+                box_signed_distance_fast(ego_boxes, agents)
+
+        fns["floor closed-form SAT eager"] = floor_fast
         if not args.no_compile:
             r_comp = ob.mcts_reward(objs, ctx, compile=True)
             t0 = time.perf_counter()

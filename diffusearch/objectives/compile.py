@@ -27,10 +27,13 @@ from diffusearch.types import PlanningContext
 
 log = logging.getLogger(__name__)
 
-# mcts_reward compiles its kernel (torch.compile, inductor) once this many trajectories have been
-# scored by one ObjectiveSet in this process: small workloads (tests, a few planning calls) stay
-# eager, a closed-loop run pays the ~20-40 s compile once. DIFFUSEARCH_COMPILE=0/1 forces it.
+# mcts_reward compiles its kernel (torch.compile, inductor) once one ObjectiveSet has scored this
+# many trajectories in calls of at least COMPILE_MIN_BATCH each, in this process: small workloads
+# (tests, a few planning calls) and small batches (where compiling measured no gain, see
+# docs/OBJECTIVES.md) stay eager; a closed-loop run of large batches pays the compile (20-80 s on
+# the 2-core machine) once. DIFFUSEARCH_COMPILE=0/1 forces it off/on.
 COMPILE_AFTER_TRAJECTORIES = 20_000
+COMPILE_MIN_BATCH = 256
 
 
 def _check_input(objs: ObjectiveSet, ego, stage: str):
@@ -139,6 +142,8 @@ def _compile_wanted(key: tuple, batch: int, compile: bool | None) -> bool:
         compile = env == "1"
     if compile is not None:
         return compile
+    if batch < COMPILE_MIN_BATCH:
+        return False
     with _LOCK:
         _SCORED[key] = _SCORED.get(key, 0) + batch
         return _SCORED[key] >= COMPILE_AFTER_TRAJECTORIES
@@ -169,8 +174,8 @@ def mcts_reward(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, *,
     Reward = ``-sum_k w_k O_k`` (the one place where the sign flips). Evaluated under
     ``torch.inference_mode`` in float32 in the ego-local frame. ``compile``: True/False forces
     ``torch.compile`` on/off; None (default) compiles once this set has scored
-    :data:`COMPILE_AFTER_TRAJECTORIES` trajectories in the process (env ``DIFFUSEARCH_COMPILE``
-    overrides). A failing compile logs a warning and falls back to eager.
+    :data:`COMPILE_AFTER_TRAJECTORIES` trajectories in calls of >= :data:`COMPILE_MIN_BATCH`
+    (env ``DIFFUSEARCH_COMPILE`` overrides); smaller batches always run eager. A failing compile logs a warning and falls back to eager.
     """
     import torch
 
