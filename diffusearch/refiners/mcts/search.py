@@ -31,6 +31,7 @@ Details that the paper leaves open (and are documented in docs/MCTS.md):
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Callable, Literal
@@ -114,6 +115,7 @@ class _Search:
         self.rng = np.random.default_rng(seed)
         self.tree = Tree.allocate(capacity, self.max_depth)
         self.r_min, self.r_max = np.inf, -np.inf
+        self.child_q_inv = np.zeros(capacity)  # [N] 1 / (max - min) of Q over each node's children
         self.reward_calls = self.trajectories = 0
         self.reward_time_s = 0.0
 
@@ -181,35 +183,49 @@ class _Search:
         tr.state[new] = traj[np.arange(b), end]
         tr.init_value[new] = tr.q[new] = r
         tr.size = n0 + b
+        self.update_child_ranges(leaves)
         off = starts - n0
         if self.backup == "max":
             return np.maximum.reduceat(r, off)
         return np.add.reduceat(r, off) / counts
 
     # ------------------------------------------------------------------ selection
-    def select(self, c_puct_scaled: float) -> list[int]:
+    def select(self, c_puct: float, inv_tree_range: float) -> list[int]:
         """PUCT descent from the root to an unexpanded (or terminal) node; returns the path.
 
-        ``c_puct_scaled`` is c_puct * (r_max - r_min) for tree-wide normalisation (Q is then
-        used unnormalised, which is the same argmax), or c_puct for sibling normalisation.
+        Score of child a of node s: ``Q(s,a) / range + c_puct P(s,a) sqrt(sum_b N(s,b)) /
+        (1 + N(s,a))`` with ``range`` = max - min of Q over the node's children ("siblings",
+        cached per node in ``child_q_inv``) or over the tree (``inv_tree_range``); dropping the
+        ``- min`` of min-max normalisation does not change the argmax.
         """
         tr = self.tree
         cs, cc, q, prior, visits, cvis = (tr.child_start, tr.child_count, tr.q, tr.prior,
                                           tr.visits, tr.child_visits)
-        siblings = self.q_normalization == "siblings"
+        inv = self.child_q_inv if self.q_normalization == "siblings" else None
         node, path = 0, [0]
         s = int(cs[0])
         while s >= 0:  # sequential axis: tree depth; children are one vector op
             e = s + int(cc[node])
-            qs = q[s:e]
-            u = (c_puct_scaled * np.sqrt(cvis[node])) * prior[s:e] / (1.0 + visits[s:e])
-            if siblings:  # min-max over the children of this node
-                lo, hi = qs.min(), qs.max()
-                qs = (qs - lo) / (hi - lo) if hi > lo else 0.0 * qs
-            node = s + int(np.argmax(qs + u))
+            w = inv[node] if inv is not None else inv_tree_range
+            k = c_puct * math.sqrt(cvis[node])
+            score = q[s:e] * w + k * prior[s:e] / (1.0 + visits[s:e])
+            node = s + int(score.argmax())
             path.append(node)
             s = int(cs[node])
         return path
+
+    def update_child_ranges(self, nodes: np.ndarray) -> None:
+        """Recompute the sibling Q range of the (expanded) ``nodes`` [K] (one reduceat each)."""
+        tr = self.tree
+        if self.child_q_inv.shape[0] < tr.capacity:
+            grown = np.zeros(tr.capacity)
+            grown[: self.child_q_inv.shape[0]] = self.child_q_inv
+            self.child_q_inv = grown
+        start = tr.child_start[nodes]
+        idx = np.stack([start, start + tr.child_count[nodes]], 1).ravel()
+        q = tr.q[: tr.size + 1]  # reduceat needs idx < len; capacity > size always
+        rng = np.maximum.reduceat(q, idx)[::2] - np.minimum.reduceat(q, idx)[::2]
+        self.child_q_inv[nodes] = np.where(rng > 0, 1.0 / np.where(rng > 0, rng, 1.0), 0.0)
 
 
 def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn,
@@ -262,20 +278,16 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
         now = time.perf_counter()
         if deadline is not None and now + batch_s > deadline:
             break
-        tree_range = st.r_max - st.r_min if st.r_max > st.r_min else 1.0
-        scale = c_puct * (tree_range if q_normalization == "tree" else 1.0)
-        paths, leaves, held = [], [], []
+        inv_range = 1.0 / (st.r_max - st.r_min) if st.r_max > st.r_min else 0.0
+        paths, leaves = [], []
         for _ in range(min(selections_per_batch, limit - sims)):
-            p = np.asarray(st.select(scale))
-            # virtual visit: count the visit now at the node's current Q (so Q is unchanged and
-            # only the exploration bonus shrinks); the backup below replaces it by the value
-            vq = tr.q[p].copy()
+            p = st.select(c_puct, inv_range)
+            # virtual visit: count the visit now, keep Q (tr.q is only recomputed at the backup
+            # below), so the next selection of this batch sees a smaller exploration bonus only
             tr.visits[p] += 1
             tr.child_visits[p[:-1]] += 1
-            tr.value_sum[p] += vq
             paths.append(p)
             leaves.append(p[-1])
-            held.append(vq)
         leaves_a = np.asarray(leaves)
         uniq = np.unique(leaves_a)
         values = tr.init_value[uniq].copy()  # terminal leaves back up their own reward
@@ -283,9 +295,11 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
         if grow.size:
             values[np.searchsorted(uniq, grow)] = st.expand(grow)
         v = values[np.searchsorted(uniq, leaves_a)]  # [selections]
-        nodes = np.concatenate(paths)
-        np.add.at(tr.value_sum, nodes, np.repeat(v, [len(p) for p in paths]) - np.concatenate(held))
+        nodes = np.concatenate(paths)  # backup, eq:mcts_backup: W += R, Q = W / N
+        np.add.at(tr.value_sum, nodes, np.repeat(v, [len(p) for p in paths]))
         tr.q[nodes] = tr.value_sum[nodes] / tr.visits[nodes]
+        if q_normalization == "siblings":
+            st.update_child_ranges(np.unique(np.concatenate([p[:-1] for p in paths])))
         sims += len(paths)
         dt = time.perf_counter() - now
         batch_s = max(dt, 0.5 * (batch_s + dt))  # conservative estimate of the next batch

@@ -68,7 +68,7 @@ class Tree:
 
     def reserve(self, extra: int) -> None:
         """Grow the arrays (doubling) so that ``extra`` more nodes fit."""
-        need = self.size + extra
+        need = self.size + extra + 1  # one spare row: segment reductions index up to size
         if need <= self.capacity:
             return
         new = max(need, 2 * self.capacity)
