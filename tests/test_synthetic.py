@@ -30,17 +30,20 @@ def _tracks_equal(a: Tracks, b: Tracks):
 
 
 def test_suite_is_deterministic_and_varied():
-    a, b = suite(11, seed=3), suite(11, seed=3)
-    assert [s.name for s in a] == [s.name for s in b]
-    assert len({s.name for s in a}) == 11
-    for s, t in zip(a, b):
+    a = suite(10, seed=3)
+    assert len({s.name for s in a}) == 10
+    assert {s.name.split("-")[0] for s in a} == set(SCENARIO_KINDS)
+    # regenerating an entry (same kind, seed, density) gives identical arrays
+    for s in (a[3], a[7], a[5]):
+        kind, *mid, seed = s.name.split("-")
+        t = make_scenario(kind, int(seed[1:]), mid[0] if mid else "medium")
         _tracks_equal(s.ego, t.ego)
         _tracks_equal(s.agents, t.agents)
-        assert s.route == t.route
+        assert s.route == t.route and s.name == t.name
         np.testing.assert_array_equal(s.goal_xy, t.goal_xy)
-    assert {s.name.split("-")[0] for s in a} == set(SCENARIO_KINDS)
-    other = make_scenario(a[0].name.split("-")[0], 4)  # another seed gives another scene
-    assert not np.array_equal(other.ego.x, a[0].ego.x) or other.agents.num_agents != a[0].agents.num_agents
+    # the 10th entry is the first kind again with the next seed: a different scene
+    assert a[9].name.split("-")[0] == a[0].name.split("-")[0]
+    assert a[9].agents.num_agents != a[0].agents.num_agents or not np.array_equal(a[9].ego.x, a[0].ego.x)
 
 
 @pytest.mark.parametrize("kind", SCENARIO_KINDS)

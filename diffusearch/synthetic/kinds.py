@@ -132,12 +132,16 @@ def _by_gap(layout, make_specs, cands, d_target: float, keep: int = 10) -> list[
     t = np.asarray(cands)
     if t.size == 0:
         return []
-    ds = res.s[1:, t] - res.s[0, t]  # [V-1, C]
-    tgt = (np.abs(res.d[1:, t] - d_target) < 1.0) & res.valid[1:, t]
+    ds = res.s[1:] - res.s[0]  # [V-1, T]
+    tgt = (np.abs(res.d[1:] - d_target) < 1.0) & res.valid[1:]
     half = 0.5 * (res.length[1:, None] + res.length[0])
     front = np.where(tgt & (ds > 0), ds - half, np.inf).min(0)
     rear = np.where(tgt & (ds <= 0), -ds - half, np.inf).min(0)
-    order = np.argsort(-np.minimum(front, rear), kind="stable")
+    gap = np.minimum(front, rear)  # [T]
+    # the worst gap over the manoeuvre (~3 s after its start), not just at its start
+    win = np.lib.stride_tricks.sliding_window_view(np.r_[gap, np.full(30, gap[-1])], 31)
+    score = win.min(1)[t]
+    order = np.argsort(-score, kind="stable")
     return [cands[i] for i in order[:keep]]
 
 
