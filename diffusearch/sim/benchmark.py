@@ -243,7 +243,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--planners", default="expert,idm,pdm_closed",
                    help="comma-separated rows (diffusearch.sim.planners.names())")
     p.add_argument("--agents", default="log,idm", help="log (CLS-NR) and/or idm (CLS-R)")
-    p.add_argument("--split", default="val", help="val | train | synthetic")
+    p.add_argument("--split", default="val", help="val | train | val-hard | synthetic")
     p.add_argument("--data", default=None, help="CommonRoad data folder (default: shared data)")
     p.add_argument("--datasets", default=None, help="e.g. highD,SinD,exiD (default: all)")
     p.add_argument("--max-scenarios", type=int, default=None, help="at most N per dataset")
@@ -291,7 +291,8 @@ def run(args: argparse.Namespace) -> int:
                      progress=not args.no_progress, hard=hard)
     keys = {j.key for j in jobs}
     rows = [r for r in store.latest() if r["key"] in keys]
-    ds = list(datasets or (DATASETS if args.split != "synthetic" else ["synthetic"]))
+    ds = list(datasets or {"synthetic": ["synthetic"], "val-hard": ["SinD", "exiD"]}.get(
+        args.split, DATASETS))
     for name, text in tables.report(rows, ds).items():
         (out / name).write_text(text)
     stats.update(workers=str(args.workers), scenes=len(scenes), jobs=len(jobs),

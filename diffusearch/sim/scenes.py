@@ -58,22 +58,28 @@ def select(scenes: list[Scene], max_per_dataset: int | None, seed: int = 0,
 def benchmark_scenes(split: str = "val", datasets=None, data_dir=None,
                      max_per_dataset: int | None = None, seed: int = 0,
                      duration_s: float = 15.0, min_duration_s: float = 8.0) -> tuple[list[Scene], int]:
-    """Scenes of ``split`` ("val", "train" or "synthetic"); see :func:`select`."""
+    """Scenes of ``split``; see :func:`select`.
+
+    Splits: "val", "train", "synthetic", and "val-hard" (the val scenes of the hard split:
+    SinD and exiD only, up to ``max_per_dataset`` each, drawn from 25 x as many candidates).
+    """
     if split == "synthetic":
         from diffusearch.synthetic import suite
 
         scenes = suite(max_per_dataset or 12, seed=seed)
         return select(scenes, None, seed, duration_s, min_duration_s)
-    if split not in ("val", "train"):
-        raise ValueError(f"--split {split!r}: expected val, train or synthetic")
+    hard_only = split == "val-hard"
+    if split not in ("val", "train", "val-hard"):
+        raise ValueError(f"--split {split!r}: expected val, train, val-hard or synthetic")
     from diffusearch.data import load_scenes
 
-    datasets = list(datasets or DATASETS)
+    datasets = list(datasets or (("SinD", "exiD") if hard_only else DATASETS))
     scenes = []
     for ds in datasets:  # per dataset, so a limit on one does not starve another
-        cap = None if not max_per_dataset else 4 * max_per_dataset
-        scenes += load_scenes(split=split, datasets=[ds], data_dir=data_dir, max_scenes=cap,
-                              future_steps=80, max_future_steps=230, seed=seed)
+        cap = None if not max_per_dataset else (25 if hard_only else 4) * max_per_dataset
+        got = load_scenes(split="val" if hard_only else split, datasets=[ds], data_dir=data_dir,
+                          max_scenes=cap, future_steps=80, max_future_steps=230, seed=seed)
+        scenes += [s for s in got if hard_reason(s, duration_s)] if hard_only else got
     return select(scenes, max_per_dataset, seed, duration_s, min_duration_s)
 
 
