@@ -167,7 +167,7 @@ def rollout_tan(state0: np.ndarray, accel: np.ndarray, tan_steer: np.ndarray,
     off, f32 = vehicle.rear_axle_to_center_m, np.float32
     b, t = accel.shape
     s = v0 + np.cumsum(accel * f32(dt_s), axis=1, dtype=f32)  # unclamped speeds, steps 1..T
-    v = s - np.minimum(np.minimum.accumulate(s, axis=1), f32(0.0))
+    v = s - np.minimum(np.minimum.accumulate(s, axis=1), f32(0.0)) if s.min() < 0 else s
     vp = np.empty((b, t), f32)  # speed used in step k (before its update)
     vp[:, 0], vp[:, 1:] = v0, v[:, :-1]
     ang = np.empty((b, t + 1), f32)  # heading at steps 0..T
