@@ -11,6 +11,7 @@ Tracker: ``tracker.track`` on the same 8 s expert plans; max position error [m].
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import subprocess
 import time
@@ -64,8 +65,10 @@ def main() -> None:
             ts.append(time.perf_counter() - t0)
         speed.append((b, steps, np.median(ts)))
     date = subprocess.run(["date", "-u"], capture_output=True, text=True).stdout.strip()
+    load = os.getloadavg()[0]  # the machine is shared: times are pessimistic when this is > 2
     lines = [f"Measured {date} on {platform.node() or 'host'} (2-core KVM Xeon, 24 GB, no GPU) "
-             f"with `python benchmarks/foundation.py --seeds {args.seeds}`.", "",
+             f"with `python benchmarks/foundation.py --seeds {args.seeds}` "
+             f"(1-min load average {load:.1f} on 2 cores).", "",
              "| kind | round trip median [m] | round trip max [m] | tracker median [m] "
              "| tracker max [m] | make_scenario median [s] |",
              "|---|---|---|---|---|---|"]
