@@ -137,6 +137,25 @@ def test_keeps_clear_of_a_car_parked_close_to_the_lane(refiner):
     _check_dynamics_and_bounds(out, ctx, refiner.config)
 
 
+def test_one_nlp_serves_other_vehicles_and_esdf_grids(refiner):
+    from diffusearch.objectives import planning_context
+    from diffusearch.types import VehicleParams
+
+    truck = VehicleParams(length_m=8.0, width_m=2.4, wheelbase_m=5.0, rear_axle_to_center_m=2.5,
+                          max_accel_mps2=1.5, max_steer_rad=0.4)
+    scene = dataclasses.replace(road_scene(gap_m=None, ego_speed=2.0), vehicle=truck)
+    pred = cv_prediction(scene)
+    ctx = planning_context(scene, pred, esdf_size_m=80.0, esdf_resolution_m=0.5)
+    objs = setup(gap_m=None)[3]
+    built = len(refiner._nlps)
+    out = refiner.refine(pred, ctx, objs, Budget())
+    assert len(refiner._nlps) == built  # no rebuild: vehicle and world are NLP parameters
+    assert not out.info["kept_proposal"], out.info["message"]
+    assert cost(objs, ctx, out.trajectory) < cost(objs, ctx, pred.ego)
+    assert out.actions[:, 0].max() <= truck.max_accel_mps2 + 1e-6  # the truck's limits
+    _check_dynamics_and_bounds(out, ctx, refiner.config)
+
+
 def test_a_proposal_with_zero_objective_is_returned_unchanged(refiner):
     scene, pred, ctx, objs = setup(gap_m=None)  # free road, 10 m/s inside the speed band
     assert cost(objs, ctx, pred.ego) == 0.0
@@ -180,7 +199,7 @@ def test_deadline_is_respected_and_flagged(refiner):
     t0 = time.perf_counter()
     out = refiner.refine(pred, ctx, objs, budget)
     assert time.perf_counter() - t0 < budget.deadline_s + 0.25  # slack for a loaded machine
-    assert out.info["failed"] is True and "WallTime" in out.info["message"]
+    assert out.info["failed"] is True and "Deadline_Reached" in out.info["message"]
     assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
 
 

@@ -22,10 +22,11 @@ def test_candidates_start_with_the_proposal_and_apply_offsets_and_scalings():
     for k in range(9):
         # the lateral offset is fully applied after the ramp (the road runs along +x)
         np.testing.assert_allclose(plans[k, -1, 1], pred.ego[-1, 1] + off[k], atol=1e-9)
-        travelled = plans[k, -1, 0] - ctx.ego_state0[0]
-        np.testing.assert_allclose(travelled, sc[k] * (pred.ego[-1, 0] - ctx.ego_state0[0]),
-                                   atol=1e-9)
-        np.testing.assert_allclose(plans[k, :, 3], sc[k] * pred.ego[:, 3])
+        # the speed factor blends from 1 to the scaling over the 3 s ramp, then stays
+        np.testing.assert_allclose(plans[k, 30:, 3], sc[k] * pred.ego[30:, 3])
+        np.testing.assert_allclose(plans[k, 0, 3], pred.ego[0, 3], rtol=0.01)
+        travelled = np.diff(plans[k, 30:, 0])  # 10 m/s x scale x 0.1 s per step
+        np.testing.assert_allclose(travelled, sc[k] * 1.0, atol=1e-9)
 
 
 @pytest.fixture(scope="module")

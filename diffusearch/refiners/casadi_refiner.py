@@ -17,7 +17,8 @@ The NLP is built once per (objective set, horizon) and solved per call (STYLE.md
    MCTS) + the regulariser ``proposal_weight * mean_t |p_t - p_t^proposal|^2`` [1/m^2] that keeps
    the problem well-posed where the objectives are flat (documented in docs/CONSISTENCY.md).
 5. Warm start from the proposal (controls recovered by :func:`dynamics.actions_from_trajectory`);
-   IPOPT with ``max_iter`` and a wall-time limit (``Budget.deadline_s`` if tighter), print level 0.
+   IPOPT with ``max_iter``, a wall-time limit and an iteration callback that stops at
+   ``Budget.deadline_s`` (less a running estimate of one iteration and the final scoring).
 
 After the solve the controls are rolled out again with :func:`dynamics.rollout` (so the returned
 trajectory is dynamically exact) and compared with the proposal on the numpy objective
@@ -41,8 +42,8 @@ from diffusearch.types import Budget, PlanningContext, Prediction, Refinement
 
 __all__ = ["CasadiConfig", "CasadiRefiner"]
 
-_DEFAULT_ESDF = ((481, 481), 0.25)  # planning_context's default grid: 120 m at 0.25 m
-_SCORING_RESERVE_S = 0.05  # deadline share kept for the rollout and the final scoring [s]
+_VEHICLE_FIELDS = ("wheelbase_m", "rear_axle_to_center_m", "max_accel_mps2", "max_decel_mps2",
+                   "max_steer_rad", "max_steer_rate_radps", "max_speed_mps")
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,9 +54,9 @@ class CasadiConfig:
         horizon_steps: T, 10 Hz steps of the trajectory (must match the proposal's).
         substeps: 0.1 s Euler steps per shooting interval (nlp_dt_s = 0.1 * substeps).
         max_agents: agents in the NLP (nearest to the proposal; fewer are padded as invalid).
-        esdf_resolution_m: target spacing of the ESDF spline control points in the NLP [m]
-            (every n-th grid value is kept, n = round(this / grid resolution) >= 1); the
-            numpy objective that accepts the result uses the full grid.
+        esdf_size_m, esdf_resolution_m: the NLP's own ESDF grid (the context's grid is
+            resampled onto it, same centre), so that one NLP serves every context; the numpy
+            objective that accepts the result uses the context's full grid.
         min_improvement: the solution replaces the proposal only if it lowers the numpy
             objective by more than this fraction (and 1e-9 absolute): no change for no gain.
         max_jerk_mps3: bound on |da/dt| between consecutive controls [m/s^3].
@@ -69,6 +70,7 @@ class CasadiConfig:
     horizon_steps: int = 80
     substeps: int = 2
     max_agents: int = 10
+    esdf_size_m: float = 120.0
     esdf_resolution_m: float = 1.0
     min_improvement: float = 1e-6
     max_jerk_mps3: float = 8.0
@@ -90,7 +92,8 @@ class CasadiConfig:
                              f"multiple of substeps={self.substeps}")
         if self.max_agents < 1:
             raise ValueError(f"CasadiConfig.max_agents must be >= 1, got {self.max_agents}")
-        for name in ("max_jerk_mps3", "max_wall_time_s", "tol", "esdf_resolution_m"):
+        for name in ("max_jerk_mps3", "max_wall_time_s", "tol", "esdf_resolution_m",
+                     "esdf_size_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"CasadiConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.proposal_weight < 0 or self.max_iter < 1:
@@ -107,9 +110,9 @@ class _Nlp:
     p_state0: Any  # MX [4] current centre state
     p_proposal: Any  # MX [T, 2] proposal centre positions
     cctx: Any  # objectives.CasadiContext
-    copies: dict  # wall-time limit [s] -> Opti copy with that solver option
+    p_vehicle: Any  # MX [7] the _VEHICLE_FIELDS of the ego
+    stop: Any  # _DeadlineStop: IPOPT iteration callback that ends the solve at a deadline
     agents: int
-    vehicle: Any
     expandable: bool  # the whole graph has SX twins: expand=True and an exact Hessian
 
 
@@ -121,15 +124,14 @@ class CasadiRefiner:
             (``get_refiner("casadi", substeps=1)``).
         objectives: objective set to build the NLP for eagerly (default
             ``ObjectiveSet.default()``); other sets passed to :meth:`refine` are built on first
-            use and cached.
-        vehicle: vehicle limits to build with (default: the context's vehicle on first use).
+            use and cached. The vehicle, agents and ESDF are NLP parameters, so one NLP
+            serves every scene.
     """
 
     Config = CasadiConfig
     name = "casadi"
 
-    def __init__(self, config: CasadiConfig | None = None, objectives=None, vehicle=None,
-                 **overrides):
+    def __init__(self, config: CasadiConfig | None = None, objectives=None, **overrides):
         cfg = config or CasadiConfig()
         if overrides:
             unknown = set(overrides) - {f.name for f in dataclasses.fields(CasadiConfig)}
@@ -139,21 +141,20 @@ class CasadiRefiner:
         cfg.validate()
         self.config = cfg
         self._nlps: dict[tuple, _Nlp] = {}
+        # running estimates [s] for the deadline: one IPOPT iteration, the final scoring
+        self._iter_s, self._finish_s = _Ema(0.02), _Ema(0.03)
         from diffusearch.objectives import ObjectiveSet
-        from diffusearch.types import VehicleParams
 
-        self._default_vehicle = vehicle or VehicleParams()
-        self._get_nlp(objectives or ObjectiveSet.default(), self._default_vehicle,
-                      cfg.horizon_steps, _DEFAULT_ESDF)
+        self._get_nlp(objectives or ObjectiveSet.default(), cfg.horizon_steps)
 
     # ------------------------------------------------------------------ build (once per key)
-    def _get_nlp(self, objectives, vehicle, horizon: int, esdf: tuple) -> _Nlp:
-        """The NLP for this objective set, vehicle, horizon and ESDF grid (shape, resolution)."""
-        key = (_objectives_key(objectives), vehicle, horizon, esdf)
+    def _get_nlp(self, objectives, horizon: int) -> _Nlp:
+        """The NLP for this objective set and horizon (vehicle and world are parameters)."""
+        key = (_objectives_key(objectives), horizon)
         if key not in self._nlps:
-            if len(self._nlps) >= 4:  # bound the cache (each NLP holds its own solvers)
+            if len(self._nlps) >= 4:  # bound the cache (each NLP holds its own solver)
                 self._nlps.pop(next(iter(self._nlps)))
-            self._nlps[key] = _build_nlp(objectives, vehicle, horizon, esdf, self.config)
+            self._nlps[key] = _build_nlp(objectives, horizon, self.config)
         return self._nlps[key]
 
     # ------------------------------------------------------------------ solve (every call)
@@ -188,36 +189,39 @@ class CasadiRefiner:
                                    scorer, t_start, failed=False, status="skipped",
                                    message="proposal has objective 0: nothing to refine",
                                    iterations=0, kept_proposal=True, cost=0.0)
-            grid = (tuple(np.shape(context.esdf.values)), float(context.esdf.resolution_m))
-            nlp = self._get_nlp(objectives, vehicle, proposal.shape[0], grid)
-            wall = self.config.max_wall_time_s
+            nlp = self._get_nlp(objectives, proposal.shape[0])
+            stop_at = np.inf
             if budget is not None and budget.deadline_s is not None:
-                # the rest of the deadline after the set-up, less a reserve for scoring
-                spent = time.perf_counter() - t_start
-                wall = max(min(wall, budget.deadline_s - spent - _SCORING_RESERVE_S), 1e-3)
-            opti = _opti_with_limit(nlp, self.config, wall)
-            result = _solve(opti, nlp, state0, proposal, context, self.config)
+                # stop IPOPT early enough for one more iteration and the final scoring
+                stop_at = (t_start + budget.deadline_s - self._iter_s.value
+                           - self._finish_s.value)
+            result = _solve(nlp, state0, proposal, context, self.config, stop_at)
+            if result.iterations > 0:
+                self._iter_s.update(result.solve_s / result.iterations)
         except Exception as exc:  # noqa: BLE001 -- never raise into the planning loop
             return _fallback(proposal, state0, vehicle, scorer, t_start,
                              f"CasadiRefiner failed before/while solving: {exc!r}")
-        return _finish(result, proposal, state0, vehicle, scorer, t_start, self.config)
+        t_finish = time.perf_counter()
+        out = _finish(result, proposal, state0, vehicle, scorer, t_start, self.config)
+        self._finish_s.update(time.perf_counter() - t_finish)
+        return out
 
 
 # ----------------------------------------------------------------------------- NLP building
-def _build_nlp(objectives, vehicle, horizon: int, esdf: tuple, cfg: CasadiConfig) -> _Nlp:
+def _build_nlp(objectives, horizon: int, cfg: CasadiConfig) -> _Nlp:
     """Build the Opti stack (variables, parameters, dynamics, bounds, cost) once."""
     import casadi as ca
 
     from diffusearch.objectives import casadi_context, casadi_cost
 
-    k, n = cfg.substeps, horizon // cfg.substeps
-    dt, off, wb = 0.1, vehicle.rear_axle_to_center_m, vehicle.wheelbase_m
+    k, n, dt = cfg.substeps, horizon // cfg.substeps, 0.1
     opti = ca.Opti()
     x, u = opti.variable(4, n + 1), opti.variable(2, n)
     p_state0, p_prop = opti.parameter(4), opti.parameter(horizon, 2)
-    cctx = casadi_context(opti, _template_context(vehicle, horizon, cfg.max_agents, esdf),
-                          max_agents=cfg.max_agents,
-                          esdf_stride=max(1, round(cfg.esdf_resolution_m / esdf[1])))
+    p_veh = opti.parameter(len(_VEHICLE_FIELDS))  # the vehicle is a parameter too
+    veh = dict(zip(_VEHICLE_FIELDS, ca.vertsplit(p_veh)))
+    off, wb = veh["rear_axle_to_center_m"], veh["wheelbase_m"]
+    cctx = casadi_context(opti, _template_context(horizon, cfg), max_agents=cfg.max_agents)
 
     # initial node = current state converted to the rear axle
     opti.subject_to(x[0, 0] == p_state0[0] - off * ca.cos(p_state0[2]))
@@ -243,35 +247,41 @@ def _build_nlp(objectives, vehicle, horizon: int, esdf: tuple, cfg: CasadiConfig
                      rear[:, 2], rear[:, 3])
 
     # bounds: physical and rate limits
-    opti.subject_to(opti.bounded(0.0, x[3, :], vehicle.max_speed_mps))
-    opti.subject_to(opti.bounded(-vehicle.max_decel_mps2, u[0, :], vehicle.max_accel_mps2))
-    opti.subject_to(opti.bounded(-vehicle.max_steer_rad, u[1, :], vehicle.max_steer_rad))
+    opti.subject_to(opti.bounded(0.0, x[3, :], veh["max_speed_mps"]))
+    opti.subject_to(opti.bounded(-veh["max_decel_mps2"], u[0, :], veh["max_accel_mps2"]))
+    opti.subject_to(opti.bounded(-veh["max_steer_rad"], u[1, :], veh["max_steer_rad"]))
     if n > 1:
         h = cfg.nlp_dt_s
         opti.subject_to(opti.bounded(-cfg.max_jerk_mps3 * h, ca.diff(u[0, :], 1, 1),
                                      cfg.max_jerk_mps3 * h))
-        rate = vehicle.max_steer_rate_radps * h
+        rate = veh["max_steer_rate_radps"] * h
         opti.subject_to(opti.bounded(-rate, ca.diff(u[1, :], 1, 1), rate))
 
     # cost: the shared objectives + the documented regulariser towards the proposal
     reg = cfg.proposal_weight * ca.sumsqr(ego[:, :2] - p_prop) / horizon
     opti.minimize(casadi_cost(objectives, ego, cctx) + reg)
-    nlp = _Nlp(opti=opti, x=x, u=u, p_state0=p_state0, p_proposal=p_prop, cctx=cctx, copies={},
-               agents=cfg.max_agents, vehicle=vehicle, expandable=_expandable(opti))
-    _warm_up(nlp, cfg, horizon, esdf)
+    stop = _DeadlineStop(opti.nx, opti.ng, opti.np)
+    expand = _expandable(opti)
+    opti.solver("ipopt", {"expand": expand, "print_time": False, "iteration_callback": stop},
+                {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter,
+                 "max_wall_time": cfg.max_wall_time_s, "tol": cfg.tol,
+                 "acceptable_tol": 10 * cfg.tol, "acceptable_iter": cfg.acceptable_iter,
+                 "mu_strategy": "adaptive", "hessian_approximation": "limited-memory"})
+    nlp = _Nlp(opti=opti, x=x, u=u, p_state0=p_state0, p_proposal=p_prop, p_vehicle=p_veh,
+               cctx=cctx, stop=stop, agents=cfg.max_agents, expandable=expand)
+    _warm_up(nlp, cfg, horizon)
     return nlp
 
 
-def _warm_up(nlp: _Nlp, cfg: CasadiConfig, horizon: int, esdf: tuple) -> None:
+def _warm_up(nlp: _Nlp, cfg: CasadiConfig, horizon: int) -> None:
     """Solve once on an empty template world: CasADi builds its derivative functions on the
-    first solve (seconds), which belongs to construction, not to the first planning call."""
-    opti = _opti_with_limit(nlp, cfg, cfg.max_wall_time_s)
-    ctx = _template_context(nlp.vehicle, horizon, nlp.agents, esdf)
+    first solve, which belongs to construction, not to the first planning call."""
+    ctx = _template_context(horizon, cfg)
     t = 0.1 * np.arange(1, horizon + 1)
     proposal = np.stack([5.0 * t, 0 * t, 0 * t, np.full_like(t, 5.0)], -1)
     ctx = dataclasses.replace(ctx, ego_state0=np.array([0.0, 0.0, 0.0, 5.0]))
     try:
-        _solve(opti, nlp, ctx.ego_state0, proposal, ctx, cfg)
+        _solve(nlp, ctx.ego_state0, proposal, ctx, cfg, np.inf)
     except Exception:  # noqa: BLE001 -- a failed warm-up only costs time later
         pass
 
@@ -291,35 +301,72 @@ def _expandable(opti) -> bool:
         return False
 
 
-def _opti_with_limit(nlp: _Nlp, cfg: CasadiConfig, wall_s: float):
-    """The Opti instance whose IPOPT wall-time limit is ``wall_s`` (copies cached per limit)."""
-    key = round(float(wall_s), 3)
-    if key not in nlp.copies:
-        if len(nlp.copies) >= 8:  # bound the cache; rebuilding a copy costs ~0.1-0.3 s
-            nlp.copies.pop(next(iter(nlp.copies)))
-        opti = nlp.opti.copy()
-        expand = nlp.expandable
-        opti.solver("ipopt", {"expand": expand, "print_time": False},
-                    {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter,
-                     "max_wall_time": max(key, 1e-3), "tol": cfg.tol,
-                     "acceptable_tol": 10 * cfg.tol, "acceptable_iter": cfg.acceptable_iter,
-                     "mu_strategy": "adaptive", "warm_start_init_point": "no",
-                     "hessian_approximation": "limited-memory"})
-        nlp.copies[key] = opti
-    return nlp.copies[key]
+class _Ema:
+    """Exponential moving average of a duration [s] (for the deadline reserve)."""
+
+    def __init__(self, value: float, rate: float = 0.3):
+        self.value, self.rate = float(value), rate
+
+    def update(self, x: float) -> None:
+        self.value += self.rate * (float(x) - self.value)
 
 
-def _template_context(vehicle, horizon: int, agents: int, esdf: tuple) -> PlanningContext:
-    """Shape-only context (``agents`` invalid agents, T steps, ESDF grid) to build the NLP."""
-    from diffusearch.types import EsdfGrid
+def _deadline_stop_class():
+    import casadi as ca
 
-    boxes = np.zeros((agents, horizon, 5))
+    class DeadlineStop(ca.Callback):
+        """IPOPT iteration callback: returns 1 (= stop) once ``deadline`` (perf_counter) passed.
+
+        One solver serves every deadline (IPOPT's own wall-time option is fixed at
+        construction, and rebuilding a solver costs 0.1-0.3 s).
+        """
+
+        def __init__(self, nx: int, ng: int, np_: int):
+            ca.Callback.__init__(self)
+            self.sizes = {"x": nx, "lam_x": nx, "g": ng, "lam_g": ng, "p": np_, "lam_p": np_,
+                          "f": 1}
+            self.deadline = np.inf
+            self.construct("deadline_stop", {})
+
+        def get_n_in(self):
+            return ca.nlpsol_n_out()
+
+        def get_n_out(self):
+            return 1
+
+        def get_name_in(self, i):
+            return ca.nlpsol_out(i)
+
+        def get_name_out(self, i):
+            return "stop"
+
+        def get_sparsity_in(self, i):
+            n = self.sizes.get(ca.nlpsol_out(i), 0)
+            return ca.Sparsity.dense(n) if n else ca.Sparsity(0, 0)
+
+        def eval(self, arg):
+            return [1 if time.perf_counter() > self.deadline else 0]
+
+    return DeadlineStop
+
+
+def _DeadlineStop(nx: int, ng: int, np_: int):  # noqa: N802 -- a lazily defined class
+    return _deadline_stop_class()(nx, ng, np_)
+
+
+def _template_context(horizon: int, cfg: CasadiConfig) -> PlanningContext:
+    """Shape-only context (invalid agents, T steps, the NLP's ESDF grid) to build the NLP."""
+    from diffusearch.types import EsdfGrid, VehicleParams
+
+    m = cfg.max_agents
+    boxes = np.zeros((m, horizon, 5))
     boxes[..., 0] = 1e4
     boxes[..., 3:] = 1.0
-    (h, w), res = esdf
-    grid = EsdfGrid(origin_xy=np.zeros(2), resolution_m=res, values=-np.ones((h, w), np.float32))
-    return PlanningContext(ego_state0=np.zeros(4), vehicle=vehicle, agent_boxes=boxes,
-                           agent_valid=np.zeros((agents, horizon), bool), esdf=grid,
+    n = _esdf_points(cfg)
+    grid = EsdfGrid(origin_xy=np.zeros(2), resolution_m=cfg.esdf_resolution_m,
+                    values=-np.ones((n, n), np.float32))
+    return PlanningContext(ego_state0=np.zeros(4), vehicle=VehicleParams(), agent_boxes=boxes,
+                           agent_valid=np.zeros((m, horizon), bool), esdf=grid,
                            speed_limit_mps=15.0,
                            route_centerline=np.array([[0.0, 0.0], [100.0, 0.0]]))
 
@@ -331,14 +378,17 @@ class _Solved:
     success: bool
     status: str
     iterations: int
+    solve_s: float  # wall time of the IPOPT call [s]
 
 
-def _solve(opti, nlp: _Nlp, state0, proposal, context, cfg: CasadiConfig) -> _Solved:
-    """Set the parameters, warm-start from the proposal, run IPOPT."""
+def _solve(nlp: _Nlp, state0, proposal, context, cfg: CasadiConfig, stop_at: float) -> _Solved:
+    """Set the parameters, warm-start from the proposal, run IPOPT until ``stop_at``
+    (``time.perf_counter()`` value; inf: no deadline)."""
     k, horizon = cfg.substeps, proposal.shape[0]
     n = horizon // k
-    vehicle = nlp.vehicle
-    nlp.cctx.set_values(opti, _fit_agents(context, proposal, nlp.agents))
+    opti, vehicle = nlp.opti, context.vehicle
+    nlp.cctx.set_values(opti, _fit_world(context, proposal, nlp.agents, cfg))
+    opti.set_value(nlp.p_vehicle, [float(getattr(vehicle, f)) for f in _VEHICLE_FIELDS])
     opti.set_value(nlp.p_state0, state0)
     opti.set_value(nlp.p_proposal, proposal[:, :2])
     # warm start: the proposal's controls, held per interval, and their exact rollout
@@ -349,15 +399,20 @@ def _solve(opti, nlp: _Nlp, state0, proposal, context, cfg: CasadiConfig) -> _So
     nodes = _rear_nodes(state0, u0, vehicle, k)  # [N+1, 4]
     opti.set_initial(nlp.u, u0.T)
     opti.set_initial(nlp.x, nodes.T)
+    nlp.stop.deadline = stop_at
+    t0 = time.perf_counter()
     try:
         u_val = opti.solve().value(nlp.u)
-    except RuntimeError:  # infeasible / iteration or time limit: take the last iterate
+    except RuntimeError:  # infeasible / iteration, time or deadline limit: the last iterate
         u_val = opti.debug.value(nlp.u)
+    solve_s = time.perf_counter() - t0
     stats = opti.stats()
+    status = str(stats.get("return_status", "unknown"))
+    if status == "User_Requested_Stop":
+        status = "Deadline_Reached"
     u_val = np.asarray(u_val, np.float64).reshape(2, n).T
     return _Solved(actions=np.repeat(u_val, k, axis=0), success=bool(stats.get("success")),
-                   status=str(stats.get("return_status", "unknown")),
-                   iterations=int(stats.get("iter_count", -1)))
+                   status=status, iterations=int(stats.get("iter_count", -1)), solve_s=solve_s)
 
 
 def _rear_nodes(state0, u_nodes, vehicle, k: int) -> np.ndarray:
@@ -379,17 +434,32 @@ def _check_agents(context: PlanningContext, t: int) -> None:
                          f"proposal's {t} steps")
 
 
-def _fit_agents(context: PlanningContext, proposal: np.ndarray, m: int) -> PlanningContext:
-    """Context with at most ``m`` agents: those coming closest to the proposal (the
-    CasadiContext pads fewer with invalid agents far away)."""
+def _fit_world(context: PlanningContext, proposal: np.ndarray, m: int,
+               cfg: CasadiConfig) -> PlanningContext:
+    """The context as the NLP takes it: at most ``m`` agents (those coming closest to the
+    proposal; the CasADi context pads fewer), and the ESDF resampled (bilinear) onto the NLP's
+    fixed grid (``esdf_size_m`` at ``esdf_resolution_m``, same centre)."""
+    from diffusearch.types import EsdfGrid
+
     boxes = np.asarray(context.agent_boxes, np.float64)
     valid = np.asarray(context.agent_valid, bool)
-    if boxes.shape[0] <= m:
-        return context
-    d = np.hypot(boxes[..., 0] - proposal[None, :, 0], boxes[..., 1] - proposal[None, :, 1])
-    d = np.where(valid, d, np.inf).min(axis=1)  # [M] closest approach to the proposal
-    keep = np.sort(np.argsort(d, kind="stable")[:m])
-    return dataclasses.replace(context, agent_boxes=boxes[keep], agent_valid=valid[keep])
+    if boxes.shape[0] > m:
+        d = np.hypot(boxes[..., 0] - proposal[None, :, 0], boxes[..., 1] - proposal[None, :, 1])
+        d = np.where(valid, d, np.inf).min(axis=1)  # [M] closest approach to the proposal
+        keep = np.sort(np.argsort(d, kind="stable")[:m])
+        boxes, valid = boxes[keep], valid[keep]
+    g, n, res = context.esdf, _esdf_points(cfg), cfg.esdf_resolution_m
+    x0, x1, y0, y1 = g.extent
+    origin = np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)]) - 0.5 * (n - 1) * res
+    gx, gy = np.meshgrid(origin[0] + res * np.arange(n), origin[1] + res * np.arange(n))
+    values = g.lookup(np.stack([gx, gy], -1)).astype(np.float32)
+    return dataclasses.replace(context, agent_boxes=boxes, agent_valid=valid,
+                               esdf=EsdfGrid(origin_xy=origin, resolution_m=res, values=values))
+
+
+def _esdf_points(cfg: CasadiConfig) -> int:
+    """Points per side of the NLP's ESDF grid."""
+    return int(round(cfg.esdf_size_m / cfg.esdf_resolution_m)) + 1
 
 
 # ----------------------------------------------------------------------------- results

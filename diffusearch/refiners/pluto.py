@@ -3,8 +3,8 @@
 As PLUTO (``src/post_processing/trajectory_evaluator.py``) post-processes its learned candidates:
 
 1. Candidates: the proposal itself (index 0) and perturbations of it: lateral offsets along its
-   own normal (ramped in with a half-cosine over ``ramp_s``) times speed scalings (the path is
-   re-timed so that the distance travelled by step t is ``scale`` x the proposal's).
+   own normal times speed scalings (the path re-timed: the speed factor goes from 1 to
+   ``scale``), both blended in with a half-cosine over ``ramp_s``.
 2. Each candidate is forward-simulated with the nuPlan-style LQR tracker and kinematic bicycle
    (:func:`diffusearch.tracker.track`, all candidates in one batch); the scores are those of the
    simulated motion, while the output is the selected candidate plan itself (as in PLUTO and
@@ -121,7 +121,7 @@ class PlutoRefiner:
         return Refinement(trajectory=traj, actions=actions, info=info)
 
     def _select(self, proposal, state0, prediction, context):
-        from diffusearch.dynamics import actions_from_trajectory
+        from diffusearch.dynamics import actions_from_trajectory, rollout
         from diffusearch.metrics.pdm_scorer import score_candidates
         from diffusearch.refiners.base import emergency_brake
         from diffusearch.tracker import track
@@ -144,9 +144,12 @@ class PlutoRefiner:
         total = (np.asarray(scores.total, np.float64)
                  + cfg.closeness_weight * np.exp(-dist / cfg.closeness_m))
         best = int(np.argmax(total))  # first maximum: the proposal wins ties
-        traj = plans[best]  # as PLUTO/PDM: the selected plan; its tracked rollout only scores
-        actions = actions_from_trajectory(state0[None], traj[None], context.vehicle,
+        # as in PLUTO/PDM the output is the selected plan (its tracked motion only scored it):
+        # the proposal itself, or the bicycle rollout of the controls that follow the candidate
+        actions = actions_from_trajectory(state0[None], plans[best][None], context.vehicle,
                                           context.dt_s)[0]
+        traj = proposal.copy() if best == 0 else rollout(state0[None], actions[None],
+                                                         context.vehicle, context.dt_s)[0]
         # 4. emergency brake
         braked = False
         if cfg.emergency_brake:
@@ -177,17 +180,19 @@ def perturb_candidates(state0: np.ndarray, proposal: np.ndarray, offsets_m, scal
     offsets = np.asarray(offsets_m, np.float64)
     scal = np.asarray(scales, np.float64)
     t = proposal.shape[0]
-    # re-time along the path: distance s'(t) = scale * s(t)  -> [S, T]
+    tt = dt_s * np.arange(1, t + 1)
+    ramp = np.where(tt < ramp_s, 0.5 - 0.5 * np.cos(np.pi * tt / ramp_s), 1.0)  # [T] 0 -> 1
+    # re-time along the path: the speed factor blends from 1 to `scale` over the ramp, and
+    # the distance travelled per step is the proposal's times that factor -> [S, T]
     path = np.concatenate([state0[None], proposal])  # [T+1, 4]
-    seg = np.hypot(*np.diff(path[:, :2], axis=0).T)
+    seg = np.hypot(*np.diff(path[:, :2], axis=0).T)  # [T]
     s = np.concatenate([[0.0], np.cumsum(seg)])  # [T+1]
-    q = scal[:, None] * s[None, 1:]
+    factor = 1.0 + (scal[:, None] - 1.0) * ramp[None]  # [S, T]
+    q = np.cumsum(seg[None] * factor, axis=1)
     head = np.unwrap(path[:, 2])
     x, y, h = np.interp(q, s, path[:, 0]), np.interp(q, s, path[:, 1]), np.interp(q, s, head)
-    v = scal[:, None] * proposal[None, :, 3]
-    # lateral offset along the normal, ramped in: [L, 1, T]
-    tt = dt_s * np.arange(1, t + 1)
-    ramp = np.where(tt < ramp_s, 0.5 - 0.5 * np.cos(np.pi * tt / ramp_s), 1.0)
+    v = factor * proposal[None, :, 3]
+    # lateral offset along the normal, ramped in the same way: [L, 1, T]
     d = offsets[:, None, None] * ramp[None, None, :]
     px = x[None] - d * np.sin(h)[None]  # [L, S, T]
     py = y[None] + d * np.cos(h)[None]
