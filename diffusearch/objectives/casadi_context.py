@@ -69,7 +69,8 @@ class CasadiContext:
         boxes = np.asarray(ctx.agent_boxes, np.float64)
         valid = np.asarray(ctx.agent_valid, bool)
         if boxes.ndim != 3 or boxes.shape[1] < t:
-            raise ValueError(f"CasadiContext.set_values: agent_boxes {boxes.shape} must be [M, >= {t}, 5]")
+            raise ValueError(f"CasadiContext.set_values: agent_boxes {boxes.shape} must be "
+                             f"[M, >= {t}, 5]")
         boxes, valid = boxes[:, :t], valid[:, :t]
         if boxes.shape[0] > m:  # keep the m agents that come closest to the ego's start
             d = np.hypot(*(boxes[..., :2] - ctx.ego_state0[:2]).transpose(2, 0, 1))
@@ -86,7 +87,8 @@ class CasadiContext:
         if coef.shape != self.esdf_shape or not np.isclose(
                 g.resolution_m * self.esdf_stride, self.esdf_resolution_m):
             raise ValueError(f"CasadiContext.set_values: ESDF grid {coef.shape} at "
-                             f"{g.resolution_m * self.esdf_stride} m differs from the one the NLP was "
+                             f"{g.resolution_m * self.esdf_stride} m differs from the one the NLP "
+                             f"was "
                              f"built for {self.esdf_shape} at {self.esdf_resolution_m} m")
         return dict(
             x0=np.asarray(ctx.ego_state0, np.float64),
@@ -94,7 +96,8 @@ class CasadiContext:
             agent_x=boxes[..., 0].T, agent_y=boxes[..., 1].T, agent_h=boxes[..., 2].T,
             agent_len=boxes[..., 3].T, agent_wid=boxes[..., 4].T, agent_valid=valid.T.astype(float),
             speed_limit_mps=float(ctx.speed_limit_mps),
-            route_centerline=_resample(np.asarray(ctx.route_centerline, np.float64), self.route_points),
+            route_centerline=_resample(np.asarray(ctx.route_centerline, np.float64),
+                                       self.route_points),
             esdf_coef=coef.ravel(order="C"), esdf_origin=np.asarray(g.origin_xy, np.float64))
 
     def set_values(self, opti, ctx: PlanningContext) -> None:

@@ -94,8 +94,10 @@ def box_signed_distance_fast(a, b):
         return torch.minimum(h, d + p) - torch.maximum(-h, d - p)
 
     ov = torch.minimum(
-        torch.minimum(overlap(hla, hlb * ac + hwb * as_, ua), overlap(hwa, hlb * as_ + hwb * ac, va)),
-        torch.minimum(overlap(hlb, hla * ac + hwa * as_, ub), overlap(hwb, hla * as_ + hwa * ac, vb)))
+        torch.minimum(overlap(hla, hlb * ac + hwb * as_, ua),
+                      overlap(hwa, hlb * as_ + hwb * ac, va)),
+        torch.minimum(overlap(hlb, hla * ac + hwa * as_, ub),
+                      overlap(hwb, hla * as_ + hwa * ac, vb)))
     s1 = a.new_tensor([1.0, -1.0, -1.0, 1.0])
     s2 = a.new_tensor([1.0, 1.0, -1.0, -1.0])
     # corners of b in a's frame and of a in b's frame: [..., 4]

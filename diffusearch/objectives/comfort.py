@@ -66,5 +66,6 @@ def _comfort_casadi(ego, cctx, p: ComfortParams):
     h = head[2:-1]
     jl = j[:, 0] * ca.cos(h) + j[:, 1] * ca.sin(h)
     jt = -j[:, 0] * ca.sin(h) + j[:, 1] * ca.cos(h)
-    e = ca.fmax(ca.fabs(jl) - p.j_lon_max_mps3, 0) ** 2 + ca.fmax(ca.fabs(jt) - p.j_lat_max_mps3, 0) ** 2
+    e = (ca.fmax(ca.fabs(jl) - p.j_lon_max_mps3, 0) ** 2
+         + ca.fmax(ca.fabs(jt) - p.j_lat_max_mps3, 0) ** 2)
     return 0.5 * ca.sum1(e) / (cctx.horizon - 2)

@@ -3,7 +3,7 @@
 * :func:`guidance_loss` -- torch, differentiable, batched: ``sum_k w_k O_k`` ``[B]`` (diffusion
   guidance; the model's own agent estimate may replace the context's agents);
 * :func:`mcts_reward` -- the fast batched evaluator of the search: ``-sum_k w_k O_k`` ``[B]``
-  numpy, under ``torch.inference_mode`` and (for large workloads) ``torch.compile``. **This is the
+  numpy, under ``torch.no_grad`` and (for large workloads) ``torch.compile``. **This is the
   only place where cost becomes reward.**
 * :func:`casadi_cost` -- the smooth symbolic twin inside the refiner's NLP;
 * :func:`breakdown` -- unweighted cost per term for logs.
@@ -41,13 +41,14 @@ def _check_input(objs: ObjectiveSet, ego, stage: str):
 
     ego = torch.as_tensor(ego)
     if ego.dim() != 3 or ego.shape[-1] != 4:
-        raise ValueError(f"{stage} {list(objs.names)}: ego must be [B, T, 4], got {tuple(ego.shape)}")
+        raise ValueError(f"{stage} {list(objs.names)}: ego must be [B, T, 4], "
+                         f"got {tuple(ego.shape)}")
     if ego.shape[1] < 3:
         raise ValueError(f"{stage} {list(objs.names)}: need T >= 3 steps, got {ego.shape[1]}")
     if not torch.isfinite(ego.detach()).all():
         bad = torch.nonzero(~torch.isfinite(ego.detach()).all(-1).all(-1)).flatten()[:5].tolist()
-        raise ValueError(f"objective(s) {list(objs.names)} ({stage}): ego trajectory contains NaN or "
-                         f"inf (batch items {bad}...)")
+        raise ValueError(f"objective(s) {list(objs.names)} ({stage}): ego trajectory contains "
+                         f"NaN or inf (batch items {bad}...)")
     return ego
 
 
@@ -116,7 +117,8 @@ def guidance_loss(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, *,
     return loss
 
 
-def breakdown(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, ego) -> dict[str, np.ndarray]:
+def breakdown(objs: ObjectiveSet, ctx: PlanningContext | TorchContext,
+              ego) -> dict[str, np.ndarray]:
     """Unweighted cost per term ``{name: [B] float64}`` of ``ego`` ``[B, T, 4]`` (map frame)."""
     import torch
 
@@ -172,10 +174,11 @@ def mcts_reward(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, *,
     """Fast batched reward of the search: ``fn(ego [B, T, 4] numpy|torch) -> [B] numpy <= 0``.
 
     Reward = ``-sum_k w_k O_k`` (the one place where the sign flips). Evaluated under
-    ``torch.inference_mode`` in float32 in the ego-local frame. ``compile``: True/False forces
+    ``torch.no_grad`` in float32 in the ego-local frame. ``compile``: True/False forces
     ``torch.compile`` on/off; None (default) compiles once this set has scored
     :data:`COMPILE_AFTER_TRAJECTORIES` trajectories in calls of >= :data:`COMPILE_MIN_BATCH`
-    (env ``DIFFUSEARCH_COMPILE`` overrides); smaller batches always run eager. A failing compile logs a warning and falls back to eager.
+    (env ``DIFFUSEARCH_COMPILE`` overrides); smaller batches always run eager. A failing compile
+    logs a warning and falls back to eager.
     """
     import torch
 
@@ -229,7 +232,7 @@ def casadi_cost(objs: ObjectiveSet, ego_sym, cctx):
 
 def casadi_breakdown(objs: ObjectiveSet, ctx: PlanningContext, ego: np.ndarray, **cctx_kw
                      ) -> dict[str, float]:
-    """Numeric value of each term's CasADi twin at ``ego`` ``[T, 4]`` (unweighted; for tests/logs)."""
+    """Numeric value of each term's CasADi twin at ``ego`` ``[T, 4]`` (unweighted; tests, logs)."""
     import casadi as ca
 
     from diffusearch.objectives.casadi_context import casadi_context

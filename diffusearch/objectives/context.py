@@ -178,7 +178,8 @@ class TorchContext:
         off = torch.as_tensor(self.origin_xy, dtype=b.dtype, device=b.device)
         b = torch.cat([b[..., :2] - off, b[..., 2:]], dim=-1)
         if agent_valid is None:
-            agent_valid = (self.agent_valid if tuple(self.agent_valid.shape) == tuple(b.shape[-3:-1])
+            same = tuple(self.agent_valid.shape) == tuple(b.shape[-3:-1])
+            agent_valid = (self.agent_valid if same
                            else torch.ones(b.shape[:-1], dtype=torch.bool, device=b.device))
         v = torch.as_tensor(agent_valid, dtype=torch.bool, device=b.device)
         return dataclasses.replace(self, agent_boxes=b, agent_valid=v)
@@ -208,7 +209,8 @@ def torch_context(ctx: PlanningContext, dtype=None, device=None) -> TorchContext
     return TorchContext(
         origin_xy=o, ego_state0=t(s0), ego_size=t([ctx.vehicle.length_m, ctx.vehicle.width_m]),
         agent_boxes=t(boxes), agent_valid=torch.as_tensor(valid, device=device),
-        esdf_values=values, esdf_quad=esdf_corners(values), esdf_origin=t(np.asarray(g.origin_xy, np.float64) - o),
+        esdf_values=values, esdf_quad=esdf_corners(values),
+        esdf_origin=t(np.asarray(g.origin_xy, np.float64) - o),
         esdf_inv_res=t(1.0 / g.resolution_m), speed_limit_mps=t(ctx.speed_limit_mps),
         route_centerline=t(np.asarray(ctx.route_centerline, np.float64) - o),
         dt_s=float(ctx.dt_s), source=ctx)

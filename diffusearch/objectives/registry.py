@@ -36,7 +36,7 @@ PAPER_OBJECTIVES: tuple[str, ...] = ("collision", "drivable", "progress", "comfo
 class Backend(enum.Enum):
     """Where a cost function runs."""
 
-    TORCH = "torch"  # guidance (with grad) and MCTS rewards (under torch.inference_mode)
+    TORCH = "torch"  # guidance (with grad) and MCTS rewards (under torch.no_grad)
     CASADI = "casadi"  # symbolic cost term inside the refiner's NLP
     NUMPY = "numpy"  # optional twin (not needed by any built-in stage)
 
@@ -181,8 +181,8 @@ def objective(name: str, *, weight: float, params: type = ObjectiveParams,
         raise ValueError(f"objective {name!r}: weight must be finite and >= 0, got {weight!r}")
     if not (isinstance(params, type) and issubclass(params, ObjectiveParams)
             and dataclasses.is_dataclass(params)):
-        raise TypeError(f"objective {name!r}: params must be an ObjectiveParams dataclass subclass, "
-                        f"got {params!r}")
+        raise TypeError(f"objective {name!r}: params must be an ObjectiveParams dataclass "
+                        f"subclass, got {params!r}")
 
     def deco(fn: Callable[..., Any]) -> ObjectiveHandle:
         _check_signature(fn, f"@objective({name!r})")
