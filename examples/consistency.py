@@ -49,6 +49,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--casadi-max-iter", type=int, default=None, help="IPOPT iteration limit")
     p.add_argument("--proposal", choices=("model", "constant_velocity"), default="model",
                    help="proposal source (model falls back to constant velocity if absent)")
+    p.add_argument("--checkpoint", default=None,
+                   help="model directory or .safetensors (default: the shipped checkpoint)")
     p.add_argument("--figure-scenes", type=int, default=4, help="scenes drawn in the PNG")
     p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
     p.add_argument("--markdown", default=None,
@@ -75,7 +77,7 @@ def load_scenes(args) -> tuple[list, str]:
     return scenes, f"real val split ({data_dir})"
 
 
-def make_proposer(kind: str):
+def make_proposer(kind: str, checkpoint: str | None = None):
     """``fn(scene, objectives, seed) -> Prediction`` and the name of what it uses."""
     from diffusearch.proposals import complete_prediction, constant_velocity_prediction
 
@@ -83,7 +85,7 @@ def make_proposer(kind: str):
         try:
             from diffusearch.model import DiffusionModel
 
-            model = DiffusionModel.from_pretrained()
+            model = DiffusionModel.from_pretrained(checkpoint)
 
             def propose(scene, objs, seed):
                 pred = model.propose(scene, objectives=objs, guidance=True, seed=seed)
@@ -215,6 +217,16 @@ def write_outputs(out: Path, rows: list[dict], summary: dict, meta: dict, figure
         figure.savefig(out / "consistency.png", dpi=110)
 
 
+def _frame(ax, pts: np.ndarray, aspect: float = 2.2, pad_m: float = 10.0) -> None:
+    """Zoom to the plans ``pts`` [P, 2] with a width:height of ``aspect`` (equal axes)."""
+    lo, hi = pts.min(0) - pad_m, pts.max(0) + pad_m
+    c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    half = np.maximum(half, [half[1] * aspect, half[0] / aspect])
+    ax.set_xlim(c[0] - half[0], c[0] + half[0])
+    ax.set_ylim(c[1] - half[1], c[1] + half[1])
+    ax.set_aspect("equal", adjustable="box")
+
+
 def draw_figure(examples: list[tuple], max_scenes: int):
     """A grid of scenes: map, agents, the initial plan and every refined plan."""
     if max_scenes <= 0 or not examples:
@@ -230,13 +242,11 @@ def draw_figure(examples: list[tuple], max_scenes: int):
     examples = sorted(examples, key=lambda e: -e[2])[:max_scenes]
     cols = min(2, len(examples))
     rows = math.ceil(len(examples) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(7 * cols, 5.5 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(7 * cols, 3.4 * rows), squeeze=False)
     for ax, (scene, trajs, _) in zip(axes.ravel(), examples):
         plot_scene(ax, scene, trajectories=trajs, radius_m=60)
-        pts = np.concatenate([t[:, :2] for t in trajs.values()] + [scene.ego_state[None, :2]])
-        lo, hi = pts.min(0) - 12.0, pts.max(0) + 12.0
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
+        _frame(ax, np.concatenate([t[:, :2] for t in trajs.values()]
+                                  + [scene.ego_state[None, :2]]))
         ax.set_title(scene.name, fontsize=9)
     for ax in axes.ravel()[len(examples):]:
         ax.axis("off")
@@ -293,7 +303,7 @@ def run(args) -> dict:
     if not scenes:
         raise SystemExit(f"no scenes from {source}")
     objs = ObjectiveSet.default()
-    propose, proposal_kind = make_proposer(args.proposal)
+    propose, proposal_kind = make_proposer(args.proposal, args.checkpoint)
     refiners = make_refiners(names, args)
     budget = Budget(simulations=args.simulations)
     rows, examples = [], []
