@@ -14,9 +14,12 @@ import os
 import platform
 import statistics
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
 
 def _machine() -> str:
@@ -61,7 +64,8 @@ def main() -> int:
 
                     t0 = time.perf_counter()
                     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-                             runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+                             runtime_env={"env_vars": {"OMP_NUM_THREADS": "1",
+                                                       "OPENBLAS_NUM_THREADS": "1"}})
                     try:
                         st = run_jobs(jobs, scenes, store, cfg, "ray", progress=False, hard=hard)
                     finally:

@@ -127,3 +127,18 @@ def test_rollout_roundtrip(tmp_path):
         assert all(z[k].dtype != object for k in z.files)
     with pytest.raises(FileNotFoundError, match="missing.npz"):
         load_rollout(tmp_path / "missing")
+
+
+@pytest.mark.slow
+def test_diffusearch_planner_runs_in_closed_loop():
+    """D's Planner with E's model (random weights: no trained file needed) in the loop."""
+    torch = pytest.importorskip("torch")
+    planner_mod = pytest.importorskip("diffusearch.planner")
+    model_mod = pytest.importorskip("diffusearch.model")
+    torch.set_num_threads(1)
+    pl = planner_mod.Planner(model=model_mod.DiffusionModel(), refiner="none", guidance=False,
+                             proposal="model")
+    a = simulate(busy_scene(), pl, agents="idm", duration_s=0.5, seed=1)
+    b = simulate(busy_scene(), pl, agents="idm", duration_s=0.5, seed=1)
+    assert a.ego.shape == (5, 4) and np.all(np.isfinite(a.plans))
+    np.testing.assert_array_equal(a.ego, b.ego)  # seeded per step: reproducible

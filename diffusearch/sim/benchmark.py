@@ -62,10 +62,14 @@ _SCENES: list[Scene] = []
 _HARD: list[str | None] = []
 
 
+_ONE_THREAD = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+
+
 def _init_worker(scenes: list[Scene], hard: list[str | None]) -> None:
     """Process-pool initializer: one torch thread, and the scene list once per worker."""
     global _SCENES, _HARD
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    for k, v in _ONE_THREAD.items():
+        os.environ.setdefault(k, v)
     try:
         import torch
 
@@ -86,7 +90,14 @@ def _finite(x):
 
 
 def run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
-    """Simulate and score one job; never raises (errors go into the row)."""
+    """Simulate and score one job (BLAS on 1 thread); never raises (errors go into the row)."""
+    from diffusearch.sim.simulator import _blas_one_thread
+
+    with _blas_one_thread():
+        return _run_job(job, scene, hard, cfg)
+
+
+def _run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
     from diffusearch.sim.planners import make_planner
     from diffusearch.sim.simulator import simulate
 
@@ -148,7 +159,8 @@ def _run_serial(jobs, scenes, hard, cfg) -> Iterator[dict]:
 def _run_pool(jobs, scenes, hard, cfg, workers: int) -> Iterator[dict]:
     import multiprocessing as mp
 
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    for k, v in _ONE_THREAD.items():  # read by the workers' numpy / torch at import
+        os.environ.setdefault(k, v)
     ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(_strip_caches(scenes), hard)) as ex:
@@ -175,7 +187,7 @@ def _run_ray(jobs, scenes, hard, cfg, address: str | None, num_cpus: int | None)
 
     started = False
     if not ray.is_initialized():
-        env = {"env_vars": {"OMP_NUM_THREADS": "1",
+        env = {"env_vars": {**_ONE_THREAD,
                             "PYTHONPATH": os.pathsep.join(
                                 [str(Path(__file__).resolve().parents[2]),
                                  os.environ.get("PYTHONPATH", "")])}}
