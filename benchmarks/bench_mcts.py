@@ -138,21 +138,26 @@ def main(argv=None) -> int:
     # 6. whole planning cycle
     from diffusearch.planner import Planner
 
+    cfg = {"compile_reward": compile_}
     try:
-        planner, source = Planner.from_pretrained(refiner_config={"compile_reward": compile_}), "model"
-    except (FileNotFoundError, RuntimeError) as e:
-        planner, source = None, f"no model checkpoint ({type(e).__name__})"
-    cycles = [("constant_velocity", Planner(proposal="constant_velocity",
-                                            refiner_config={"compile_reward": compile_}))]
+        planner, label = Planner.from_pretrained(refiner_config=cfg), "model (guided diffusion)"
+    except FileNotFoundError:  # no checkpoint yet: same network and cost, random weights
+        from diffusearch.model import DiffusionModel
+
+        planner = Planner(proposal="model", model=DiffusionModel(), refiner_config=cfg)
+        label = "model (guided diffusion, RANDOM weights: no checkpoint yet)"
+    except RuntimeError as e:
+        planner, label = None, f"model unavailable: {e}"
+    cycles = [("constant_velocity", Planner(proposal="constant_velocity", refiner_config=cfg))]
     if planner is not None:
-        cycles.insert(0, ("model (guided diffusion)", planner))
+        cycles.insert(0, (label, planner))
     for name, pl in cycles:
         pl.plan(scene)
         w, c, p = _timed(lambda: pl.plan(scene), n)
         stages = ", ".join(f"{k} {v * 1e3:.1f}" for k, v in p.info["timings_s"].items())
         rows.append(_row(f"`Planner.plan` cycle, proposal={name}", w, c, f"last run ms: {stages}"))
     if planner is None:
-        rows.append(f"| `Planner.plan` with the model | - | - | {source} |")
+        rows.append(f"| `Planner.plan` with the model | - | - | {label} |")
 
     cpu = _cpu_name()
     head = [f"Command: `python benchmarks/bench_mcts.py --repeats {n} --compile {args.compile}`",

@@ -81,7 +81,7 @@ def test_bandit_single_level_most_visited_is_best():
     (40, [(-2.0, 0.015), (0.0, 0.03)]),
     (10, [(-2.0, 0.015), (-2.0, 0.03), (0.0, 0.015), (2.0, 0.0)]),  # then 4 s of proposal
 ])
-@pytest.mark.parametrize("batch", [1, 8])
+@pytest.mark.parametrize("batch", [1, 8, 16])
 def test_finds_known_optimal_action_sequence(steps_per_action, seq, batch):
     """A sequence off the proposal (all zeros) that continuity allows: found exactly."""
     target = _piecewise(seq, steps_per_action)

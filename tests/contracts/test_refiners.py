@@ -20,19 +20,6 @@ objectives = pytest.importorskip("diffusearch.objectives", reason="needs enginee
 pytest.importorskip("diffusearch.synthetic", reason="needs engineer A's synthetic scenes")
 
 COMMON_INFO = {"reward": float, "time_s": float, "failed": bool, "message": str}
-# contract violations found by this suite, reported to the owner (engineer F); non-strict, so a
-# fix shows up as XPASS and the entry can be dropped
-KNOWN_VIOLATIONS = {
-    ("test_shapes_limits_and_dynamics", "pluto"): "PlutoRefiner actions do not reproduce its "
-                                                  "trajectory through the bicycle model",
-    ("test_deadline", "casadi"): "CasadiRefiner overruns a 0.3 s deadline",
-}
-
-
-def _known(request, name):
-    reason = KNOWN_VIOLATIONS.get((request.node.originalname, name))
-    if reason:
-        request.applymarker(pytest.mark.xfail(reason=reason, strict=False))
 
 
 @pytest.fixture(autouse=True)
@@ -80,8 +67,7 @@ def _refined(name, case, results) -> Refinement:
 
 
 @pytest.mark.parametrize("name", refiners.names())
-def test_shapes_limits_and_dynamics(name, case, results, request):
-    _known(request, name)
+def test_shapes_limits_and_dynamics(name, case, results):
     _, pred, ctx = case
     out = _refined(name, case, results)
     assert isinstance(out, Refinement)
@@ -115,8 +101,7 @@ def test_deterministic(name, case, results):
 
 
 @pytest.mark.parametrize("name", refiners.names())
-def test_deadline(name, case, request):
-    _known(request, name)
+def test_deadline(name, case):
     _, pred, ctx = case
     refiner = _make(name)
     deadline_s = 0.3

@@ -56,7 +56,7 @@ class MCTSConfig:
     c_puct: float = 1.5
     prior_sigma_accel_mps2: float = 2.0
     prior_sigma_steer_rad: float = _STEER_STEP_RAD
-    selections_per_batch: int = 8
+    selections_per_batch: int = 16
     backup: Literal["max", "mean"] = "max"
     q_normalization: Literal["tree", "siblings"] = "siblings"
     value_transform: Literal["log", "none"] = "log"

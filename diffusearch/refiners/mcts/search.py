@@ -231,7 +231,7 @@ class _Search:
 def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn,
            grid: ActionGrid, *, steps_per_action: int = 5, num_simulations: int | None = 256,
            deadline: float | None = None, c_puct: float = 1.5,
-           prior_sigma: tuple[float, float] = (2.0, 0.015), selections_per_batch: int = 8,
+           prior_sigma: tuple[float, float] = (2.0, 0.015), selections_per_batch: int = 16,
            backup: Literal["max", "mean"] = "max",
            q_normalization: Literal["tree", "siblings"] = "siblings",
            value_transform: Literal["log", "none"] = "log",
