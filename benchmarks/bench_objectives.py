@@ -94,6 +94,7 @@ def main() -> int:
     rows, notes = [], []
 
     sat_c = None if args.no_compile else torch.compile(box_signed_distance_torch, dynamic=True)
+    fast_c = None if args.no_compile else torch.compile(box_signed_distance_fast, dynamic=True)
     for b in args.batches:
         cand = _candidates(scene, b, rng)
         ego = torch.tensor(cand, dtype=torch.float32)
@@ -107,7 +108,7 @@ def main() -> int:
             with torch.no_grad():
                 box_signed_distance_torch(ego_boxes, agents)
 
-        fns["floor SAT eager"] = floor_eager
+        slow = {"floor SAT eager": floor_eager}  # seconds per call at large B: fewer repeats
 
         def floor_fast():
             with torch.no_grad():
@@ -120,21 +121,26 @@ def main() -> int:
             r_comp(cand)
             first = time.perf_counter() - t0
             with torch.no_grad():
-                t0 = time.perf_counter()
                 sat_c(ego_boxes, agents)
-                first_floor = time.perf_counter() - t0
-            notes.append(f"B={b}: first compiled call {first:.1f} s (floor {first_floor:.1f} s)")
+                fast_c(ego_boxes, agents)
+            notes.append(f"B={b}: first compiled reward call {first:.1f} s")
             fns["reward compiled"] = lambda: r_comp(cand)
 
             def floor_comp():
                 with torch.no_grad():
                     sat_c(ego_boxes, agents)
 
-            fns["floor SAT compiled"] = floor_comp
+            def floor_fast_comp():
+                with torch.no_grad():
+                    fast_c(ego_boxes, agents)
+
+            slow["floor SAT compiled"] = floor_comp
+            fns["floor closed-form SAT compiled"] = floor_fast_comp
             rel = np.max(np.abs(r_comp(cand) - r_eager(cand)) / np.maximum(np.abs(r_eager(cand)), 1e-9))
             notes.append(f"B={b}: compiled vs eager reward, max relative difference {rel:.1e}")
         med = _median_ms(fns, args.repeats)
-        if b <= 1024:
+        med.update(_median_ms(slow, 3))
+        if b <= 256:  # numpy floor: 25 s per call at B=1024 here
             eb, ab = np.broadcast_arrays(ego_boxes.numpy().astype(np.float64), agents.numpy())
             med["floor SAT numpy"] = _median_ms({"n": lambda: box_signed_distance(eb, ab)}, 3)["n"]
         for k, v in med.items():
