@@ -123,7 +123,9 @@ class Planner:
         clock.lap("emergency_brake")
         parts = obj.breakdown(self.objectives, ctx, traj[None])
         info = {"timings_s": clock.laps, "time_s": clock.total(), "emergency_brake": braked,
-                "reward": float(obj.mcts_reward(self.objectives, ctx)(traj[None])[0]),
+                "reward": (float(ref.info["reward"]) if "reward" in ref.info and braked ==
+                           bool(ref.info.get("emergency_brake", False))
+                           else float(obj.mcts_reward(self.objectives, ctx)(traj[None])[0])),
                 "breakdown": {k: float(np.asarray(v).reshape(-1)[0]) for k, v in parts.items()},
                 "refinement": ref.info, "proposal_source": prediction.source}
         return Plan(initial=prediction.ego, refined=traj, prediction=prediction, info=info)

@@ -100,3 +100,13 @@ def test_refinement_info_and_budget():
     assert 0 < info["reward_time_s"] < info["time_s"]
     again = _refine(pred, ctx)
     np.testing.assert_array_equal(ref.trajectory, again.trajectory)  # deterministic
+
+
+def test_malformed_proposal_is_a_clear_error():
+    scene, pred, ctx = _case("free_road", 0)
+    bad = pred.ego.copy()
+    bad[10, 1] = np.nan
+    with pytest.raises(ValueError, match="prediction.ego contains NaN"):
+        _refine(dataclasses.replace(pred, ego=bad), ctx)
+    with pytest.raises(ValueError, match=r"prediction.ego must be \[T, 4\]"):
+        _refine(dataclasses.replace(pred, ego=pred.ego[:, :2]), ctx)

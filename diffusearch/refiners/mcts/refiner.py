@@ -155,6 +155,7 @@ class MCTSRefiner:
 
         t0 = time.perf_counter()
         c = self.config
+        _check_inputs(prediction, context)
         reward_fn = obj.mcts_reward(objectives, context, compile=c.compile_reward)
         res = self.search(context.ego_state0, prediction.ego, reward_fn, context.vehicle, budget,
                           context.dt_s, t0)
@@ -176,3 +177,15 @@ class MCTSRefiner:
             info["reward"] = float(reward_fn(traj[None])[0])
         info["time_s"] = time.perf_counter() - t0
         return Refinement(trajectory=traj, actions=acts, info=info)
+
+
+def _check_inputs(prediction: Prediction, context: PlanningContext) -> None:
+    """ValueError naming the field for a malformed proposal or current state."""
+    ego = np.asarray(prediction.ego)
+    if ego.ndim != 2 or ego.shape[1] != 4 or ego.shape[0] < 1:
+        raise ValueError(f"MCTSRefiner: prediction.ego must be [T, 4], got {ego.shape}")
+    if not np.all(np.isfinite(ego)):
+        raise ValueError("MCTSRefiner: prediction.ego contains NaN or inf")
+    s0 = np.asarray(context.ego_state0)
+    if s0.shape != (4,) or not np.all(np.isfinite(s0)):
+        raise ValueError(f"MCTSRefiner: context.ego_state0 must be a finite [4], got {s0}")
