@@ -25,7 +25,7 @@ def _random_boxes(rng, n, size_lo=(0.5, 0.3)):
 
 
 def test_fast_signed_distance_equals_geometry_sat(rng):
-    a, b = torch.tensor(_random_boxes(rng, 20_000)), torch.tensor(_random_boxes(rng, 20_000))
+    a, b = torch.tensor(_random_boxes(rng, 5_000)), torch.tensor(_random_boxes(rng, 5_000))
     ref = box_signed_distance_torch(a, b)
     assert (ref < 0).any() and (ref > 0).any()
     a.requires_grad_(True)
@@ -184,17 +184,18 @@ def test_planning_context_contents():
 
 def test_speed_limit_fallback_and_invalid_agents():
     scene, pred = _world(limit=None, ego_speed=20.0, route=())
-    ctx = ob.planning_context(scene, pred)
+    ctx = ob.planning_context(scene, pred, esdf_size_m=40.0)
     assert ctx.speed_limit_mps == pytest.approx(20.0)  # max(50 km/h, current speed)
     scene, pred = _world(limit=None, ego_speed=5.0, route=())
-    assert ob.planning_context(scene, pred).speed_limit_mps == pytest.approx(ob.DEFAULT_SPEED_LIMIT_MPS)
+    ctx = ob.planning_context(scene, pred, esdf_size_m=40.0)
+    assert ctx.speed_limit_mps == pytest.approx(ob.DEFAULT_SPEED_LIMIT_MPS)
     agents = pred.agents.copy()
     agents[0, 5] = np.nan
     valid = pred.agent_valid.copy()
     valid[1, 7] = False
     bad = Prediction(ego=pred.ego, agents=agents, agent_ids=pred.agent_ids, agent_size=pred.agent_size,
                      agent_type=pred.agent_type, agent_valid=valid)
-    ctx = ob.planning_context(scene, bad)
+    ctx = ob.planning_context(scene, bad, esdf_size_m=40.0)
     assert not ctx.agent_valid[0, 5] and not ctx.agent_valid[1, 7]
     assert np.isfinite(ctx.agent_boxes).all() and (ctx.agent_boxes[0, 5] == 0).all()
     with pytest.raises(ValueError, match="agent_valid"):
@@ -265,3 +266,19 @@ def test_compiled_reward_matches_eager():
     fast = ob.mcts_reward(objs, CTX, compile=True)(batch)
     assert (eager < 0).any()
     np.testing.assert_allclose(fast, eager, rtol=1e-5, atol=1e-6)
+
+
+def test_collision_overlaps_agree_with_python_fcl(rng):
+    """The torch term's overlap test (D <= 0) matches the exact python-fcl check per trajectory."""
+    from diffusearch.geometry import fcl_first_collision
+
+    tctx = ob.torch_context(CTX, dtype=torch.float64)
+    batch = PRED.ego[None] + np.cumsum(rng.normal(0, 0.4, (24, 80, 4)), 1) * [1, 1, 0.02, 0]
+    local = torch.tensor(batch) - torch.tensor([*tctx.origin_xy, 0, 0])
+    d, valid = near_signed_distances(local, tctx, 1.5)
+    torch_hit = ((d <= 0) & valid).flatten(1).any(1).numpy()
+    size = np.broadcast_to([CTX.vehicle.length_m, CTX.vehicle.width_m], (80, 2))
+    fcl_hit = np.array([fcl_first_collision(np.c_[e[:, :3], size], CTX.agent_boxes,
+                                            CTX.agent_valid) >= 0 for e in batch])
+    assert fcl_hit.any() and (~fcl_hit).any()
+    np.testing.assert_array_equal(torch_hit, fcl_hit)

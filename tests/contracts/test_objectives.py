@@ -246,3 +246,10 @@ def test_missing_backend_names_objective_and_backend():
             ob.casadi_cost(objs, ca.MX.sym("x", T, 4), None)
     finally:
         ob.unregister("torch_only_term")
+
+
+@pytest.mark.slow
+def test_custom_objective_example_runs():
+    """examples/custom_objective.py end to end: guidance, MCTS reward and an IPOPT solve on a
+    synthetic scene all use the user's term (main() checks the outcome and returns 0)."""
+    assert _load_example().main() == 0
