@@ -11,6 +11,7 @@ handed to torch cost functions are shifted the same way by the compiled stages.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -185,11 +186,29 @@ class TorchContext:
         return dataclasses.replace(self, agent_boxes=b, agent_valid=v)
 
 
+_TORCH_CONTEXTS: "weakref.WeakValueDictionary" = weakref.WeakValueDictionary()
+
+
 def torch_context(ctx: PlanningContext, dtype=None, device=None) -> TorchContext:
-    """Convert a :class:`PlanningContext` to a :class:`TorchContext` (default float32, cpu)."""
+    """Convert a :class:`PlanningContext` to a :class:`TorchContext` (default float32, cpu).
+
+    While a converted context is alive (e.g. held by a guidance closure), converting the same
+    ``ctx`` again returns it (the tensors are never modified in place).
+    """
     import torch
 
     dtype = torch.float32 if dtype is None else dtype
+    key = (id(ctx), str(dtype), str(device))
+    hit = _TORCH_CONTEXTS.get(key)
+    if hit is not None and hit.source is ctx:
+        return hit
+    out = _torch_context(ctx, dtype, device)
+    _TORCH_CONTEXTS[key] = out
+    return out
+
+
+def _torch_context(ctx: PlanningContext, dtype, device) -> TorchContext:
+    import torch
     o = np.asarray(ctx.ego_state0[:2], np.float64)
 
     def t(a):

@@ -300,6 +300,9 @@ class ObjectiveSet:
         """Hashable identity (names, weights, params): used to cache compiled evaluators."""
         return tuple((s.name, self.weights[s.name], self.params[s.name]) for s in self.specs)
 
+    def __hash__(self) -> int:
+        return hash(self.key())
+
     # ------------------------------------------------------------------ derived sets
     def _check_known(self, names: Sequence[str], what: str) -> None:
         bad = [n for n in names if n not in self.weights]
