@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import platform
-import subprocess
 import time
 from pathlib import Path
 
@@ -162,7 +161,8 @@ def main(argv=None) -> int:
     cpu = _cpu_name()
     head = [f"Command: `python benchmarks/bench_mcts.py --repeats {n} --compile {args.compile}`",
             f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; machine: 2-core KVM Xeon "
-            f"({cpu}), 24 GB, no GPU; python {platform.python_version()}, torch {torch.__version__}, "
+            f"({cpu}), 24 GB, no GPU; python {platform.python_version()}, "
+            f"torch {torch.__version__}, "
             f"1 torch thread; load average at start {_load()}",
             f"Scene: synthetic stopped_vehicle seed 5, {ctx.agent_boxes.shape[0]} agents x "
             f"{ctx.agent_boxes.shape[1]} steps, CV ego proposal; reward = "

@@ -1,7 +1,7 @@
 """The DiffuSearch planner: guided joint diffusion proposal -> MCTS refinement -> emergency brake.
 
     planner = Planner(refiner="mcts", proposal="model")     # or Planner.from_pretrained()
-    plan = planner.plan(scene)                               # Plan(initial, refined, prediction, info)
+    plan = planner.plan(scene)                   # Plan(initial, refined, prediction, info)
 
 ``objectives`` (the refiner's reward) and ``guidance_objectives`` (the diffusion guidance;
 default: the same set, as in the paper) are independent ``ObjectiveSet`` s, so a user objective
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Callable, Sequence
+from typing import Callable
 
 import numpy as np
 
@@ -74,13 +74,15 @@ class Planner:
             raise ValueError(f"Planner.proposal: {proposal!r}; expected 'model', "
                              f"{', '.join(map(repr, _SCRIPTED))} or a callable scene -> Prediction")
         if budget.simulations is None and budget.deadline_s is None:
-            raise ValueError("Planner.budget: needs simulations or deadline_s (else it never stops)")
+            raise ValueError("Planner.budget: needs simulations or deadline_s "
+                             "(else it never stops)")
         self.objectives = _objective_set(objectives)
         self.guidance_objectives = (self.objectives if guidance_objectives is None
                                     else _objective_set(guidance_objectives))
         self.guidance, self.proposal, self.budget, self.seed = guidance, proposal, budget, seed
         self.model, self.sampling_steps = model, sampling_steps
-        self.emergency_horizon_s, self.emergency_decel_mps2 = emergency_horizon_s, emergency_decel_mps2
+        self.emergency_horizon_s = emergency_horizon_s
+        self.emergency_decel_mps2 = emergency_decel_mps2
         self.max_offroad_m, self.esdf_resolution_m = max_offroad_m, esdf_resolution_m
         self.refiner = self._make_refiner(refiner, dict(refiner_config or {}), seed)
 
@@ -138,7 +140,8 @@ class Planner:
         xy = np.asarray(scene.ego_state[:2], np.float64)
         area = scene.map.drivable_area
         if area is None or area.is_empty:
-            raise ValueError(f"Scene({scene.name}): ego outside the map (the map has no drivable area)")
+            raise ValueError(f"Scene({scene.name}): ego outside the map "
+                             "(the map has no drivable area)")
         shapely.prepare(area)
         if not shapely.contains_xy(area, xy[0], xy[1]):
             d = float(area.distance(shapely.Point(xy)))

@@ -27,7 +27,7 @@ def _current_agents(scene: Scene) -> np.ndarray:
 
 
 def _cv_agents(scene: Scene, rows: np.ndarray, steps: int) -> np.ndarray:
-    """[len(rows), steps, 4] constant-velocity futures of ``scene.agents`` rows (map-frame vx, vy)."""
+    """[len(rows), steps, 4] constant-velocity futures of ``scene.agents`` rows (map vx, vy)."""
     a, k = scene.agents, scene.current
     t = scene.dt_s * np.arange(1, steps + 1)
     x = a.x[rows, k, None] + a.vx[rows, k, None] * t

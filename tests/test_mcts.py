@@ -110,8 +110,8 @@ def test_root_visits_sum_to_budget_and_tree_is_consistent(budget):
 def test_virtual_visit_batches_cut_reward_calls():
     target = _piecewise([(-2.0, 0.015), (-2.0, 0.03), (0.0, 0.015), (2.0, 0.0)], 10)
     kw = dict(steps_per_action=10, vehicle=VEH)
-    a = search(STATE0, np.zeros((80, 2)), _target_reward(target), _grid(), selections_per_batch=1, **kw)
-    b = search(STATE0, np.zeros((80, 2)), _target_reward(target), _grid(), selections_per_batch=8, **kw)
+    a, b = (search(STATE0, np.zeros((80, 2)), _target_reward(target), _grid(),
+                   selections_per_batch=k, **kw) for k in (1, 8))
     assert b.reward_calls <= 1 + 256 // 8 < a.reward_calls / 4  # terminal leaves need no call
     assert b.reward >= a.reward - 1e-6
 

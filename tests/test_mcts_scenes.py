@@ -72,8 +72,10 @@ def test_refined_plan_avoids_the_collision():
             scene, pred, ctx = _case(kind, seed)
             assert _collision_step(pred.ego, scene, pred) >= 0, "scene premise: CV collides"
             ref = _refine(pred, ctx)
-            ok = _collision_step(ref.trajectory, scene, pred) < 0 and _outside_m(ref.trajectory, scene) < 0.25
-            outcomes.append((kind, seed, ok, ref.info["emergency_brake"], round(ref.info["reward"], 2)))
+            ok = (_collision_step(ref.trajectory, scene, pred) < 0
+                  and _outside_m(ref.trajectory, scene) < 0.25)
+            outcomes.append((kind, seed, ok, ref.info["emergency_brake"],
+                             round(ref.info["reward"], 2)))
     rate = np.mean([o[2] for o in outcomes])
     assert rate >= 0.95, outcomes
 

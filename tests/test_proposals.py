@@ -25,9 +25,11 @@ def test_constant_velocity(scene):
     assert p.ego.shape == (30, 4) and p.agents.shape == (now.size, 30, 4)
     np.testing.assert_array_equal(p.agent_ids, a.ids[now])
     s0 = scene.ego_state
-    np.testing.assert_allclose(p.ego[-1, :2], s0[:2] + 3.0 * s0[3] * np.array([np.cos(s0[2]), np.sin(s0[2])]))
+    heading = np.array([np.cos(s0[2]), np.sin(s0[2])])
+    np.testing.assert_allclose(p.ego[-1, :2], s0[:2] + 3.0 * s0[3] * heading)
     np.testing.assert_allclose(p.agents[:, 9, 0], a.x[now, k] + a.vx[now, k] * 1.0)
-    np.testing.assert_allclose(np.diff(p.agents[..., 1], axis=1), 0.1 * a.vy[now, k, None] + 0 * p.agents[:, 1:, 1], atol=1e-9)
+    dy = np.diff(p.agents[..., 1], axis=1)  # [M, 29] per-step y motion = vy * dt
+    np.testing.assert_allclose(dy, np.broadcast_to(0.1 * a.vy[now, k, None], dy.shape), atol=1e-9)
 
 
 def test_expert_is_the_recording(scene):
@@ -53,8 +55,9 @@ def test_complete_prediction_adds_missing_agents_by_cv(scene):
     full = constant_velocity_prediction(scene)
     assert full.agents.shape[0] >= 3
     keep = np.arange(full.agents.shape[0]) % 2 == 0
-    partial = dataclasses.replace(full, agents=full.agents[keep] + 1.0, agent_ids=full.agent_ids[keep],
-                                  agent_size=full.agent_size[keep], agent_type=full.agent_type[keep],
+    partial = dataclasses.replace(full, agents=full.agents[keep] + 1.0,
+                                  agent_ids=full.agent_ids[keep], agent_size=full.agent_size[keep],
+                                  agent_type=full.agent_type[keep],
                                   agent_valid=full.agent_valid[keep], source="model")
     done = complete_prediction(scene, partial)
     assert set(done.agent_ids) == set(full.agent_ids) and len(done.agent_ids) == len(full.agent_ids)

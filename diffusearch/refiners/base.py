@@ -56,7 +56,9 @@ def register(name: str, target: str | type, *, overwrite: bool = False) -> None:
     """
     if name in _REGISTRY and not overwrite:
         raise ValueError(f"refiner {name!r} is already registered ({_REGISTRY[name]})")
-    _REGISTRY[name] = target if isinstance(target, str) else f"{target.__module__}:{target.__qualname__}"
+    if not isinstance(target, str):
+        target = f"{target.__module__}:{target.__qualname__}"
+    _REGISTRY[name] = target
 
 
 def names() -> tuple[str, ...]:

@@ -22,7 +22,7 @@ class NoneConfig:
 
 
 class NoneRefiner:
-    """Refiner that returns ``prediction.ego`` as the plan (actions by inverting the bicycle model)."""
+    """Returns ``prediction.ego`` as the plan (actions by inverting the bicycle model)."""
 
     Config = NoneConfig
 

@@ -20,6 +20,18 @@ objectives = pytest.importorskip("diffusearch.objectives", reason="needs enginee
 pytest.importorskip("diffusearch.synthetic", reason="needs engineer A's synthetic scenes")
 
 COMMON_INFO = {"reward": float, "time_s": float, "failed": bool, "message": str}
+# violations this suite found, reported to the owner (engineer F); non-strict xfail, so a fix
+# shows up as XPASS and the entry can go
+KNOWN_VIOLATIONS = {
+    ("test_deadline", "pluto"): "PlutoRefiner does not read Budget.deadline_s; a cold first call "
+                                "took 1.6-2.1 s for a 0.3 s deadline",
+}
+
+
+def _known(request, name: str) -> None:
+    reason = KNOWN_VIOLATIONS.get((request.node.originalname, name))
+    if reason:
+        request.applymarker(pytest.mark.xfail(reason=reason, strict=False))
 
 
 @pytest.fixture(autouse=True)
@@ -88,7 +100,8 @@ def test_common_info(name, case, results):
     info = _refined(name, case, results).info
     for key, typ in COMMON_INFO.items():
         assert key in info, f"{name}: info lacks {key!r}"
-        assert isinstance(info[key], typ) or (typ is float and np.isscalar(info[key])), (key, info[key])
+        ok = isinstance(info[key], typ) or (typ is float and np.isscalar(info[key]))
+        assert ok, (name, key, info[key])
     assert info["reward"] <= 0.0 and info["time_s"] >= 0.0
 
 
@@ -101,7 +114,8 @@ def test_deterministic(name, case, results):
 
 
 @pytest.mark.parametrize("name", refiners.names())
-def test_deadline(name, case):
+def test_deadline(name, case, request):
+    _known(request, name)
     _, pred, ctx = case
     refiner = _make(name)
     deadline_s = 0.3

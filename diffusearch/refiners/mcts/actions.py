@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diffusearch.dynamics import center_to_rear, rear_to_center
 from diffusearch.types import DT_S, VehicleParams
 
 
@@ -57,7 +56,8 @@ def make_grid(accel_mps2, steer_rad, *, max_accel_change_mps2: float, max_steer_
     st = np.unique(np.asarray(steer_rad, np.float64))
     st = st[np.abs(st) <= vehicle.max_steer_rad]
     if acc.size == 0 or st.size == 0:
-        raise ValueError("MCTS action grid: no acceleration or steering value within the vehicle limits")
+        raise ValueError("MCTS action grid: no acceleration or steering value within the "
+                         "vehicle limits")
     a, s = (g.ravel() for g in np.meshgrid(acc, st, indexing="ij"))
     ok = ((np.abs(a[:, None] - a[None]) <= max_accel_change_mps2 + 1e-9)
           & (np.abs(s[:, None] - s[None]) <= max_steer_change_rad + 1e-9))  # [A, A]
@@ -129,8 +129,8 @@ def gaussian_prior(grid: ActionGrid, children: np.ndarray, center: np.ndarray,
     return p / p.sum(1, keepdims=True)
 
 
-def rollout_cumsum(state0: np.ndarray, actions: np.ndarray, vehicle: VehicleParams = VehicleParams(),
-                   dt_s: float = DT_S) -> np.ndarray:
+def rollout_cumsum(state0: np.ndarray, actions: np.ndarray,
+                   vehicle: VehicleParams = VehicleParams(), dt_s: float = DT_S) -> np.ndarray:
     """Kinematic bicycle rollout in closed form, the same model as :func:`dynamics.rollout`.
 
     Euler on the rear axle with ``v' = max(v + a dt, 0)``; the clamped speed is a reflected

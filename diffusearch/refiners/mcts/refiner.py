@@ -15,7 +15,8 @@ from diffusearch.types import Budget, PlanningContext, Prediction, Refinement, V
 
 _STEER_STEP_RAD = 0.015
 DEFAULT_ACCEL_GRID_MPS2: tuple[float, ...] = (-6.0, -4.0, -2.0, 0.0, 2.0)
-DEFAULT_STEER_GRID_RAD: tuple[float, ...] = tuple(round(_STEER_STEP_RAD * i, 4) for i in range(-12, 13))
+DEFAULT_STEER_GRID_RAD: tuple[float, ...] = tuple(round(_STEER_STEP_RAD * i, 4)
+                                                  for i in range(-12, 13))
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,7 +81,8 @@ class MCTSConfig:
             if not getattr(self, name) >= 0:
                 raise ValueError(f"MCTSConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.selections_per_batch < 1:
-            raise ValueError(f"MCTSConfig.selections_per_batch must be >= 1, got {self.selections_per_batch}")
+            raise ValueError(f"MCTSConfig.selections_per_batch must be >= 1, "
+                             f"got {self.selections_per_batch}")
         if self.q_normalization not in ("tree", "siblings"):
             raise ValueError(f"MCTSConfig.q_normalization must be 'tree' or 'siblings', "
                              f"got {self.q_normalization!r}")
@@ -132,7 +134,8 @@ class MCTSRefiner:
         state0 = np.asarray(state0, np.float64)
         prop_actions = actions_from_trajectory(state0[None], np.asarray(proposal, np.float64)[None],
                                                vehicle, dt_s)[0]
-        deadline = None if budget.deadline_s is None else t_start + budget.deadline_s - c.deadline_margin_s
+        deadline = (None if budget.deadline_s is None
+                    else t_start + budget.deadline_s - c.deadline_margin_s)
         return search(
             state0, prop_actions, reward_fn, self.grid(vehicle),
             steps_per_action=max(1, int(round(c.action_interval_s / dt_s))),

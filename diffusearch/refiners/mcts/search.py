@@ -111,17 +111,18 @@ class _Search:
         self.completion_index = grid.num_actions + np.arange(t)  # [T]
         self.sigma = prior_sigma
         # closest discrete action to the proposal's (mean) action in each interval  [D]
-        self.centers = nearest_action(grid, interval_actions(self.prop, steps_per_action), *prior_sigma)
+        self.centers = nearest_action(grid, interval_actions(self.prop, steps_per_action),
+                                      *prior_sigma)
         self.rng = np.random.default_rng(seed)
         self.tree = Tree.allocate(capacity, self.max_depth)
         self.r_min, self.r_max = np.inf, -np.inf
         self.child_q_inv = np.zeros(capacity)  # [N] 1 / (max - min) of Q over each node's children
         self.reward_calls = self.trajectories = 0
-        self.reward_time_s = 0.0
+        self.reward_time_s = self.last_call_s = 0.0
 
     # ------------------------------------------------------------------ simulation (rollouts)
     def rollout_paths(self, paths: np.ndarray) -> np.ndarray:
-        """[B, D] action indices per interval (-1 = completion) -> ([B, T, 4] traj, [B, T] table index)."""
+        """[B, D] action per interval (-1 = completion) -> ([B, T, 4] traj, [B, T] table index)."""
         pa = paths[:, self.step_interval]  # [B, T]
         idx = np.where(pa >= 0, pa, self.completion_index)
         traj = rollout_tan(self.state0, self.accel_table[idx], self.tan_table[idx], self.vehicle,
@@ -131,11 +132,13 @@ class _Search:
     def score(self, traj: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
         r = np.asarray(self.reward_fn(traj), np.float64).reshape(traj.shape[0])
-        self.reward_time_s += time.perf_counter() - t0
+        self.last_call_s = time.perf_counter() - t0
+        self.reward_time_s += self.last_call_s
         self.reward_calls += 1
         self.trajectories += traj.shape[0]
         if not np.all(np.isfinite(r)):
-            raise ValueError(f"MCTS reward_fn returned {np.sum(~np.isfinite(r))} non-finite rewards")
+            raise ValueError(f"MCTS reward_fn returned {np.sum(~np.isfinite(r))} "
+                             "non-finite rewards")
         if self.log_values:
             r = np.sign(r) * np.log1p(np.abs(r))
         self.r_min, self.r_max = min(self.r_min, float(r.min())), max(self.r_max, float(r.max()))
@@ -273,14 +276,18 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
     st.backup, st.q_normalization = backup, q_normalization
     st.log_values = value_transform == "log"
     st.init_root()
-    tr, sims, batch_s = st.tree, 0, 0.0
+    tr, sims, per_sel_s, call_s = st.tree, 0, 0.0, 0.0
     while sims < limit:  # sequential axis: simulations (in batches of selections)
         now = time.perf_counter()
-        if deadline is not None and now + batch_s > deadline:
-            break
+        todo = min(selections_per_batch, limit - sims)
+        if deadline is not None:  # anytime: shrink the last batches to what still fits
+            left = deadline - now - call_s
+            todo = min(todo, int(left / per_sel_s)) if per_sel_s > 0 else todo
+            if todo < 1 or left <= 0:
+                break
         inv_range = 1.0 / (st.r_max - st.r_min) if st.r_max > st.r_min else 0.0
         paths, leaves = [], []
-        for _ in range(min(selections_per_batch, limit - sims)):
+        for _ in range(todo):
             p = st.select(c_puct, inv_range)
             # virtual visit: count the visit now, keep Q (tr.q is only recomputed at the backup
             # below), so the next selection of this batch sees a smaller exploration bonus only
@@ -301,8 +308,10 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
         if q_normalization == "siblings":
             st.update_child_ranges(np.unique(np.concatenate([p[:-1] for p in paths])))
         sims += len(paths)
+        # conservative cost model of the next batch: fixed part (one reward call) + per selection
         dt = time.perf_counter() - now
-        batch_s = max(dt, 0.5 * (batch_s + dt))  # conservative estimate of the next batch
+        call_s = max(call_s, st.last_call_s)
+        per_sel_s = max(per_sel_s, (dt - st.last_call_s) / len(paths), 1e-6)
     tr.q[0] = tr.init_value[0]
     pv = tr.principal_variation()
     raw = (lambda v: float(np.sign(v) * np.expm1(abs(v)))) if st.log_values else float
