@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import resource
 import statistics
 import subprocess
 import sys
@@ -54,6 +55,8 @@ def main() -> int:
             for p in args.planners.split(",")]
     cfg = RunConfig(duration_s=args.duration)
     results: dict[str, list[float]] = {}
+    cpu_per_sim: dict[str, list[float]] = {}  # worker CPU s per simulation (pool only)
+    loads: list[float] = []
     for rep in range(args.repeats):
         for name in args.configs.split(","):
             workers = {"pool1": 1, "pool2": 2, "ray2": "ray", "serial": 0}[name]
@@ -72,10 +75,15 @@ def main() -> int:
                         ray.shutdown()
                     wall = time.perf_counter() - t0  # includes the cluster start
                 else:
+                    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
                     st = run_jobs(jobs, scenes, store, cfg, workers, progress=False, hard=hard)
                     wall = st["wall_s"]  # includes the pool start
+                    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                    cpu = (ru1.ru_utime + ru1.ru_stime - ru0.ru_utime - ru0.ru_stime)
+                    cpu_per_sim.setdefault(name, []).append(cpu / max(st["done"], 1))
                 if st["errors"]:
                     print(f"warning: {st['errors']} failed simulations in {name}")
+                loads.append(os.getloadavg()[0])
                 rate = 60.0 * st["done"] / wall
                 results.setdefault(name, []).append(rate)
                 print(f"repeat {rep} {name}: {st['done']} sims in {wall:.1f} s = {rate:.1f} sims/min",
@@ -87,10 +95,14 @@ def main() -> int:
              f"Jobs: {len(jobs)} simulations of {args.duration:.0f} s ({len(scenes)} {args.split} "
              f"scenes x planners {args.planners} x agents {args.agents}); wall time includes the "
              "pool / cluster start.", "",
-             "| executor | sims/min (median) | runs |", "|---|---|---|"]
+             f"Load average (1 min) after each config: {min(loads):.1f}-{max(loads):.1f} "
+             "(other jobs share the 2 cores; these runs are niced).", "",
+             "| executor | sims/min (median) | runs | worker CPU s / sim |", "|---|---|---|---|"]
     for name, rates in results.items():
+        c = cpu_per_sim.get(name)
         lines.append(f"| {name} | {statistics.median(rates):.1f} | "
-                     + ", ".join(f"{r:.1f}" for r in rates) + " |")
+                     + ", ".join(f"{r:.1f}" for r in rates)
+                     + (f" | {statistics.median(c):.2f} |" if c else " | - |"))
     text = "\n".join(lines) + "\n"
     print(text)
     if args.md:
