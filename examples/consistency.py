@@ -88,7 +88,14 @@ def make_proposer(kind: str, checkpoint: str | None = None):
             model = DiffusionModel.from_pretrained(checkpoint)
 
             def propose(scene, objs, seed):
-                pred = model.propose(scene, objectives=objs, guidance=True, seed=seed)
+                from diffusearch.objectives import planning_context
+
+                # the guidance context, as the model builds it by default (constant-velocity
+                # stand-in), but with the coarser ESDF of this script
+                guide = planning_context(scene, constant_velocity_prediction(scene),
+                                         esdf_resolution_m=ESDF_RESOLUTION_M)
+                pred = model.propose(scene, objectives=objs, guidance=True, seed=seed,
+                                     context=guide)
                 return complete_prediction(scene, pred)
 
             return propose, "model"
