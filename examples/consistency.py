@@ -170,6 +170,7 @@ def evaluate(scene, prediction, ctx, objs, name, refinement, runtime_s) -> dict:
         "runtime_s": runtime_s,
         "failed": int(bool(refinement.info.get("failed", False))),
         "emergency_brake": int(bool(refinement.info.get("emergency_brake", False))),
+        "status": str(refinement.info.get("status", "")),
     }
 
 
