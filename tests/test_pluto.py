@@ -69,6 +69,18 @@ def test_emergency_brake_when_every_candidate_collides():
     assert np.all(np.diff(out.trajectory[:, 3]) <= 1e-9)
 
 
+def test_a_tight_deadline_evaluates_fewer_candidates():
+    from diffusearch.refiners import get_refiner
+
+    scene, pred, ctx, objs = setup(gap_m=30.0)
+    r = get_refiner("pluto")
+    full = r.refine(pred, ctx, objs, Budget(deadline_s=10.0))
+    assert full.info["num_candidates"] == 25 and not full.info["reduced_candidates"]
+    tight = r.refine(pred, ctx, objs, Budget(deadline_s=1e-3))  # below the measured time
+    assert tight.info["reduced_candidates"] and tight.info["num_candidates"] == 5
+    assert tight.info["lateral_offset_m"] == 0.0
+
+
 def test_missing_scene_is_flagged_and_returns_the_proposal(refiner):
     scene, pred, ctx, objs = setup(gap_m=30.0)
     out = refiner.refine(pred, dataclasses.replace(ctx, scene=None), objs, Budget())

@@ -84,6 +84,7 @@ class PlutoRefiner:
             cfg = dataclasses.replace(cfg, **overrides)
         cfg.validate()
         self.config = cfg
+        self._full_s: float | None = None  # running estimate of a full-set call [s]
 
     def refine(self, prediction: Prediction, context: PlanningContext, objectives,
                budget: Budget = Budget()) -> Refinement:
@@ -93,7 +94,9 @@ class PlutoRefiner:
             prediction: proposal (ego [T, 4]) and the agents' predicted speeds/types.
             context: planning context; ``context.scene`` provides the map for the scorer.
             objectives: the shared ObjectiveSet (only reported in ``info``, not optimised).
-            budget: not used (the candidate set is fixed by the config).
+            budget: ``deadline_s``: when a full call is estimated (running average of the
+                previous ones) to take longer, only the proposal and its speed scalings
+                (no lateral offsets) are evaluated; ``simulations`` is not used.
         Returns:
             Refinement (trajectory [T, 4] = the winning candidate, actions [T, 2]); info has
             ``score`` (winner), ``proposal_score``, ``candidate``, ``lateral_offset_m``,
@@ -108,7 +111,12 @@ class PlutoRefiner:
         try:
             if context.scene is None:
                 raise ValueError("context.scene is None (the rule-based scorer needs the map)")
-            traj, actions, info = self._select(proposal, state0, prediction, context)
+            deadline = None if budget is None else budget.deadline_s
+            reduced = (deadline is not None and self._full_s is not None
+                       and self._full_s > deadline)
+            offsets = (0.0,) if reduced else self.config.lateral_offsets_m
+            traj, actions, info = self._select(proposal, state0, prediction, context, offsets)
+            info["reduced_candidates"] = bool(reduced)
         except Exception as exc:  # noqa: BLE001 -- never raise into the planning loop
             from diffusearch.dynamics import actions_from_trajectory
 
@@ -118,9 +126,12 @@ class PlutoRefiner:
                     "emergency_brake": False}
         _add_objective_info(info, objectives, context, traj)
         info["time_s"] = time.perf_counter() - t0
+        if not info["failed"] and not info.get("reduced_candidates"):
+            f = self._full_s
+            self._full_s = info["time_s"] if f is None else f + 0.3 * (info["time_s"] - f)
         return Refinement(trajectory=traj, actions=actions, info=info)
 
-    def _select(self, proposal, state0, prediction, context):
+    def _select(self, proposal, state0, prediction, context, offsets):
         from diffusearch.dynamics import actions_from_trajectory, rollout
         from diffusearch.metrics.pdm_scorer import score_candidates
         from diffusearch.refiners.base import emergency_brake
@@ -128,8 +139,8 @@ class PlutoRefiner:
 
         cfg = self.config
         # 1. candidates: proposal + lateral offsets x speed scalings
-        plans, offsets, scales = perturb_candidates(state0, proposal, cfg.lateral_offsets_m,
-                                                    cfg.speed_scales, cfg.ramp_s, context.dt_s)
+        plans, offsets, scales = perturb_candidates(state0, proposal, offsets, cfg.speed_scales,
+                                                    cfg.ramp_s, context.dt_s)
         # 2. forward simulation with the LQR tracker + bicycle, one batch
         k, t = plans.shape[:2]
         tracked = track(np.repeat(state0[None], k, axis=0), plans, context.vehicle, steps=t,
