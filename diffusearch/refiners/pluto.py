@@ -18,6 +18,9 @@ As PLUTO (``src/post_processing/trajectory_evaluator.py``) post-processes its le
    (:func:`diffusearch.refiners.base.emergency_brake`) if it still collides with the predicted
    agents within ``brake_horizon_steps``.
 
+``Budget.deadline_s``: when a full call is estimated (running average) to take longer than the
+deadline, only the proposal's speed scalings are evaluated (no lateral offsets).
+
 The scorer needs the map, so ``context.scene`` must be set (``objectives.planning_context`` does);
 without it, or if anything fails, the proposal is returned with ``info["failed"] = True``.
 """
