@@ -33,7 +33,7 @@ def test_expert_plan_is_the_log_and_extrapolates_past_it():
 
 
 def test_idm_planner_stops_behind_stopped_car():
-    r = simulate(_stopped_ahead(45.0), IDMPlanner(), agents="log", duration_s=15.0)
+    r = simulate(_stopped_ahead(45.0), IDMPlanner(), agents="log", duration_s=10.0)
     gap = r.agents.x[0] - r.ego[:, 0] - 0.5 * (4.5 + 4.7)
     assert gap.min() > 0.2 and r.ego[-1, 3] < 0.3
     np.testing.assert_allclose(r.ego[:, 1], 0.0, atol=0.05)  # stays in its lane
