@@ -53,6 +53,7 @@ def main() -> int:
     ap.add_argument("--weights", default=None)
     ap.add_argument("--md", type=Path, default=None, help="write the table into this markdown")
     ap.add_argument("--train-steps", type=int, default=15)
+    ap.add_argument("--train-threads", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(1)
     model = DiffusionModel.from_pretrained(a.weights)
@@ -88,18 +89,20 @@ def main() -> int:
             (loss(e, agent_boxes=boxes).sum()).backward()
 
         rows["objective cost + gradient (one call)"] = _median(one_grad, a.repeats)
-        rows["planning_context (ESDF cached)"] = _median(
-            lambda: ob.planning_context(scene, model.propose(scene, guidance=False)), 5) - \
-            rows["**unguided propose, 10 steps**"]
+        pred0 = model.propose(scene, guidance=False)
+        rows["planning_context (ESDF cached; not in the guided figure)"] = _median(
+            lambda: ob.planning_context(scene, pred0), 5)
         gc = model.guidance
-        rows[f"**guided propose, 10 steps** (context given; {gc.iterations} grad steps per "
-             f"denoising step in t<={gc.t_max})"] = _median(
+        n_g = sum(1 for t in model.schedule.timesteps(model.sampler.steps).tolist()[:-1]
+                  if gc.active(t))
+        rows[f"**guided propose, 10 steps** (context given; {gc.iterations} gradient + line "
+             f"search per step on {n_g} of the steps)"] = _median(
             lambda: model.propose(scene, guidance=True, context=ctx), a.repeats)
     except Exception as e:  # noqa: BLE001 - report, keep the rest
         guided_ok = False
         print(f"guided timing skipped: {type(e).__name__}: {e}")
-    # training throughput (batch 64, 2 threads as in training)
-    torch.set_num_threads(2)
+    # training throughput (batch 64, 1 thread as in the shipped run)
+    torch.set_num_threads(a.train_threads)
     scenes = [scene] * 64
     arr = md.featurize_all(scenes)
     gen = torch.Generator().manual_seed(0)
@@ -115,7 +118,7 @@ def main() -> int:
 
     ms = _median(train_step, a.train_steps)
     net.eval()
-    rows["training step, batch 64, 2 threads"] = ms
+    rows[f"training step, batch 64, {a.train_threads} thread(s)"] = ms
     thr = 64 / (ms / 1e3)
     date = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     try:
@@ -123,12 +126,14 @@ def main() -> int:
                              text=True, check=False).stdout.strip()
     except OSError:
         rev = "?"
+    load = open("/proc/loadavg").read().split()[0] if Path("/proc/loadavg").is_file() else "?"
     lines = [f"## Speed (`python benchmarks/bench_model.py`), {date}, commit {rev}", "",
              f"2-core KVM Xeon, 24 GB, no GPU; torch {torch.__version__}, 1 thread (eager); "
              f"scene: {what}; {net.num_parameters() / 1e6:.2f} M parameters; medians of "
-             f"{a.repeats} runs.", "", "| stage | median [ms] |", "|---|---|"]
+             f"{a.repeats} runs; load average at the end {load} (the machine is shared: "
+             "contention inflates every figure).", "", "| stage | median [ms] |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in rows.items()]
-    lines += ["", f"Training throughput: **{thr:.0f} samples/s** (batch 64, 2 threads, "
+    lines += ["", f"Training throughput: **{thr:.0f} samples/s** (batch 64, {a.train_threads} thread(s), "
               f"augmentation + forward + backward + AdamW)."]
     if not guided_ok:
         lines.append("Guided timing not measured (objectives unavailable).")

@@ -36,7 +36,7 @@ class GuidanceConfig:
     t_min: float = 0.0
     t_max: float = 0.5
     iterations: int = 1
-    max_step_m: float = 2.0
+    max_step_m: float = 5.0
 
     def __post_init__(self):
         if self.weight < 0 or self.iterations < 0 or self.max_step_m <= 0:

@@ -43,6 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ship", action="store_true",
                    help="copy OUT/best into diffusearch/model/weights with a model card")
     p.add_argument("--ship-only", action="store_true", help="only ship an existing OUT/best")
+    p.add_argument("--ship-temperature", type=float, default=1.0,
+                   help="initial-noise scale stored in the shipped sampler config")
 
 
 def _cached(path: Path, build, rebuild: bool) -> dict:
@@ -121,7 +123,7 @@ LICENCE_NOTE = (
     "that restriction: these weights are for non-commercial research use. The code is Apache-2.0.")
 
 
-def ship(run_dir: Path, dest: Path | None = None) -> Path:
+def ship(run_dir: Path, dest: Path | None = None, temperature: float = 1.0) -> Path:
     """Copy ``run_dir/best`` into the package weights folder and write MODEL_CARD.md from the
     checkpoint's recorded info (no figure is typed by hand)."""
     from diffusearch.model.diffusion import WEIGHTS_DIR
@@ -131,7 +133,8 @@ def ship(run_dir: Path, dest: Path | None = None) -> Path:
     from diffusearch.model.sampler import SamplerConfig
 
     model = DiffusionModel.from_pretrained(run_dir / "best")
-    model.sampler, model.guidance = SamplerConfig(), GuidanceConfig()  # current defaults
+    model.sampler = SamplerConfig(temperature=temperature)  # current defaults
+    model.guidance = GuidanceConfig()
     model.save(dest)
     info = model.info
     hist = json.loads((run_dir / "history.json").read_text()) if (run_dir / "history.json"
@@ -144,7 +147,8 @@ def ship(run_dir: Path, dest: Path | None = None) -> Path:
         "neighbours, 8 s at 10 Hz, ego-centric (x, y, cos h, sin h), DiT with adaLN on diffusion "
         "time, self-attention across agents, cross-attention to agent/lane tokens; VP-SDE, x0 "
         f"prediction; sampled with {model.sampler.solver}, {model.sampler.steps} steps, current "
-        f"states pinned, x0 projected on degree-{model.sampler.smooth_degree} polynomials.", "",
+        f"states pinned, x0 projected on degree-{model.sampler.smooth_degree} polynomials, "
+        f"initial-noise temperature {model.sampler.temperature}.", "",
         "## Architecture", "",
         f"- d_model {c.d_model}, heads {c.heads}, encoder layers {c.encoder_layers}, DiT layers "
         f"{c.dit_layers}; {model.net.num_parameters():,} parameters; file {size_mb:.1f} MB "
@@ -178,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     if args.ship_only:
-        print(f"shipped {ship(args.out)}")
+        print(f"shipped {ship(args.out, temperature=args.ship_temperature)}")
         return 0
 
     torch.set_num_threads(int(args.threads))
@@ -265,5 +269,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"done: {step} steps, {samples} samples ({rate:.0f} samples/s incl. validation), "
           f"best val ego ADE {best:.2f} m, wall {time.time() - t_start:.0f} s -> {out}/best")
     if args.ship:
-        print(f"shipped {ship(out)}")
+        print(f"shipped {ship(out, temperature=args.ship_temperature)}")
     return 0
