@@ -28,7 +28,7 @@ def box_corners_torch(boxes):
     """torch twin of :func:`box_corners` (differentiable)."""
     import torch
 
-    signs = torch.as_tensor(_CORNER_SIGNS, dtype=boxes.dtype, device=boxes.device)
+    signs = torch.tensor(_CORNER_SIGNS.tolist(), dtype=boxes.dtype, device=boxes.device)
     c, s = torch.cos(boxes[..., 2:3]), torch.sin(boxes[..., 2:3])
     lx = signs[:, 0] * boxes[..., 3:4]
     ly = signs[:, 1] * boxes[..., 4:5]
