@@ -6,7 +6,8 @@ followed along its straightest successors), resampled every 0.5 m, smoothed wher
 changes lanes, and extended straight. Along it, the IDM law (``diffusearch.idm.idm_accel``)
 produces the longitudinal profile: leaders are the agents whose current box is on the path
 (within half the ego's width plus half theirs), moving along it at their current speed
-projected on the path; the end of the mapped route lanes is a stop (drone maps are small: driving past their end leaves the drivable area).
+projected on the path; the end of the mapped route lanes is a stop (drone maps are small:
+driving past their end leaves the drivable area).
 """
 
 from __future__ import annotations
@@ -109,7 +110,6 @@ def reference_path(scene: Scene, extend_m: float = 150.0, smooth_m: float = 30.0
 
     ``cache`` (a dict owned by the caller) reuses the path of the same lane chain on the same map.
     """
-    lanes = scene.map.lanes
     chain = _lane_chain(scene)
     key = (id(scene.map), tuple(chain), extend_m, smooth_m)
     if cache is not None and chain and key in cache and cache[key][0] is scene.map:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from diffusearch.sim.agents import AGENT_MODES, make_agents
-from diffusearch.types import HISTORY_STEPS, HORIZON_STEPS, Plan, Rollout, Scene, Tracks
+from diffusearch.types import HISTORY_STEPS, HORIZON_STEPS, Rollout, Scene, Tracks
 
 
 class ScenarioTooShort(ValueError):
