@@ -142,3 +142,22 @@ def test_diffusearch_planner_runs_in_closed_loop():
     b = simulate(busy_scene(), pl, agents="idm", duration_s=0.5, seed=1)
     assert a.ego.shape == (5, 4) and np.all(np.isfinite(a.plans))
     np.testing.assert_array_equal(a.ego, b.ego)  # seeded per step: reproducible
+
+
+def test_real_scene_expert_replay_and_idm_agents(data_dir):
+    """On a recorded val scene: the expert under log agents tracks its log, the ego does not
+    depend on the agent mode, and IDM agents start where they were recorded."""
+    from diffusearch.sim.scenes import benchmark_scenes
+
+    scenes, _ = benchmark_scenes("val", datasets=["exiD"], data_dir=data_dir, max_per_dataset=1)
+    assert scenes, "no exiD val scene"
+    sc = scenes[0]
+    r = simulate(sc, ExpertPlanner(), agents="log")
+    assert r.ego.shape[0] >= 80
+    assert np.hypot(*(r.ego[:, :2] - r.expert[:, :2]).T).max() < 1.5
+    ri = simulate(sc, ExpertPlanner(), agents="idm")
+    np.testing.assert_allclose(ri.ego, r.ego)  # the expert ignores the agents
+    c = sc.current
+    moved = ri.agents.valid[:, 0]
+    np.testing.assert_allclose(ri.agents.x[moved, 0], sc.agents.x[moved, c], atol=0.3)
+    assert ri.info["idm_agents"] >= 1
