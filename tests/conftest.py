@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", "1000000000")
+# small matrix maths (tracker, CasADi) is slower with competing BLAS threads on 2 cores
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 @pytest.fixture(scope="session")
