@@ -2,13 +2,14 @@
 
 import os
 
-import numpy as np
-import pytest
-
-os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", "1000000000")
-# small matrix maths (tracker, CasADi) is slower with competing BLAS threads on 2 cores
+# small matrix maths (tracker, CasADi) is slower with competing BLAS threads on 2 cores;
+# set before numpy is imported (the malloc settings only reach subprocesses: .ci/run exports them)
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", "1000000000")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 
 @pytest.fixture(scope="session")
