@@ -9,6 +9,12 @@ simulation that raises is recorded with its error while the run goes on. At the 
 tables (CLS-NR / CLS-R per dataset, hard split, metric breakdown) are written to
 ``<out>/tables.md``, ``cls.csv`` and ``breakdown.csv``.
 
+With ``--referee`` (default) every rollout is also checked by commonroad-drivability-checker
+(:func:`diffusearch.peers.referee.referee_rollout`): the row gets ``referee`` (first collision /
+off-road step, build and check times) beside ``ours`` (the same facts from our metrics), and
+``referee.md`` / ``referee.csv`` hold the agreement table (:mod:`diffusearch.sim.agreement`).
+Without the ``peers`` extra the referee is skipped with a one-line note.
+
 Example::
 
     diffusearch benchmark --planners expert,idm,pdm_closed --agents log,idm --split val \
@@ -54,6 +60,7 @@ class RunConfig:
     duration_s: float = 15.0
     min_duration_s: float = 8.0
     rollout_dir: str | None = None  # save every rollout here (npz + json) if set
+    referee: bool = False  # check every rollout with commonroad-drivability-checker
 
 
 # ----------------------------------------------------------------------------- one simulation
@@ -108,12 +115,19 @@ def _run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
     try:
         if job.planner not in _PLANNERS:
             _PLANNERS[job.planner] = make_planner(job.planner)
-        from diffusearch.metrics import run_metrics
+        from diffusearch.metrics import evaluate
 
         ro = simulate(scene, _PLANNERS[job.planner], agents=job.agents,
                       duration_s=cfg.duration_s, seed=job.seed,
                       min_duration_s=cfg.min_duration_s, planner_name=job.planner)
-        m = run_metrics(ro)
+        rep = evaluate(ro)
+        m = rep.scores
+        row["ours"] = _our_facts(rep)
+        if cfg.referee:
+            try:
+                row["referee"] = _referee(ro)
+            except Exception as e:  # noqa: BLE001 - the referee's failure is not the planner's
+                row["referee_error"] = f"{type(e).__name__}: {e}"
         row["metrics"] = {k: _finite(float(v)) for k, v in m.items()}
         row["score"] = _finite(float(m["score"])) if "score" in m else None
         if row["score"] is None:
@@ -132,6 +146,34 @@ def _run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
         row["traceback"] = traceback.format_exc(limit=8)
     row["runtime_s"] = time.perf_counter() - t0
     return row
+
+
+def _our_facts(rep) -> dict:
+    """What our metrics say about collisions and the drivable area (for the referee table)."""
+    d, s = rep.details, rep.scores
+    fault = d.get("at_fault_steps") or []
+    return {"first_collision_step": d.get("first_collision_step"),
+            "first_at_fault_step": int(min(fault)) if fault else None,
+            "collisions": d.get("collisions", []),
+            "drivable_area_compliance": float(s["drivable_area_compliance"]),
+            "first_dac_violation_step": d.get("first_violation_step"),
+            "max_dac_violation_m": _finite(float(d.get("max_violation_m", 0.0)))}
+
+
+def _referee(ro) -> dict:
+    """commonroad-drivability-checker verdict of one rollout (JSON-able)."""
+    from diffusearch.peers.referee import referee_rollout
+
+    r = referee_rollout(ro)
+    return {"first_collision_step": r.first_collision_step,
+            "first_offroad_step": r.first_offroad_step, "build_s": r.build_s, "check_s": r.check_s}
+
+
+def referee_unavailable() -> str | None:
+    """One line naming the missing extra, or None when the referee can run."""
+    from diffusearch.peers import missing_extra
+
+    return missing_extra("commonroad_dc")
 
 
 def _pool_job(job: Job, cfg: RunConfig) -> dict:
@@ -267,11 +309,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save-rollouts", action="store_true", help="write every rollout (npz+json)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--referee", action=argparse.BooleanOptionalAction, default=True,
+                   help="check every rollout with commonroad-drivability-checker (peers extra)")
 
 
 def run(args: argparse.Namespace) -> int:
     from diffusearch.sim import planners as reg
-    from diffusearch.sim import tables
+    from diffusearch.sim import agreement, tables
     from diffusearch.sim.scenes import DATASETS, benchmark_scenes, hard_reason
 
     out = Path(args.out)
@@ -296,7 +340,11 @@ def run(args: argparse.Namespace) -> int:
     jobs = [Job(p, m, i, s.name, args.seed) for i, s in enumerate(scenes) for m in modes
             for p in rows_names]  # scene-major: the ETA sees every planner early
     workers = "ray" if args.workers == "ray" else int(args.workers)
-    cfg = RunConfig(duration_s=args.duration,
+    referee = bool(args.referee)
+    if referee and (why := referee_unavailable()):
+        print(f"referee off: {why}")
+        referee = False
+    cfg = RunConfig(duration_s=args.duration, referee=referee,
                     rollout_dir=str(out / "rollouts") if args.save_rollouts else None)
     store = ResultStore(store_path)
     stats = run_jobs(jobs, scenes, store, cfg, workers, args.ray_address,
@@ -305,7 +353,11 @@ def run(args: argparse.Namespace) -> int:
     rows = [r for r in store.latest() if r["key"] in keys]
     ds = list(datasets or {"synthetic": ["synthetic"], "val-hard": ["SinD", "exiD"]}.get(
         args.split, DATASETS))
-    for name, text in tables.report(rows, ds).items():
+    texts = tables.report(rows, ds)
+    if agreement.refereed(rows):
+        texts.update(agreement.report(rows))
+        texts["tables.md"] += "\n" + texts["referee.md"]
+    for name, text in texts.items():
         (out / name).write_text(text)
     stats.update(workers=str(args.workers), scenes=len(scenes), jobs=len(jobs),
                  hard=sum(h is not None for h in hard))

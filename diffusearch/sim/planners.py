@@ -1,7 +1,8 @@
 """Registry of the benchmark's planner rows: ``make_planner(name)``.
 
 Baselines: "expert", "idm", "pdm_closed"; "cv_mcts" is D's Planner with a constant-velocity
-proposal refined by MCTS (no model needed). DiffuSearch rows (paper tables 3 and 4) are built
+proposal refined by MCTS (no model needed). Third-party peers (the ``peers`` extra):
+"reactive_planner" (commonroad-reactive-planner, :mod:`diffusearch.peers.reactive`). DiffuSearch rows (paper tables 3 and 4) are built
 from D's :class:`diffusearch.planner.Planner` with E's model:
 
 ===================== ========== =========
@@ -22,6 +23,7 @@ from __future__ import annotations
 from typing import Callable
 
 BASELINES = ("expert", "idm", "pdm_closed", "cv_mcts")
+PEERS = ("reactive_planner",)
 DIFFUSEARCH_ROWS = ("diffusion_only", "diffusion_guidance", "diffusion_mcts", "diffusearch")
 _ABLATION_PREFIX = "diffusearch_no_"
 
@@ -57,8 +59,23 @@ def _cv_mcts():
     return Planner(refiner="mcts", guidance=False, proposal="constant_velocity")
 
 
+def _reactive():
+    """commonroad-reactive-planner (needs commonroad_rp, commonroad_dc, commonroad_clcs)."""
+    try:
+        from diffusearch.peers.reactive import ReactivePlannerPeer
+
+        import commonroad_clcs  # noqa: F401 - imported lazily by the peer; fail here, in one line
+        import commonroad_dc  # noqa: F401
+        import commonroad_rp  # noqa: F401
+    except ImportError as e:
+        from diffusearch.peers import PEERS_EXTRA_HINT
+
+        raise PlannerUnavailable(f"{e.name or e} is not installed ({PEERS_EXTRA_HINT})") from None
+    return ReactivePlannerPeer()
+
+
 _REGISTRY: dict[str, Callable[[], object]] = {"expert": _expert, "idm": _idm, "pdm_closed": _pdm,
-                                              "cv_mcts": _cv_mcts}
+                                              "cv_mcts": _cv_mcts, "reactive_planner": _reactive}
 
 
 def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = ()):
@@ -84,7 +101,7 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = ()):
 
 def names(include_ablations: bool = True) -> tuple[str, ...]:
     """Every row name (ablations only if the objective registry is importable)."""
-    out = list(BASELINES) + list(DIFFUSEARCH_ROWS)
+    out = list(BASELINES) + list(PEERS) + list(DIFFUSEARCH_ROWS)
     if include_ablations:
         try:
             from diffusearch.objectives import ObjectiveSet
