@@ -166,7 +166,8 @@ class CasadiRefiner:
             prediction: the proposal (ego [T, 4]; agents are taken from ``context``).
             context: planning context (agent boxes [M, T, 5], ESDF, route, ...).
             objectives: the ObjectiveSet whose CasADi terms make the cost.
-            budget: ``deadline_s`` caps IPOPT's wall time; ``simulations`` is not used.
+            budget: ``deadline_s`` stops IPOPT early (iteration callback); ``simulations``
+                is not used.
         Returns:
             Refinement with trajectory [T, 4], actions [T, 2] and info keys ``reward``,
             ``breakdown``, ``time_s``, ``failed``, ``message``, ``status``, ``iterations``,
@@ -202,7 +203,11 @@ class CasadiRefiner:
             return _fallback(proposal, state0, vehicle, scorer, t_start,
                              f"CasadiRefiner failed before/while solving: {exc!r}")
         t_finish = time.perf_counter()
-        out = _finish(result, proposal, state0, vehicle, scorer, t_start, self.config)
+        try:
+            out = _finish(result, proposal, state0, vehicle, scorer, t_start, self.config)
+        except Exception as exc:  # noqa: BLE001
+            return _fallback(proposal, state0, vehicle, None, t_start,
+                             f"CasadiRefiner failed after solving ({result.status}): {exc!r}")
         self._finish_s.update(time.perf_counter() - t_finish)
         return out
 
