@@ -206,7 +206,7 @@ class CasadiRefiner:
         try:
             out = _finish(result, proposal, state0, vehicle, scorer, t_start, self.config)
         except Exception as exc:  # noqa: BLE001
-            return _fallback(proposal, state0, vehicle, None, t_start,
+            return _fallback(proposal, state0, vehicle, scorer, t_start,
                              f"CasadiRefiner failed after solving ({result.status}): {exc!r}")
         self._finish_s.update(time.perf_counter() - t_finish)
         return out
