@@ -161,19 +161,81 @@ def esdf_grid(drivable_area, center_xy: np.ndarray, size_m: float, resolution_m:
 
     Returns an :class:`~diffusearch.types.EsdfGrid` of ``ceil(size/res) + 1`` points a side.
     """
-    import shapely
-
     from diffusearch.types import EsdfGrid
 
     n = int(np.ceil(size_m / resolution_m)) + 1
     origin = np.asarray(center_xy, np.float64) - 0.5 * (n - 1) * resolution_m
-    xs = origin[0] + resolution_m * np.arange(n)
-    ys = origin[1] + resolution_m * np.arange(n)
-    gx, gy = np.meshgrid(xs, ys)
+    values = signed_distance_grid(drivable_area, origin, (n, n), resolution_m)
+    return EsdfGrid(origin_xy=origin, resolution_m=float(resolution_m), values=values)
+
+
+_ESDF_BLOCK = 16  # grid points per block side in signed_distance_grid
+
+
+def _boundary_segments(area) -> np.ndarray:
+    """Segments ``[S, 2, 2]`` of the boundary of a shapely area (every ring, every part)."""
+    import shapely
+
+    parts = shapely.get_parts(area.boundary)
+    xy, idx = shapely.get_coordinates(parts, return_index=True)
+    same = idx[1:] == idx[:-1]  # consecutive vertices of the same line
+    return np.stack([xy[:-1][same], xy[1:][same]], axis=1)
+
+
+def _point_segment_distance(px: np.ndarray, py: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    """Distance ``[P]`` of points ``[P]`` to the nearest of segments ``[S, 2, 2]``."""
+    ax, ay = seg[:, 0, 0], seg[:, 0, 1]
+    dx, dy = seg[:, 1, 0] - ax, seg[:, 1, 1] - ay
+    ll = dx * dx + dy * dy
+    inv = np.where(ll > 0, 1.0 / np.where(ll > 0, ll, 1.0), 0.0)
+    rx, ry = px[:, None] - ax, py[:, None] - ay  # [P, S]
+    t = np.clip((rx * dx + ry * dy) * inv, 0.0, 1.0)
+    ex, ey = rx - t * dx, ry - t * dy
+    return np.sqrt((ex * ex + ey * ey).min(axis=1))
+
+
+def signed_distance_grid(drivable_area, origin_xy: np.ndarray, shape: tuple[int, int],
+                         resolution_m: float) -> np.ndarray:
+    """Exact signed distance ``[H, W]`` float32 (negative inside) to the boundary of a shapely
+    area at ``origin + res * (j, i)``.
+
+    Same values as ``shapely.distance(area.boundary, points)`` (to float rounding), but each
+    block of ``_ESDF_BLOCK``^2 points is measured (numpy) only against the boundary segments
+    that can hold a block point's nearest boundary point: with ``d_c`` the distance of the
+    block centre and ``r`` its half diagonal, that point lies within ``d_c + 2 r`` of the
+    centre (triangle inequality), so segments whose bounding box misses that square are
+    skipped. ~10-50x faster than one shapely distance per point on a long boundary.
+    """
+    import shapely
+
+    h, w = int(shape[0]), int(shape[1])
+    o = np.asarray(origin_xy, np.float64)
+    res = float(resolution_m)
+    xs = o[0] + res * np.arange(w)
+    ys = o[1] + res * np.arange(h)
     boundary = drivable_area.boundary
     shapely.prepare(boundary)
     shapely.prepare(drivable_area)
-    d = shapely.distance(boundary, shapely.points(gx.ravel(), gy.ravel())).reshape(n, n)
+    seg = _boundary_segments(drivable_area)
+    smin, smax = seg.min(axis=1), seg.max(axis=1)  # [S, 2] segment bounding boxes
+    k = _ESDF_BLOCK
+    bi, bj = np.arange(0, h, k), np.arange(0, w, k)  # block starts (rows, cols)
+    i1, j1 = np.minimum(bi + k, h) - 1, np.minimum(bj + k, w) - 1
+    cy, cx = 0.5 * (ys[bi] + ys[i1]), 0.5 * (xs[bj] + xs[j1])  # block centres
+    ry, rx = 0.5 * (ys[i1] - ys[bi]), 0.5 * (xs[j1] - xs[bj])
+    cxx, cyy = np.meshgrid(cx, cy)  # [nbi, nbj]
+    r = np.hypot(*np.meshgrid(rx, ry))
+    dc = shapely.distance(boundary, shapely.points(cxx.ravel(), cyy.ravel())).reshape(cxx.shape)
+    half = dc + 2.0 * r + res  # + res: margin against rounding at the box border
+    d = np.empty((h, w), np.float64)
+    for a in range(len(bi)):  # loop over blocks (~15 x 15 for a 120 m grid at 0.25 m)
+        for b in range(len(bj)):
+            c, hb = np.array([cxx[a, b], cyy[a, b]]), half[a, b]
+            near = np.all((smax >= c - hb) & (smin <= c + hb), axis=1)
+            s = seg[near] if near.any() else seg
+            px, py = np.meshgrid(xs[bj[b]:j1[b] + 1], ys[bi[a]:i1[a] + 1])
+            d[bi[a]:i1[a] + 1, bj[b]:j1[b] + 1] = _point_segment_distance(
+                px.ravel(), py.ravel(), s).reshape(px.shape)
+    gx, gy = np.meshgrid(xs, ys)
     inside = shapely.contains_xy(drivable_area, gx, gy)
-    return EsdfGrid(origin_xy=origin, resolution_m=float(resolution_m),
-                    values=np.where(inside, -d, d).astype(np.float32))
+    return np.where(inside, -d, d).astype(np.float32)

@@ -278,8 +278,37 @@ class Map:
         c = np.round(np.asarray(center_xy, dtype=np.float64) / (size_m / 4)) * (size_m / 4)
         key = ("esdf", float(c[0]), float(c[1]), float(size_m), float(resolution_m))
         if key not in self._cache:
-            self._cache[key] = esdf_grid(self.drivable_area, c, size_m, resolution_m)
+            grid = self._esdf_from_tiles(c, float(size_m), float(resolution_m))
+            self._cache[key] = (grid if grid is not None
+                                else esdf_grid(self.drivable_area, c, size_m, resolution_m))
         return self._cache[key]
+
+    def _esdf_from_tiles(self, c: np.ndarray, size_m: float, resolution_m: float):
+        """The snapped grid around ``c`` assembled from 4 x 4 cached tiles of side ``size/4``
+        (a moving ego's next grid shares 12 of them), or None when ``size/4`` is not a whole
+        number of cells. Tiles are exact grids of their own (``geometry.signed_distance_grid``)
+        sharing border rows, so the result equals ``esdf_grid`` at ``c``."""
+        from diffusearch.geometry import signed_distance_grid
+
+        step = size_m / 4
+        m = int(round(step / resolution_m))
+        if m < 1 or abs(m * resolution_m - step) > 1e-9 * step or \
+                int(np.ceil(size_m / resolution_m)) != 4 * m:
+            return None
+        n = 4 * m + 1
+        t0 = np.round(c / step).astype(np.int64) - 2  # tile index of the grid's origin (x, y)
+        values = np.empty((n, n), np.float32)
+        for a in range(4):  # rows (y)
+            for b in range(4):  # columns (x)
+                ix, iy = int(t0[0]) + b, int(t0[1]) + a
+                key = ("esdf_tile", ix, iy, step, resolution_m)
+                if key not in self._cache:
+                    self._cache[key] = signed_distance_grid(
+                        self.drivable_area, np.array([ix * step, iy * step]), (m + 1, m + 1),
+                        resolution_m)
+                values[a * m:(a + 1) * m + 1, b * m:(b + 1) * m + 1] = self._cache[key]
+        origin = c - 0.5 * (n - 1) * resolution_m
+        return EsdfGrid(origin_xy=origin, resolution_m=resolution_m, values=values)
 
     def lane_polygons(self) -> dict[int, Any]:
         """Cached {lane id: shapely Polygon}."""

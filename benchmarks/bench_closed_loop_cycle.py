@@ -1,0 +1,129 @@
+"""Planning-cycle time inside the closed loop: median (and p90, max) per-step ``plan`` time of a
+benchmark row over short ``diffusearch.sim.simulate`` runs on synthetic and real scenes.
+
+The first step of every scenario is reported separately ("first"): it pays the per-map work
+(ESDF grid, lane STRtree) and, once per process, the imports and any compile.
+
+    MALLOC_MMAP_THRESHOLD_=1000000000 MALLOC_TRIM_THRESHOLD_=1000000000 \
+    MALLOC_TOP_PAD_=100000000 nice python benchmarks/bench_closed_loop_cycle.py \
+        --planners cv_mcts --duration 3 --synthetic 2 --real 2 --md out/cycle.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
+
+
+def _machine() -> str:
+    try:
+        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo")
+                     if line.startswith("model name"))
+    except (OSError, StopIteration):
+        model = platform.processor() or "?"
+    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    return f"{os.cpu_count()} CPU ({model}), {mem:.0f} GB, no GPU"
+
+
+def _scenes(n_syn: int, n_real: int, duration: float):
+    from diffusearch.sim.simulator import sim_steps
+
+    out = []
+    if n_syn:
+        from diffusearch.synthetic import make_scenario
+
+        kinds = ("cut_in", "lead_brake", "stopped_vehicle", "free_road", "merge_gap", "curve")
+        out += [("synthetic", make_scenario(k, seed=0)) for k in kinds[:n_syn]]
+    if n_real:
+        from diffusearch.data import load_scenes
+
+        real = []
+        for s in load_scenes(split="val", max_scenes=4 * n_real):
+            try:
+                sim_steps(s, duration, min(duration, 8.0))
+            except ValueError:
+                continue
+            real.append(("real", s))
+            if len(real) == n_real:
+                break
+        out += real
+    return out
+
+
+def run(planners: list[str], n_syn: int, n_real: int, duration: float, agents: str) -> list[dict]:
+    import torch
+
+    from diffusearch.sim.planners import make_planner
+    from diffusearch.sim.simulator import simulate
+
+    torch.set_num_threads(1)
+    rows = []
+    scenes = _scenes(n_syn, n_real, duration)
+    for name in planners:
+        planner = make_planner(name)
+        for kind in ("synthetic", "real"):
+            rt, first = [], []
+            for k, s in scenes:
+                if k != kind:
+                    continue
+                ro = simulate(s, planner, agents=agents, duration_s=duration,
+                              min_duration_s=min(duration, 8.0), planner_name=name)
+                r = ro.info["planner_runtime_s"]
+                first.append(r[0])
+                rt += r[1:]
+            if not rt:
+                continue
+            a = 1e3 * np.asarray(rt)
+            rows.append(dict(planner=name, data=kind, scenes=len(first), steps=len(a),
+                             median_ms=float(np.median(a)), p90_ms=float(np.percentile(a, 90)),
+                             max_ms=float(a.max()), first_ms=float(1e3 * np.median(first))))
+            print(rows[-1], flush=True)
+    return rows
+
+
+def markdown(rows: list[dict], cmd: str, label: str) -> str:
+    date = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                         text=True).stdout.strip()
+    lines = [f"{label} -- `{cmd}` ({date}, commit {rev}, {_machine()}, "
+             f"load {os.getloadavg()[0]:.1f})", "",
+             "| planner | data | scenes | steps | median ms | p90 ms | max ms | first step ms |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['planner']} | {r['data']} | {r['scenes']} | {r['steps']} | "
+                     f"{r['median_ms']:.0f} | {r['p90_ms']:.0f} | {r['max_ms']:.0f} | "
+                     f"{r['first_ms']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--planners", default="cv_mcts")
+    ap.add_argument("--synthetic", type=int, default=2, help="synthetic scenes")
+    ap.add_argument("--real", type=int, default=2, help="real val scenes")
+    ap.add_argument("--duration", type=float, default=3.0, help="seconds per closed loop")
+    ap.add_argument("--agents", default="log")
+    ap.add_argument("--label", default="")
+    ap.add_argument("--md", default=None, help="append a markdown fragment to this file")
+    args = ap.parse_args()
+    rows = run(args.planners.split(","), args.synthetic, args.real, args.duration, args.agents)
+    md = markdown(rows, "python " + " ".join(sys.argv), args.label)
+    print(md)
+    if args.md:
+        Path(args.md).parent.mkdir(parents=True, exist_ok=True)
+        with open(args.md, "a") as f:
+            f.write(md + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
