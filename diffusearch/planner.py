@@ -62,6 +62,9 @@ class Planner:
         max_offroad_m: largest distance of the current ego position from the drivable area.
         sampling_steps: diffusion solver steps.
         esdf_resolution_m: grid spacing of the drivable-area ESDF in the context [m].
+        num_threads: torch intra-op threads during ``plan`` (restored afterwards; None leaves
+            the caller's). 1 by default: the cycle is batch-1 / small-batch work, where two
+            threads stalled it 30-100x on the shared 2-core machine (docs/MCTS.md).
     """
 
     def __init__(self, refiner: str | Refiner = "mcts", objectives=None, guidance: bool = True,
@@ -69,7 +72,7 @@ class Planner:
                  refiner_config: dict | None = None, guidance_objectives=None, seed: int = 0, *,
                  model=None, emergency_horizon_s: float = 3.0, emergency_decel_mps2: float = 6.0,
                  max_offroad_m: float = 5.0, sampling_steps: int = 10,
-                 esdf_resolution_m: float = 0.25):
+                 esdf_resolution_m: float = 0.25, num_threads: int | None = 1):
         if not (callable(proposal) or proposal in ("model", *_SCRIPTED)):
             raise ValueError(f"Planner.proposal: {proposal!r}; expected 'model', "
                              f"{', '.join(map(repr, _SCRIPTED))} or a callable scene -> Prediction")
@@ -84,6 +87,7 @@ class Planner:
         self.emergency_horizon_s = emergency_horizon_s
         self.emergency_decel_mps2 = emergency_decel_mps2
         self.max_offroad_m, self.esdf_resolution_m = max_offroad_m, esdf_resolution_m
+        self.num_threads = num_threads
         self.refiner = self._make_refiner(refiner, dict(refiner_config or {}), seed)
 
     @classmethod
@@ -103,6 +107,12 @@ class Planner:
     # ------------------------------------------------------------------ the planning cycle
     def plan(self, scene: Scene) -> Plan:
         """One planning cycle (see the module docstring for errors on bad input)."""
+        from diffusearch import objectives as obj
+
+        with obj.torch_threads(self.num_threads):
+            return self._plan(scene)
+
+    def _plan(self, scene: Scene) -> Plan:
         from diffusearch import objectives as obj
 
         clock = _Clock()

@@ -23,7 +23,7 @@ from diffusearch.objectives.context import (DEFAULT_SPEED_LIMIT_MPS, TorchContex
                                             planning_context, torch_context)
 from diffusearch.objectives.casadi_context import CasadiContext, casadi_context
 from diffusearch.objectives.compile import (breakdown, casadi_breakdown, casadi_cost,
-                                            guidance_loss, mcts_reward)
+                                            guidance_loss, mcts_reward, torch_threads)
 
 # the paper's four terms register on import (order = registration order)
 from diffusearch.objectives.collision import CollisionParams  # noqa: E402
@@ -36,6 +36,7 @@ __all__ = [
     "ObjectiveSet", "ObjectiveSpec", "get", "names", "objective", "register", "unregister",
     "DEFAULT_SPEED_LIMIT_MPS", "TorchContext", "planning_context", "torch_context",
     "CasadiContext", "casadi_context", "breakdown", "casadi_breakdown", "casadi_cost",
-    "guidance_loss", "mcts_reward", "CollisionParams", "DrivableParams", "ProgressParams",
+    "guidance_loss", "mcts_reward", "torch_threads", "CollisionParams", "DrivableParams",
+    "ProgressParams",
     "ComfortParams",
 ]

@@ -14,6 +14,7 @@ drift apart; the CasADi twins are covered by the contract suite (tests/contracts
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import threading
@@ -34,6 +35,28 @@ log = logging.getLogger(__name__)
 # the 2-core machine) once. DIFFUSEARCH_COMPILE=0/1 forces it off/on.
 COMPILE_AFTER_TRAJECTORIES = 20_000
 COMPILE_MIN_BATCH = 256
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None = 1):
+    """Run the block with ``n`` torch intra-op threads (None: leave them), then restore.
+
+    The planning cycle's tensors are small (batch 1 to a few hundred trajectories), where
+    more than one thread only adds synchronisation: on the shared 2-core machine 2 threads
+    made one MCTS refinement 3.5-10 s instead of ~0.1 s (OpenMP workers spinning against
+    other processes; docs/MCTS.md "Closed-loop cycle"). Switching costs < 1 us.
+    """
+    import torch
+
+    old = torch.get_num_threads()
+    if n is None or n == old:
+        yield
+        return
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def _check_input(objs: ObjectiveSet, ego, stage: str):
@@ -170,7 +193,7 @@ def _compiled_terms(key: tuple, items: tuple):
 
 
 def mcts_reward(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, *,
-                compile: bool | None = None) -> Callable:
+                compile: bool | None = None, num_threads: int | None = 1) -> Callable:
     """Fast batched reward of the search: ``fn(ego [B, T, 4] numpy|torch) -> [B] numpy <= 0``.
 
     Reward = ``-sum_k w_k O_k`` (the one place where the sign flips). Evaluated under
@@ -178,7 +201,8 @@ def mcts_reward(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, *,
     ``torch.compile`` on/off; None (default) compiles once this set has scored
     :data:`COMPILE_AFTER_TRAJECTORIES` trajectories in calls of >= :data:`COMPILE_MIN_BATCH`
     (env ``DIFFUSEARCH_COMPILE`` overrides); smaller batches always run eager. A failing compile
-    logs a warning and falls back to eager.
+    logs a warning and falls back to eager. ``num_threads``: torch threads while scoring
+    (:func:`torch_threads`; None leaves the caller's setting).
     """
     import torch
 
@@ -190,7 +214,7 @@ def mcts_reward(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, *,
     def reward(ego) -> np.ndarray:
         # no_grad rather than inference_mode: dynamo's guards on numpy constants converted inside
         # geometry (torch.as_tensor(_CORNER_SIGNS)) fail under inference_mode (torch 2.13)
-        with torch.no_grad():
+        with torch.no_grad(), torch_threads(num_threads):
             e = _check_input(objs, torch.as_tensor(ego), "mcts_reward")
             local = _to_local(e, tctx)
             fn = None
