@@ -59,13 +59,16 @@ def _scenes(n_syn: int, n_real: int, duration: float):
     return out
 
 
-def run(planners: list[str], n_syn: int, n_real: int, duration: float, agents: str) -> list[dict]:
+def run(planners: list[str], n_syn: int, n_real: int, duration: float, agents: str,
+        torch_threads: int = 0) -> list[dict]:
     import torch
 
     from diffusearch.sim.planners import make_planner
     from diffusearch.sim.simulator import simulate
 
-    torch.set_num_threads(1)
+    if torch_threads > 0:  # 0: torch's default (what a plain caller of simulate gets)
+        torch.set_num_threads(torch_threads)
+    print(f"torch threads in the caller: {torch.get_num_threads()}", flush=True)
     rows = []
     scenes = _scenes(n_syn, n_real, duration)
     for name in planners:
@@ -90,12 +93,18 @@ def run(planners: list[str], n_syn: int, n_real: int, duration: float, agents: s
     return rows
 
 
+def _threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
 def markdown(rows: list[dict], cmd: str, label: str) -> str:
     date = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                          text=True).stdout.strip()
     lines = [f"{label} -- `{cmd}` ({date}, commit {rev}, {_machine()}, "
-             f"load {os.getloadavg()[0]:.1f})", "",
+             f"load {os.getloadavg()[0]:.1f}, caller's torch threads {_threads()})", "",
              "| planner | data | scenes | steps | median ms | p90 ms | max ms | first step ms |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -112,10 +121,13 @@ def main() -> int:
     ap.add_argument("--real", type=int, default=2, help="real val scenes")
     ap.add_argument("--duration", type=float, default=3.0, help="seconds per closed loop")
     ap.add_argument("--agents", default="log")
+    ap.add_argument("--torch-threads", type=int, default=0,
+                    help="set torch threads in the caller first (0: leave torch's default)")
     ap.add_argument("--label", default="")
     ap.add_argument("--md", default=None, help="append a markdown fragment to this file")
     args = ap.parse_args()
-    rows = run(args.planners.split(","), args.synthetic, args.real, args.duration, args.agents)
+    rows = run(args.planners.split(","), args.synthetic, args.real, args.duration, args.agents,
+               args.torch_threads)
     md = markdown(rows, "python " + " ".join(sys.argv), args.label)
     print(md)
     if args.md:

@@ -46,3 +46,18 @@ def test_grid_nodes_are_exact_and_grid_is_cached():
     np.testing.assert_allclose(g.lookup(nodes), _exact(m.drivable_area, nodes), atol=1e-5)
     # a 2-lane road spans y in [-1.75, 5.25]: y = 1.5 is 3.25 m inside, y = 6.25 is 1 m outside
     np.testing.assert_allclose(g.lookup(np.array([[50.0, 1.5], [50.0, 6.25]])), [-3.25, 1.0], atol=1e-5)
+
+
+@pytest.mark.parametrize("size,res", [(40.0, 0.5), (30.0, 0.4)])  # tiled / direct (7.5/0.4)
+def test_grid_is_exact_after_the_ego_moves(size, res):
+    """Map.esdf reuses cached tiles for a shifted centre; every node stays the exact distance."""
+    m = curve_road(2, 60.0, 1.4).map
+    for cx in (150.0, 150.0 + size / 4, 150.0 + size / 2):  # snapped centres one step apart
+        g = m.esdf(np.array([cx, 25.0]), size_m=size, resolution_m=res)
+        h, w = g.values.shape
+        assert h == w == int(np.ceil(size / res)) + 1
+        jj, ii = np.meshgrid(np.arange(w), np.arange(h))
+        nodes = np.c_[g.origin_xy[0] + jj.ravel() * res, g.origin_xy[1] + ii.ravel() * res]
+        np.testing.assert_allclose(g.values.ravel(), _exact(m.drivable_area, nodes), atol=1e-5)
+    tiles = [k for k in m._cache if k[0] == "esdf_tile"]
+    assert len(tiles) == (4 * 6 if size / 4 / res == round(size / 4 / res) else 0)

@@ -146,3 +146,22 @@ def test_model_proposal(free_road):
     plan = planner.plan(free_road)
     assert plan.prediction.source and np.all(np.isfinite(plan.refined))
     assert plan.info["timings_s"]["proposal"] > 0
+
+
+def test_plan_runs_on_one_torch_thread_and_restores_the_callers(free_road):
+    """Two intra-op threads stalled the cycle 30-100x on the 2-core machine (docs/MCTS.md)."""
+    import torch
+
+    from diffusearch.proposals import constant_velocity_prediction
+
+    seen = []
+
+    def proposal(scene):
+        seen.append(torch.get_num_threads())
+        return constant_velocity_prediction(scene)
+
+    torch.set_num_threads(2)  # the fixture restores the original afterwards
+    _planner(proposal=proposal).plan(free_road)
+    assert seen == [1] and torch.get_num_threads() == 2
+    _planner(proposal=proposal, num_threads=None).plan(free_road)
+    assert seen == [1, 2]
