@@ -59,6 +59,21 @@ def _scenes(n_syn: int, n_real: int, duration: float):
     return out
 
 
+RANDOM_MODEL_ROW = "diffusearch_random_weights"  # timing only: the model untrained
+
+
+def _random_model_planner():
+    """The ``diffusearch`` row (guided model proposal + MCTS) with an untrained model: the same
+    computation per cycle as the shipped checkpoint, for timing before weights exist."""
+    import torch
+
+    from diffusearch.model import DiffusionModel
+    from diffusearch.planner import Planner
+
+    torch.manual_seed(0)
+    return Planner(refiner="mcts", guidance=True, proposal="model", model=DiffusionModel())
+
+
 def run(planners: list[str], n_syn: int, n_real: int, duration: float, agents: str,
         torch_threads: int = 0) -> list[dict]:
     import torch
@@ -72,7 +87,7 @@ def run(planners: list[str], n_syn: int, n_real: int, duration: float, agents: s
     rows = []
     scenes = _scenes(n_syn, n_real, duration)
     for name in planners:
-        planner = make_planner(name)
+        planner = _random_model_planner() if name == RANDOM_MODEL_ROW else make_planner(name)
         for kind in ("synthetic", "real"):
             rt, first = [], []
             for k, s in scenes:
@@ -116,7 +131,8 @@ def markdown(rows: list[dict], cmd: str, label: str) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--planners", default="cv_mcts")
+    ap.add_argument("--planners", default="cv_mcts",
+                    help=f"benchmark rows (sim.planners) or {RANDOM_MODEL_ROW!r}")
     ap.add_argument("--synthetic", type=int, default=2, help="synthetic scenes")
     ap.add_argument("--real", type=int, default=2, help="real val scenes")
     ap.add_argument("--duration", type=float, default=3.0, help="seconds per closed loop")
