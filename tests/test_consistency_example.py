@@ -39,6 +39,8 @@ def test_outputs_exist_and_table_is_printed(result):
     assert (out / "consistency.png").stat().st_size > 10_000
     assert "ΔL2" in stdout and all(f"| {n} |" in stdout for n in REFINERS)
     assert doc["scenes"] == 2 and set(doc["summary"]) == set(REFINERS)
+    shipped = ROOT / "diffusearch" / "model" / "weights" / "diffusion_model.safetensors"
+    assert doc["proposal"] == ("model" if shipped.is_file() else "constant_velocity")
     assert len(rows) == 2 * len(REFINERS)
 
 
