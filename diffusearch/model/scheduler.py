@@ -72,7 +72,7 @@ def step(sched: VPSchedule, x_t: torch.Tensor, x0: torch.Tensor, t: float, s: fl
     tt = torch.tensor([float(t), float(s)], dtype=torch.float64)
     a_t, a_s = (float(v) for v in sched.alpha(tt))
     sg_t, sg_s = (float(v) for v in sched.sigma(tt))
-    ratio = sg_s / sg_t  # e^{-h} * alpha_t / alpha_s ... used via exp_neg_h below
+    ratio = sg_s / sg_t
     exp_neg_h = (sg_s * a_t) / (a_s * sg_t)
     d = x0
     h = _lam(sched, s) - _lam(sched, t)

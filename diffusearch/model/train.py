@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     p.add_argument("--max-real", type=int, default=None, help="cap on real train scenes")
     p.add_argument("--max-val", type=int, default=600, help="cap on real val scenes")
-    p.add_argument("--synthetic", type=int, default=400, help="synthetic train scenes")
+    p.add_argument("--synthetic", type=int, default=100, help="synthetic train scenes")
     p.add_argument("--val-every-s", type=float, default=180.0)
     p.add_argument("--d-model", type=int, default=128)
     p.add_argument("--dit-layers", type=int, default=4)
