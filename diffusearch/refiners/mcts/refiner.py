@@ -35,6 +35,15 @@ class MCTSConfig:
         prior_sigma_accel_mps2, prior_sigma_steer_rad: std of the Gaussian prior around the grid
             action closest to the proposal's action at each depth.
         selections_per_batch: selections per reward call (virtual visits between them).
+        completion: how a node's trajectory continues after its tree prefix: "track" adds to
+            the proposal's actions the closed-form correction that re-converges to the
+            proposal's executed path and speed profile within ``track_horizon_s``
+            (:mod:`.completion`); "replay" uses the proposal's actions as they are.
+        track_horizon_s: re-convergence window of "track" [s].
+        proposal_smoothing_steps: centred moving-average window [steps] applied to the
+            dead-beat inversion of the proposal (``dynamics.actions_from_trajectory``), whose
+            period-2 oscillation puts cm-level position jitter into the replay and with it a
+            large jerk (comfort) cost the proposal itself does not have; 1 = off.
         backup: value of one simulation: best ("max") or mean child reward of the expanded leaf.
         q_normalization: min-max range of Q in PUCT: all rewards of the tree ("tree") or the
             children of the node being expanded ("siblings").
@@ -58,6 +67,9 @@ class MCTSConfig:
     prior_sigma_accel_mps2: float = 2.0
     prior_sigma_steer_rad: float = _STEER_STEP_RAD
     selections_per_batch: int = 16
+    completion: Literal["track", "path", "replay"] = "track"
+    track_horizon_s: float = 3.0
+    proposal_smoothing_steps: int = 3
     backup: Literal["max", "mean"] = "max"
     q_normalization: Literal["tree", "siblings"] = "siblings"
     value_transform: Literal["log", "none"] = "log"
@@ -70,7 +82,7 @@ class MCTSConfig:
 
     def validate(self) -> None:
         """Raise ValueError naming the option and the reason."""
-        positive = ("action_interval_s", "max_lat_accel_mps2", "c_puct", "prior_sigma_accel_mps2",
+        positive = ("action_interval_s", "track_horizon_s", "max_lat_accel_mps2", "c_puct", "prior_sigma_accel_mps2",
                     "prior_sigma_steer_rad", "emergency_decel_mps2")
         for name in positive:
             v = getattr(self, name)
@@ -89,6 +101,12 @@ class MCTSConfig:
         if self.value_transform not in ("log", "none"):
             raise ValueError(f"MCTSConfig.value_transform must be 'log' or 'none', "
                              f"got {self.value_transform!r}")
+        if self.proposal_smoothing_steps < 1:
+            raise ValueError(f"MCTSConfig.proposal_smoothing_steps must be >= 1, "
+                             f"got {self.proposal_smoothing_steps}")
+        if self.completion not in ("track", "path", "replay"):
+            raise ValueError(f"MCTSConfig.completion must be 'track', 'path' or 'replay', "
+                             f"got {self.completion!r}")
         if self.backup not in ("max", "mean"):
             raise ValueError(f"MCTSConfig.backup must be 'max' or 'mean', got {self.backup!r}")
         if not self.accel_grid_mps2 or not self.steer_grid_rad:
@@ -134,6 +152,7 @@ class MCTSRefiner:
         state0 = np.asarray(state0, np.float64)
         prop_actions = actions_from_trajectory(state0[None], np.asarray(proposal, np.float64)[None],
                                                vehicle, dt_s)[0]
+        prop_actions = smooth_actions(prop_actions, c.proposal_smoothing_steps)
         deadline = (None if budget.deadline_s is None
                     else t_start + budget.deadline_s - c.deadline_margin_s)
         return search(
@@ -142,7 +161,9 @@ class MCTSRefiner:
             num_simulations=budget.simulations, deadline=deadline, c_puct=c.c_puct,
             prior_sigma=(c.prior_sigma_accel_mps2, c.prior_sigma_steer_rad),
             selections_per_batch=c.selections_per_batch, backup=c.backup,
-            q_normalization=c.q_normalization, value_transform=c.value_transform, vehicle=vehicle,
+            q_normalization=c.q_normalization, value_transform=c.value_transform,
+            completion=c.completion,
+            track_horizon_steps=max(1, int(round(c.track_horizon_s / dt_s))), vehicle=vehicle,
             dt_s=dt_s, seed=c.seed)
 
     def refine(self, prediction: Prediction, context: PlanningContext, objectives,
@@ -150,6 +171,7 @@ class MCTSRefiner:
         """Refine ``prediction.ego`` by MCTS under ``objectives``' MCTS reward within ``budget``.
 
         ``info``: ``reward``, ``proposal_reward`` (bicycle replay of the proposal),
+        ``kept_proposal`` (the search found nothing better: the plan is that replay),
         ``best_reward``, ``breakdown``, ``visits`` (root children), ``simulations``,
         ``trajectories``, ``reward_calls``, ``reward_time_s``, ``search_time_s``, ``time_s``,
         ``depth`` (of the plan's tree prefix), ``emergency_brake``, ``failed``, ``message``.
@@ -169,6 +191,7 @@ class MCTSRefiner:
                 c.emergency_decel_mps2)
         info = {
             "reward": res.reward, "proposal_reward": res.proposal_reward,
+            "kept_proposal": res.kept_proposal,
             "best_reward": res.best_reward, "visits": res.root_visits.copy(),
             "simulations": res.simulations, "trajectories": res.trajectories,
             "reward_calls": res.reward_calls, "reward_time_s": res.reward_time_s,
@@ -180,6 +203,17 @@ class MCTSRefiner:
             info["reward"] = float(reward_fn(traj[None])[0])
         info["time_s"] = time.perf_counter() - t0
         return Refinement(trajectory=traj, actions=acts, info=info)
+
+
+def smooth_actions(actions: np.ndarray, window: int) -> np.ndarray:
+    """Centred moving average of ``actions`` [T, 2] over ``window`` steps (edges repeated)."""
+    if window <= 1:
+        return actions
+    lo = window // 2
+    pad = np.concatenate([np.repeat(actions[:1], lo, 0), actions,
+                          np.repeat(actions[-1:], window - 1 - lo, 0)])
+    c = np.concatenate([np.zeros((1, actions.shape[1])), np.cumsum(pad, 0)])
+    return (c[window:] - c[:-window]) / window
 
 
 def _check_inputs(prediction: Prediction, context: PlanningContext) -> None:

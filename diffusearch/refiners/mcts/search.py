@@ -7,9 +7,14 @@ selections are collected per reward call with virtual visits (``selections_per_b
 children of all their leaves are scored as ONE batch.
 
 Completion (how every evaluated trajectory covers the full horizon): a node at depth ``d`` fixes
-the actions of intervals ``0..d-1``; every later step ``k`` replays the proposal's own action
-``proposal_actions[k]`` (the bicycle-model inversion of the proposal) from wherever the tree's
-prefix has left the ego. With an empty prefix this reproduces the proposal.
+the actions of intervals ``0..d-1``; every later step ``k`` gets the proposal's own action
+``proposal_actions[k]`` (the bicycle-model inversion of the proposal), as is (``completion=
+"replay"``, drifts from wherever the prefix left the ego) or plus the closed-form correction of
+:func:`.completion.track_completion` that re-converges to the proposal's executed trajectory
+(``"track"``). With an empty prefix both reproduce the proposal.
+
+Result: the most-visited path; if its reward is not higher than the proposal's own (the root's
+trajectory), the proposal replay is returned instead (``SearchResult.kept_proposal``).
 
 Details that the paper leaves open (and are documented in docs/MCTS.md):
 * Values: the tree stores ``v = g(R)`` with ``g = sign(R) log(1 + |R|)`` by default
@@ -46,6 +51,7 @@ from diffusearch.refiners.mcts.actions import (
     nearest_action,
     rollout_tan,
 )
+from diffusearch.refiners.mcts.completion import ramp_inverses, track_completion
 from diffusearch.refiners.mcts.tree import Tree
 from diffusearch.types import DT_S, VehicleParams
 
@@ -60,6 +66,8 @@ class SearchResult:
         actions: [T, 2] actions of the plan (tree prefix along the most-visited path + completion).
         trajectory: [T, 4] the bicycle-model trajectory of ``actions`` (steps 1..T).
         reward: reward of ``trajectory``.
+        kept_proposal: True when the search's result was not better than the proposal, so
+            ``actions``/``trajectory`` are the proposal's replay.
         proposal_reward: reward of the pure proposal replay (the root's trajectory).
         best_reward: best reward of any trajectory evaluated.
         principal_variation: [d + 1] node indices root -> plan leaf.
@@ -74,6 +82,7 @@ class SearchResult:
     actions: np.ndarray
     trajectory: np.ndarray
     reward: float
+    kept_proposal: bool
     proposal_reward: float
     best_reward: float
     principal_variation: np.ndarray
@@ -94,7 +103,7 @@ class _Search:
     """State of one search (the tree plus running statistics); used only by :func:`search`."""
 
     def __init__(self, state0, proposal_actions, reward_fn, grid, steps_per_action, capacity,
-                 prior_sigma, vehicle, dt_s, seed):
+                 prior_sigma, vehicle, dt_s, seed, completion="replay", track_horizon_steps=30):
         self.state0 = np.asarray(state0, np.float64)
         self.prop = np.asarray(proposal_actions, np.float64)
         self.reward_fn, self.grid, self.vehicle, self.dt_s = reward_fn, grid, vehicle, dt_s
@@ -109,6 +118,14 @@ class _Search:
         self.steer_table = np.concatenate([grid.steer_rad, prop[:, 1]])
         self.tan_table = np.tan(self.steer_table).astype(np.float32)
         self.completion_index = grid.num_actions + np.arange(t)  # [T]
+        self.completion = completion
+        self.track = completion in ("track", "path")
+        if self.track:  # the proposal as executed from state0, steps 0..T
+            ref = rollout_tan(self.state0, self.accel_table[None, self.completion_index],
+                              self.tan_table[None, self.completion_index], vehicle, dt_s)[0]
+            self.reference = np.concatenate([self.state0[None], ref])
+            self.track_steps = max(1, int(track_horizon_steps))
+            self.inverses = ramp_inverses(min(self.track_steps, t))
         self.sigma = prior_sigma
         # closest discrete action to the proposal's (mean) action in each interval  [D]
         self.centers = nearest_action(grid, interval_actions(self.prop, steps_per_action),
@@ -121,13 +138,23 @@ class _Search:
         self.reward_time_s = self.last_call_s = 0.0
 
     # ------------------------------------------------------------------ simulation (rollouts)
-    def rollout_paths(self, paths: np.ndarray) -> np.ndarray:
-        """[B, D] action per interval (-1 = completion) -> ([B, T, 4] traj, [B, T] table index)."""
+    def rollout_paths(self, paths: np.ndarray):
+        """[B, D] action per interval (-1 = completion) -> [B, T, 4] traj, [B, T] accel and
+        [B, T] tan(steering) (float32)."""
         pa = paths[:, self.step_interval]  # [B, T]
         idx = np.where(pa >= 0, pa, self.completion_index)
-        traj = rollout_tan(self.state0, self.accel_table[idx], self.tan_table[idx], self.vehicle,
-                           self.dt_s)
-        return traj, idx
+        acc, tan = self.accel_table[idx], self.tan_table[idx]
+        traj = rollout_tan(self.state0, acc, tan, self.vehicle, self.dt_s)
+        if self.track:  # second pass: corrected completion from the prefix's end state
+            k0 = (paths >= 0).sum(1) * self.h
+            sel = np.flatnonzero((k0 > 0) & (k0 < pa.shape[1]))
+            if sel.size:
+                acc, tan = acc.copy(), tan.copy()
+                acc[sel], tan[sel] = track_completion(
+                    traj[sel], k0[sel], acc[sel], tan[sel], self.reference, self.inverses,
+                    self.track_steps, self.vehicle, self.dt_s, self.completion == "track")
+                traj[sel] = rollout_tan(self.state0, acc[sel], tan[sel], self.vehicle, self.dt_s)
+        return traj, acc, tan
 
     def score(self, traj: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
@@ -177,7 +204,7 @@ class _Search:
         starts = n0 + np.concatenate([[0], np.cumsum(counts)[:-1]])
         tr.child_start[leaves], tr.child_count[leaves] = starts, counts
         paths = np.concatenate([tr.path[leaves], tr.path[new]]) if evaluate_leaves else tr.path[new]
-        traj, _ = self.rollout_paths(paths)
+        traj, _, _ = self.rollout_paths(paths)
         r = self.score(traj)
         if evaluate_leaves:
             tr.init_value[leaves] = tr.q[leaves] = r[: leaves.shape[0]]
@@ -238,6 +265,7 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
            backup: Literal["max", "mean"] = "max",
            q_normalization: Literal["tree", "siblings"] = "siblings",
            value_transform: Literal["log", "none"] = "log",
+           completion: Literal["replay", "track"] = "replay", track_horizon_steps: int = 30,
            vehicle: VehicleParams = VehicleParams(),
            dt_s: float = DT_S, seed: int = 0) -> SearchResult:
     """Run the MCTS refinement around a proposal.
@@ -259,6 +287,8 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
         q_normalization: min-max normalise Q over all rewards in the tree ("tree") or over
             the children of each node ("siblings").
         value_transform: "log": the tree holds sign(R) log(1 + |R|); "none": R itself.
+        completion: after a node's prefix, "replay" the proposal's actions or "track" (re-
+            converge to the proposal's executed trajectory within ``track_horizon_steps``).
         seed: seeds the tie-break jitter of the priors (the search is deterministic).
     Returns:
         :class:`SearchResult`.
@@ -271,8 +301,11 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
     limit = num_simulations if num_simulations is not None else np.iinfo(np.int64).max
     k = grid.successors.shape[1]
     cap = 1 + k * (1 + (limit if num_simulations is not None else 512))
+    if completion not in ("replay", "track", "path"):
+        raise ValueError(f"MCTS search: completion must be 'replay', 'track' or 'path', "
+                         f"got {completion!r}")
     st = _Search(state0, proposal_actions, reward_fn, grid, steps_per_action, cap, prior_sigma,
-                 vehicle, dt_s, seed)
+                 vehicle, dt_s, seed, completion, track_horizon_steps)
     st.backup, st.q_normalization = backup, q_normalization
     st.log_values = value_transform == "log"
     st.init_root()
@@ -315,10 +348,16 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
     tr.q[0] = tr.init_value[0]
     pv = tr.principal_variation()
     raw = (lambda v: float(np.sign(v) * np.expm1(abs(v)))) if st.log_values else float
-    traj, idx = st.rollout_paths(tr.path[pv[-1]][None])
-    acts = np.stack([st.accel_table[idx[0]].astype(np.float64), st.steer_table[idx[0]]], -1)
+    # never worse than the proposal on its own reward: keep it unless the plan is strictly better
+    kept = not tr.init_value[pv[-1]] > tr.init_value[0]
+    traj, acc, tan = st.rollout_paths(tr.path[0 if kept else pv[-1]][None])
+    acts = np.stack([acc[0].astype(np.float64), np.arctan(tan[0].astype(np.float64))], -1)
+    if not st.track or kept:  # exact steering of the tables (arctan(float32 tan) is not)
+        pa = tr.path[0 if kept else pv[-1]][st.step_interval]
+        acts[:, 1] = st.steer_table[np.where(pa >= 0, pa, st.completion_index)]
     return SearchResult(
-        actions=acts, trajectory=traj[0], reward=raw(tr.init_value[pv[-1]]),
+        actions=acts, trajectory=traj[0], kept_proposal=bool(kept),
+        reward=raw(tr.init_value[0 if kept else pv[-1]]),
         proposal_reward=raw(tr.init_value[0]), best_reward=raw(tr.init_value[: tr.size].max()),
         principal_variation=pv, tree=tr, simulations=sims, trajectories=st.trajectories,
         reward_calls=st.reward_calls, reward_time_s=st.reward_time_s,
