@@ -43,7 +43,7 @@ def test_referee_fields_and_agreement_table(tmp_path):
     assert agreement.disagreements(list(rows.values())) == [] or all(
         d["question"] == "collision (at fault)" for d in agreement.disagreements(list(rows.values())))
     md = agreement.report(list(rows.values()))
-    assert "| collision (any) | 1 | 0 | 0 | 1 | 2 | 100.0 |" in md["referee.md"]
+    assert "| collision (any) | 1 | 0 | 0 | 1 | 2 | 100.0 | 1 |" in md["referee.md"]
     assert md["referee.csv"].splitlines()[0].startswith("question,both,ours only")
 
 

@@ -25,7 +25,8 @@ QUESTIONS = (  # (label, ours(row) -> bool, referee(row) -> bool)
     ("off road (DAC)", lambda r: r["ours"]["drivable_area_compliance"] == 0.0,
      lambda r: r["referee"]["first_offroad_step"] >= 0),
 )
-HEADER = ["question", "both", "ours only", "referee only", "neither", "n", "agreement %"]
+HEADER = ["question", "both", "ours only", "referee only", "neither", "n", "agreement %",
+          "same first step (of both)"]
 
 
 def refereed(rows: list[dict]) -> list[dict]:
@@ -39,12 +40,16 @@ def confusion(rows: list[dict]) -> tuple[list[str], list[list[str]]]:
     out = []
     for label, ours, ref in QUESTIONS:
         c = {(a, b): 0 for a in (True, False) for b in (True, False)}
+        same = 0
         for r in rows:
-            c[(bool(ours(r)), bool(ref(r)))] += 1
+            a, b = bool(ours(r)), bool(ref(r))
+            c[(a, b)] += 1
+            same += a and b and _our_step(r, label) == _ref_step(r, label)
         n = len(rows)
         agree = c[(True, True)] + c[(False, False)]
         out.append([label, str(c[(True, True)]), str(c[(True, False)]), str(c[(False, True)]),
-                    str(c[(False, False)]), str(n), f"{100.0 * agree / n:.1f}" if n else "-"])
+                    str(c[(False, False)]), str(n), f"{100.0 * agree / n:.1f}" if n else "-",
+                    str(same)])
     return HEADER, out
 
 
