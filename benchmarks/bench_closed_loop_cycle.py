@@ -108,6 +108,56 @@ def run(planners: list[str], n_syn: int, n_real: int, duration: float, agents: s
     return rows
 
 
+def _reference_esdf(area, centre, size_m: float, res: float) -> np.ndarray:
+    """The previous ``geometry.esdf_grid``: one shapely distance to the whole boundary per node."""
+    import shapely
+
+    n = int(np.ceil(size_m / res)) + 1
+    o = np.asarray(centre, np.float64) - 0.5 * (n - 1) * res
+    gx, gy = np.meshgrid(o[0] + res * np.arange(n), o[1] + res * np.arange(n))
+    b = area.boundary
+    shapely.prepare(b)
+    shapely.prepare(area)
+    d = shapely.distance(b, shapely.points(gx.ravel(), gy.ravel())).reshape(n, n)
+    return np.where(shapely.contains_xy(area, gx, gy), -d, d).astype(np.float32)
+
+
+def esdf_rows(n_syn: int, n_real: int, size_m: float = 120.0, res: float = 0.25) -> list[dict]:
+    """ESDF build times: reference vs ``geometry.esdf_grid`` vs ``Map.esdf`` after one snap step
+    (a fresh map each; the values must agree)."""
+    import dataclasses
+
+    from diffusearch.geometry import esdf_grid
+
+    rows = []
+    for kind, s in _scenes(n_syn, n_real, 1.0):
+        m = dataclasses.replace(s.map, _cache={})
+        c = np.round(s.ego_state[:2] / (size_m / 4)) * (size_m / 4)
+        t0 = time.perf_counter()
+        ref = _reference_esdf(m.drivable_area, c, size_m, res)
+        t1 = time.perf_counter()
+        new = esdf_grid(m.drivable_area, c, size_m, res)
+        t2 = time.perf_counter()
+        m.esdf(c, size_m, res)
+        t3 = time.perf_counter()
+        m.esdf(c + np.array([size_m / 4, 0.0]), size_m, res)
+        t4 = time.perf_counter()
+        rows.append(dict(scene=s.name, data=kind, ref_ms=1e3 * (t1 - t0), new_ms=1e3 * (t2 - t1),
+                         map_ms=1e3 * (t3 - t2), step_ms=1e3 * (t4 - t3),
+                         max_diff=float(np.abs(ref - new.values).max())))
+        print(rows[-1], flush=True)
+    return rows
+
+
+def esdf_markdown(rows: list[dict]) -> str:
+    lines = ["| scene | data | reference (whole boundary) ms | esdf_grid ms | Map.esdf first ms | "
+             "Map.esdf next snap step ms | max abs diff m |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['scene']} | {r['data']} | {r['ref_ms']:.0f} | {r['new_ms']:.0f} | "
+                     f"{r['map_ms']:.0f} | {r['step_ms']:.0f} | {r['max_diff']:.1e} |")
+    return "\n".join(lines) + "\n"
+
+
 def _threads() -> int:
     import torch
 
@@ -140,8 +190,17 @@ def main() -> int:
     ap.add_argument("--torch-threads", type=int, default=0,
                     help="set torch threads in the caller first (0: leave torch's default)")
     ap.add_argument("--label", default="")
+    ap.add_argument("--esdf", action="store_true", help="only time the ESDF builds")
     ap.add_argument("--md", default=None, help="append a markdown fragment to this file")
     args = ap.parse_args()
+    if args.esdf:
+        md = markdown([], "python " + " ".join(sys.argv), args.label).split("\n")[0] + "\n\n"
+        md += esdf_markdown(esdf_rows(args.synthetic, args.real))
+        print(md)
+        if args.md:
+            with open(args.md, "a") as f:
+                f.write(md + "\n")
+        return 0
     rows = run(args.planners.split(","), args.synthetic, args.real, args.duration, args.agents,
                args.torch_threads)
     md = markdown(rows, "python " + " ".join(sys.argv), args.label)

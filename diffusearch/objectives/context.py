@@ -207,6 +207,33 @@ def torch_context(ctx: PlanningContext, dtype=None, device=None) -> TorchContext
     return out
 
 
+_ESDF_TENSORS: dict = {}  # (id(grid), dtype, device) -> (weakref to grid, values, quad)
+_ESDF_TENSORS_MAX = 8
+
+
+def _esdf_tensors(g: EsdfGrid, dtype, device):
+    """``(values [H, W], quad [H*W, 4])`` tensors of an ESDF grid, cached per grid object.
+
+    ``Map.esdf`` returns the same grid object for every planning cycle whose snapped centre is
+    the same, so consecutive closed-loop steps (and the model's guidance context next to the
+    planner's) share one conversion (~3.5 ms for a 481 x 481 grid). Never modified in place.
+    """
+    import torch
+
+    from diffusearch.objectives._ops import esdf_corners
+
+    key = (id(g), str(dtype), str(device))
+    hit = _ESDF_TENSORS.get(key)
+    if hit is not None and hit[0]() is g:
+        return hit[1], hit[2]
+    values = torch.as_tensor(np.asarray(g.values, np.float64), dtype=dtype, device=device)
+    quad = esdf_corners(values)
+    while len(_ESDF_TENSORS) >= _ESDF_TENSORS_MAX:
+        _ESDF_TENSORS.pop(next(iter(_ESDF_TENSORS)))
+    _ESDF_TENSORS[key] = (weakref.ref(g), values, quad)
+    return values, quad
+
+
 def _torch_context(ctx: PlanningContext, dtype, device) -> TorchContext:
     import torch
     o = np.asarray(ctx.ego_state0[:2], np.float64)
@@ -221,14 +248,12 @@ def _torch_context(ctx: PlanningContext, dtype, device) -> TorchContext:
     boxes[~valid] = 0.0
     s0 = np.asarray(ctx.ego_state0, np.float64).copy()
     s0[:2] -= o
-    from diffusearch.objectives._ops import esdf_corners
-
     g: EsdfGrid = ctx.esdf
-    values = t(g.values)
+    values, quad = _esdf_tensors(g, dtype, device)
     return TorchContext(
         origin_xy=o, ego_state0=t(s0), ego_size=t([ctx.vehicle.length_m, ctx.vehicle.width_m]),
         agent_boxes=t(boxes), agent_valid=torch.as_tensor(valid, device=device),
-        esdf_values=values, esdf_quad=esdf_corners(values),
+        esdf_values=values, esdf_quad=quad,
         esdf_origin=t(np.asarray(g.origin_xy, np.float64) - o),
         esdf_inv_res=t(1.0 / g.resolution_m), speed_limit_mps=t(ctx.speed_limit_mps),
         route_centerline=t(np.asarray(ctx.route_centerline, np.float64) - o),
