@@ -88,7 +88,7 @@ def interval_actions(actions: np.ndarray, steps_per_action: int) -> np.ndarray:
 
 
 def feasible_children(grid: ActionGrid, prev_action: np.ndarray, speed_mps: np.ndarray,
-                      wheelbase_m: float) -> np.ndarray:
+                      wheelbase_m: float, steer_base_rad: np.ndarray | None = None) -> np.ndarray:
     """Feasible next actions of a batch of nodes.
 
     Args:
@@ -96,6 +96,8 @@ def feasible_children(grid: ActionGrid, prev_action: np.ndarray, speed_mps: np.n
         prev_action: [L] incoming action index of each node.
         speed_mps: [L] speed at the end of each node's interval.
         wheelbase_m: for the lateral-acceleration limit.
+        steer_base_rad: [L] for a residual grid: the proposal's steering the offsets are added
+            to (the lateral limit applies to base + offset); None: absolute grid.
     Returns:
         [L, K] action indices, -1 where infeasible. The successor with the smallest |steering| is
         always kept, so every node has at least one child.
@@ -103,9 +105,10 @@ def feasible_children(grid: ActionGrid, prev_action: np.ndarray, speed_mps: np.n
     cand = grid.successors[prev_action]  # [L, K]
     valid = cand >= 0
     steer = grid.steer_rad[np.maximum(cand, 0)]
-    lat = speed_mps[:, None] ** 2 * np.abs(np.tan(steer)) / wheelbase_m
+    absolute = steer if steer_base_rad is None else steer + steer_base_rad[:, None]
+    lat = speed_mps[:, None] ** 2 * np.abs(np.tan(absolute)) / wheelbase_m
     keep = valid & (lat <= grid.max_lat_accel_mps2)
-    straightest = np.argmin(np.where(valid, np.abs(steer), np.inf), axis=1)
+    straightest = np.argmin(np.where(valid, np.abs(absolute), np.inf), axis=1)
     keep[np.arange(cand.shape[0]), straightest] = True
     return np.where(keep, cand, -1)
 

@@ -11,7 +11,9 @@ the bicycle model executes it) is taken in the reference's frame: along-track ``
 ``e_v``, rear-axle lateral offset ``e_y`` and heading ``e_psi``. Both error pairs follow a
 discrete double integrator of the Euler bicycle linearised about the reference
 (``e_v' = e_v + dt du_a``, ``e_s' = e_s + dt e_v``; ``e_psi' = e_psi + g du_t``,
-``e_y' = e_y + v dt e_psi`` with ``g = v dt / L`` and ``du_t`` the change of tan(steering)).
+``e_y' = e_y + v dt e_psi`` with ``g = v dt / L`` and ``du_t`` the change of tan(steering);
+the heading also receives ``dt / L e_v(k) tan_ref(k)`` from the speed error on a curved
+reference, which is known once the acceleration ramp is fixed and is compensated).
 The correction ``du_j = c0 + c1 j`` (j = 0..n-1, zero after) is the linear ramp that zeroes
 both errors of its pair exactly at step ``k0 + n`` of that linear model; ``(c0, c1)`` come
 from a precomputed 2x2 inverse per ``n``. Accelerations and steering are then clipped to the
@@ -74,16 +76,23 @@ def track_completion(traj: np.ndarray, k0: np.ndarray, accel: np.ndarray, tan_st
     nd = n * dt_s
     v = np.maximum(0.5 * (s[:, 3] + r[:, 3]), _MIN_SPEED_MPS)
     g = v * dt_s / vehicle.wheelbase_m
-    tgt_a = np.stack([-e_v / dt_s, -(e_s + nd * e_v) / dt_s**2], -1)  # [B, 2]
-    tgt_t = np.stack([-e_psi / g, -(e_y + nd * v * e_psi) / (v * dt_s * g)], -1)
     inv = inverses[n]  # [B, 2, 2]
-    ca = np.einsum("bij,bj->bi", inv, tgt_a)
-    ct = np.einsum("bij,bj->bi", inv, tgt_t)
     j = np.arange(t)[None] - k0[:, None]  # [B, T] step within the completion
     win = (j >= 0) & (j < n[:, None])
-    if not longitudinal:
-        ca = np.zeros_like(ca)
-    acc = accel + np.where(win, ca[:, :1] + ca[:, 1:] * j, 0.0)
+    if longitudinal:
+        tgt_a = np.stack([-e_v / dt_s, -(e_s + nd * e_v) / dt_s**2], -1)  # [B, 2]
+        ca = np.einsum("bij,bj->bi", inv, tgt_a)
+        du_a = np.where(win, ca[:, :1] + ca[:, 1:] * j, 0.0)
+    else:
+        du_a = np.zeros_like(accel, dtype=np.float64)
+    # heading disturbance of the speed error on a curved reference: dt / L * e_v(k) tan_ref(k)
+    ev = e_v[:, None] + dt_s * (np.cumsum(du_a, 1) - du_a)
+    dist = np.where(win, dt_s / vehicle.wheelbase_m * ev * tan_steer, 0.0)
+    w = np.where(win, n[:, None] - 1 - j, 0)
+    tgt_t = np.stack([-(e_psi + dist.sum(1)) / g,
+                      -(e_y + nd * v * e_psi + v * dt_s * (w * dist).sum(1)) / (v * dt_s * g)], -1)
+    ct = np.einsum("bij,bj->bi", inv, tgt_t)
+    acc = accel + du_a
     tan = tan_steer + np.where(win, ct[:, :1] + ct[:, 1:] * j, 0.0)
     tmax = np.tan(vehicle.max_steer_rad)
     acc = np.clip(acc, -vehicle.max_decel_mps2, vehicle.max_accel_mps2)

@@ -40,6 +40,9 @@ class MCTSConfig:
             proposal's executed path and speed profile within ``track_horizon_s``
             (:mod:`.completion`); "replay" uses the proposal's actions as they are.
         track_horizon_s: re-convergence window of "track" [s].
+        action_grid: "absolute": the grid values are the actions; "residual": they are offsets
+            added to the proposal's own action at every step (offset 0 = the proposal itself;
+            continuity limits the change of offsets; lateral limit on proposal + offset).
         proposal_smoothing_steps: centred moving-average window [steps] applied to the
             dead-beat inversion of the proposal (``dynamics.actions_from_trajectory``), whose
             period-2 oscillation puts cm-level position jitter into the replay and with it a
@@ -67,9 +70,10 @@ class MCTSConfig:
     prior_sigma_accel_mps2: float = 2.0
     prior_sigma_steer_rad: float = _STEER_STEP_RAD
     selections_per_batch: int = 16
-    completion: Literal["track", "path", "replay"] = "track"
+    completion: Literal["track", "path", "replay"] = "replay"
     track_horizon_s: float = 3.0
     proposal_smoothing_steps: int = 3
+    action_grid: Literal["absolute", "residual"] = "residual"
     backup: Literal["max", "mean"] = "max"
     q_normalization: Literal["tree", "siblings"] = "siblings"
     value_transform: Literal["log", "none"] = "log"
@@ -104,6 +108,9 @@ class MCTSConfig:
         if self.proposal_smoothing_steps < 1:
             raise ValueError(f"MCTSConfig.proposal_smoothing_steps must be >= 1, "
                              f"got {self.proposal_smoothing_steps}")
+        if self.action_grid not in ("absolute", "residual"):
+            raise ValueError(f"MCTSConfig.action_grid must be 'absolute' or 'residual', "
+                             f"got {self.action_grid!r}")
         if self.completion not in ("track", "path", "replay"):
             raise ValueError(f"MCTSConfig.completion must be 'track', 'path' or 'replay', "
                              f"got {self.completion!r}")
@@ -162,7 +169,7 @@ class MCTSRefiner:
             prior_sigma=(c.prior_sigma_accel_mps2, c.prior_sigma_steer_rad),
             selections_per_batch=c.selections_per_batch, backup=c.backup,
             q_normalization=c.q_normalization, value_transform=c.value_transform,
-            completion=c.completion,
+            completion=c.completion, residual=c.action_grid == "residual",
             track_horizon_steps=max(1, int(round(c.track_horizon_s / dt_s))), vehicle=vehicle,
             dt_s=dt_s, seed=c.seed)
 

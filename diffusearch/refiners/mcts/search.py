@@ -103,7 +103,8 @@ class _Search:
     """State of one search (the tree plus running statistics); used only by :func:`search`."""
 
     def __init__(self, state0, proposal_actions, reward_fn, grid, steps_per_action, capacity,
-                 prior_sigma, vehicle, dt_s, seed, completion="replay", track_horizon_steps=30):
+                 prior_sigma, vehicle, dt_s, seed, completion="replay", track_horizon_steps=30,
+                 residual=False):
         self.state0 = np.asarray(state0, np.float64)
         self.prop = np.asarray(proposal_actions, np.float64)
         self.reward_fn, self.grid, self.vehicle, self.dt_s = reward_fn, grid, vehicle, dt_s
@@ -117,6 +118,7 @@ class _Search:
         self.accel_table = np.concatenate([grid.accel_mps2, prop[:, 0]]).astype(np.float32)
         self.steer_table = np.concatenate([grid.steer_rad, prop[:, 1]])
         self.tan_table = np.tan(self.steer_table).astype(np.float32)
+        self.residual, self.prop_clipped = residual, prop
         self.completion_index = grid.num_actions + np.arange(t)  # [T]
         self.completion = completion
         self.track = completion in ("track", "path")
@@ -128,8 +130,10 @@ class _Search:
             self.inverses = ramp_inverses(min(self.track_steps, t))
         self.sigma = prior_sigma
         # closest discrete action to the proposal's (mean) action in each interval  [D]
-        self.centers = nearest_action(grid, interval_actions(self.prop, steps_per_action),
-                                      *prior_sigma)
+        self.prop_interval = interval_actions(self.prop, steps_per_action)  # [D, 2]
+        self.centers = nearest_action(grid, self.prop_interval, *prior_sigma)
+        if residual:  # grid values are offsets: the prior's centre is the zero offset
+            self.centers[:] = nearest_action(grid, np.zeros(2))
         self.rng = np.random.default_rng(seed)
         self.tree = Tree.allocate(capacity, self.max_depth)
         self.r_min, self.r_max = np.inf, -np.inf
@@ -140,10 +144,19 @@ class _Search:
     # ------------------------------------------------------------------ simulation (rollouts)
     def rollout_paths(self, paths: np.ndarray):
         """[B, D] action per interval (-1 = completion) -> [B, T, 4] traj, [B, T] accel and
-        [B, T] tan(steering) (float32)."""
+        [B, T] tan(steering) (float32), [B, T] steering before any tracking correction."""
         pa = paths[:, self.step_interval]  # [B, T]
-        idx = np.where(pa >= 0, pa, self.completion_index)
-        acc, tan = self.accel_table[idx], self.tan_table[idx]
+        if self.residual:  # proposal's action + the grid offset (0 in the completion)
+            v = self.vehicle
+            off = np.maximum(pa, 0)
+            acc = np.clip(self.prop_clipped[:, 0] + np.where(pa >= 0, self.grid.accel_mps2[off], 0),
+                          -v.max_decel_mps2, v.max_accel_mps2).astype(np.float32)
+            steer = np.clip(self.prop_clipped[:, 1] + np.where(pa >= 0, self.grid.steer_rad[off], 0),
+                            -v.max_steer_rad, v.max_steer_rad)
+            tan = np.tan(steer).astype(np.float32)
+        else:
+            idx = np.where(pa >= 0, pa, self.completion_index)
+            acc, tan, steer = self.accel_table[idx], self.tan_table[idx], self.steer_table[idx]
         traj = rollout_tan(self.state0, acc, tan, self.vehicle, self.dt_s)
         if self.track:  # second pass: corrected completion from the prefix's end state
             k0 = (paths >= 0).sum(1) * self.h
@@ -154,7 +167,7 @@ class _Search:
                     traj[sel], k0[sel], acc[sel], tan[sel], self.reference, self.inverses,
                     self.track_steps, self.vehicle, self.dt_s, self.completion == "track")
                 traj[sel] = rollout_tan(self.state0, acc[sel], tan[sel], self.vehicle, self.dt_s)
-        return traj, acc, tan
+        return traj, acc, tan, steer
 
     def score(self, traj: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
@@ -186,8 +199,10 @@ class _Search:
             [L] value to back up per leaf (max or mean child reward, see ``self.backup``).
         """
         tr, n0 = self.tree, self.tree.size
+        base = self.prop_interval[np.minimum(tr.depth[leaves], self.max_depth - 1), 1]
         ch = feasible_children(self.grid, tr.action[leaves], tr.state[leaves, 3],
-                               self.vehicle.wheelbase_m)  # [L, K]
+                               self.vehicle.wheelbase_m,
+                               base if self.residual else None)  # [L, K]
         pr = gaussian_prior(self.grid, ch, self.centers[tr.depth[leaves]], *self.sigma)
         pr *= 1.0 + 1e-9 * self.rng.random(pr.shape)  # seeded tie-break between equal priors
         li, ki = np.nonzero(ch >= 0)  # row-major: the children of each leaf are contiguous
@@ -204,7 +219,7 @@ class _Search:
         starts = n0 + np.concatenate([[0], np.cumsum(counts)[:-1]])
         tr.child_start[leaves], tr.child_count[leaves] = starts, counts
         paths = np.concatenate([tr.path[leaves], tr.path[new]]) if evaluate_leaves else tr.path[new]
-        traj, _, _ = self.rollout_paths(paths)
+        traj = self.rollout_paths(paths)[0]
         r = self.score(traj)
         if evaluate_leaves:
             tr.init_value[leaves] = tr.q[leaves] = r[: leaves.shape[0]]
@@ -265,7 +280,8 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
            backup: Literal["max", "mean"] = "max",
            q_normalization: Literal["tree", "siblings"] = "siblings",
            value_transform: Literal["log", "none"] = "log",
-           completion: Literal["replay", "track"] = "replay", track_horizon_steps: int = 30,
+           completion: Literal["replay", "track", "path"] = "replay",
+           track_horizon_steps: int = 30, residual: bool = False,
            vehicle: VehicleParams = VehicleParams(),
            dt_s: float = DT_S, seed: int = 0) -> SearchResult:
     """Run the MCTS refinement around a proposal.
@@ -288,7 +304,10 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
             the children of each node ("siblings").
         value_transform: "log": the tree holds sign(R) log(1 + |R|); "none": R itself.
         completion: after a node's prefix, "replay" the proposal's actions or "track" (re-
-            converge to the proposal's executed trajectory within ``track_horizon_steps``).
+            converge to the proposal's executed trajectory within ``track_horizon_steps``) or
+            track only its "path" (lateral; the accelerations are replayed).
+        residual: the grid's values are offsets added to the proposal's action of each step
+            (continuity then applies to the offsets); False: absolute actions.
         seed: seeds the tie-break jitter of the priors (the search is deterministic).
     Returns:
         :class:`SearchResult`.
@@ -305,7 +324,7 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
         raise ValueError(f"MCTS search: completion must be 'replay', 'track' or 'path', "
                          f"got {completion!r}")
     st = _Search(state0, proposal_actions, reward_fn, grid, steps_per_action, cap, prior_sigma,
-                 vehicle, dt_s, seed, completion, track_horizon_steps)
+                 vehicle, dt_s, seed, completion, track_horizon_steps, residual)
     st.backup, st.q_normalization = backup, q_normalization
     st.log_values = value_transform == "log"
     st.init_root()
@@ -350,11 +369,11 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
     raw = (lambda v: float(np.sign(v) * np.expm1(abs(v)))) if st.log_values else float
     # never worse than the proposal on its own reward: keep it unless the plan is strictly better
     kept = not tr.init_value[pv[-1]] > tr.init_value[0]
-    traj, acc, tan = st.rollout_paths(tr.path[0 if kept else pv[-1]][None])
-    acts = np.stack([acc[0].astype(np.float64), np.arctan(tan[0].astype(np.float64))], -1)
-    if not st.track or kept:  # exact steering of the tables (arctan(float32 tan) is not)
-        pa = tr.path[0 if kept else pv[-1]][st.step_interval]
-        acts[:, 1] = st.steer_table[np.where(pa >= 0, pa, st.completion_index)]
+    traj, acc, tan, steer = st.rollout_paths(tr.path[0 if kept else pv[-1]][None])
+    # exact steering where no tracking correction changed it (arctan(float32 tan) is not)
+    exact = kept or not st.track
+    acts = np.stack([acc[0].astype(np.float64),
+                     steer[0] if exact else np.arctan(tan[0].astype(np.float64))], -1)
     return SearchResult(
         actions=acts, trajectory=traj[0], kept_proposal=bool(kept),
         reward=raw(tr.init_value[0 if kept else pv[-1]]),
