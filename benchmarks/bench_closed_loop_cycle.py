@@ -158,6 +158,32 @@ def esdf_markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def isolated_rows(planners: list[str], n_syn: int, n_real: int, repeats: int = 15) -> list[dict]:
+    """Median ``plan`` time of the same scene repeated (no closed loop; after one warm-up)."""
+    import torch
+
+    from diffusearch.sim.planners import make_planner
+
+    torch.set_num_threads(1)
+    rows = []
+    scenes = _scenes(n_syn, n_real, 1.0)
+    for name in planners:
+        planner = _random_model_planner() if name == RANDOM_MODEL_ROW else make_planner(name)
+        for kind, s in scenes:
+            planner.plan(s)
+            ts = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                planner.plan(s)
+                ts.append(time.perf_counter() - t0)
+            a = 1e3 * np.asarray(ts)
+            rows.append(dict(planner=name, data=kind, scenes=1, steps=len(a),
+                             median_ms=float(np.median(a)), p90_ms=float(np.percentile(a, 90)),
+                             max_ms=float(a.max()), first_ms=float("nan")))
+            print(rows[-1], flush=True)
+    return rows
+
+
 def _threads() -> int:
     import torch
 
@@ -191,8 +217,18 @@ def main() -> int:
                     help="set torch threads in the caller first (0: leave torch's default)")
     ap.add_argument("--label", default="")
     ap.add_argument("--esdf", action="store_true", help="only time the ESDF builds")
+    ap.add_argument("--isolated", action="store_true",
+                    help="only time plan() repeated on each scene (1 thread, no closed loop)")
     ap.add_argument("--md", default=None, help="append a markdown fragment to this file")
     args = ap.parse_args()
+    if args.isolated:
+        rows = isolated_rows(args.planners.split(","), args.synthetic, args.real)
+        md = markdown(rows, "python " + " ".join(sys.argv), args.label)
+        print(md)
+        if args.md:
+            with open(args.md, "a") as f:
+                f.write(md + "\n")
+        return 0
     if args.esdf:
         md = markdown([], "python " + " ".join(sys.argv), args.label).split("\n")[0] + "\n\n"
         md += esdf_markdown(esdf_rows(args.synthetic, args.real))
