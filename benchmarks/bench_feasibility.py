@@ -49,8 +49,10 @@ def main() -> int:
 
     sets = _rollouts(Path(args.out), args.per_planner, args.agents or None)
     if not sets:
-        raise SystemExit(f"{args.out}/rollouts: no saved rollouts (run the benchmark with --save-rollouts)")
-    header = "| planner | trajectory | feasible | share % | median feasible transitions | median s / trajectory |"
+        raise SystemExit(f"{args.out}/rollouts: no saved rollouts "
+                         "(run the benchmark with --save-rollouts)")
+    header = ("| planner | trajectory | feasible | share % | median feasible transitions "
+              "| median s / trajectory |")
     lines = [header, "|---|---|---|---|---|---|"]
     for planner, paths in sets.items():
         res = defaultdict(list)
@@ -66,7 +68,8 @@ def main() -> int:
         for kind, r in res.items():
             ok = sum(x[0] for x in r)
             line = (f"| {planner} | {kind} | {ok}/{len(r)} | {100.0 * ok / len(r):.0f} | "
-                    f"{statistics.median(x[1] for x in r):.0f} | {statistics.median(x[2] for x in r):.3f} |")
+                    f"{statistics.median(x[1] for x in r):.0f} | "
+                    f"{statistics.median(x[2] for x in r):.3f} |")
             lines.append(line)
             print(line, flush=True)
     text = "\n".join(lines) + "\n"

@@ -1,6 +1,7 @@
 """Benchmark with the drivability-checker referee and the reactive-planner peer row."""
 
 import argparse
+import dataclasses
 import sys
 
 import numpy as np
@@ -35,25 +36,25 @@ def test_referee_fields_and_agreement_table(tmp_path):
     assert crash["ours"]["first_collision_step"] == 11
     assert crash["referee"]["build_s"] > 0 and crash["referee"]["check_s"] > 0
     assert empty["referee"]["first_collision_step"] == -1
-    assert empty["referee"]["first_offroad_step"] == -1 and empty["ours"]["first_collision_step"] is None
-    h, body = agreement.confusion(list(rows.values()))
+    assert empty["referee"]["first_offroad_step"] == -1
+    assert empty["ours"]["first_collision_step"] is None
+    both = list(rows.values())
+    h, body = agreement.confusion(both)
     table = {line[0]: dict(zip(h, line)) for line in body}
     assert table["collision (any)"]["both"] == "1" and table["collision (any)"]["neither"] == "1"
-    assert table["off road (DAC)"]["neither"] == "2" and table["off road (DAC)"]["agreement %"] == "100.0"
-    assert agreement.disagreements(list(rows.values())) == [] or all(
-        d["question"] == "collision (at fault)" for d in agreement.disagreements(list(rows.values())))
-    md = agreement.report(list(rows.values()))
+    assert table["collision (at fault)"]["both"] == "1"  # driving into a parked car: at fault
+    assert table["off road (DAC)"]["neither"] == "2"
+    assert agreement.disagreements(both) == []
+    md = agreement.report(both)
     assert "| collision (any) | 1 | 0 | 0 | 1 | 2 | 100.0 | 1 |" in md["referee.md"]
     assert md["referee.csv"].splitlines()[0].startswith("question,both,ours only")
 
 
 def test_referee_detects_what_our_tolerance_forgives(tmp_path):
-    """An ego 0.2 m past the road edge: within our 0.3 m DAC tolerance, not enclosed for the referee."""
+    y = np.full(STEPS, 3.5 + 1.75 - 0.95 + 0.2)  # box side 0.2 m past lane 2's left edge
     scene = road_scene([], name="edge")
-    ego = scene.ego
     y = np.full(STEPS, 3.5 + 1.75 - 0.95 + 0.2)  # box side 0.2 m past the left edge of lane 2
-    ego = type(ego)(**{**{f: getattr(ego, f) for f in ego.__dataclass_fields__}, "y": y[None]})
-    scene = type(scene)(**{**{f: getattr(scene, f) for f in scene.__dataclass_fields__}, "ego": ego})
+    scene = dataclasses.replace(scene, ego=dataclasses.replace(scene.ego, y=y[None]))
     store = ResultStore(tmp_path / "r.jsonl")
     cfg = RunConfig(duration_s=2.0, min_duration_s=2.0, referee=True)
     run_jobs([Job("expert", "log", 0, "edge")], [scene], store, cfg, workers=0, progress=False)
@@ -88,9 +89,9 @@ def test_missing_extra_is_named_in_one_line_and_the_run_goes_on(tmp_path, monkey
 def test_no_referee_flag(tmp_path):
     p = argparse.ArgumentParser()
     add_arguments(p)
-    argv = ["--planners", "expert", "--agents", "log", "--split", "synthetic", "--max-scenarios", "1",
-            "--workers", "0", "--duration", "2", "--out", str(tmp_path / "b"), "--no-progress",
-            "--no-referee"]
+    argv = ["--planners", "expert", "--agents", "log", "--split", "synthetic",
+            "--max-scenarios", "1", "--workers", "0", "--duration", "2",
+            "--out", str(tmp_path / "b"), "--no-progress", "--no-referee"]
     assert run(p.parse_args(argv)) == 0
     rows = ResultStore(tmp_path / "b" / "results.jsonl").rows()
     assert rows and all("referee" not in r for r in rows)
@@ -108,5 +109,6 @@ def test_reactive_planner_row_runs_one_short_simulation(tmp_path):
     (row,) = store.rows()
     assert row["error"] is None, row["traceback"]
     assert row["steps"] == 20 and row["planner_ms_mean"] > 1.0  # it really plans each cycle
-    assert row["referee"]["first_collision_step"] == -1 and row["ours"]["first_collision_step"] is None
+    assert row["referee"]["first_collision_step"] == -1
+    assert row["ours"]["first_collision_step"] is None
     assert row["metrics"]["ego_progress_along_expert_route"] > 0.5 and row["score"] > 0.5

@@ -71,13 +71,15 @@ def disagreements(rows: list[dict]) -> list[dict]:
 
 def _our_step(r: dict, label: str):
     o = r["ours"]
-    return {"collision (any)": o["first_collision_step"],
-            "collision (at fault)": o["first_at_fault_step"]}.get(label, o.get("first_dac_violation_step"))
+    steps = {"collision (any)": o["first_collision_step"],
+             "collision (at fault)": o["first_at_fault_step"]}
+    return steps.get(label, o.get("first_dac_violation_step"))
 
 
 def _ref_step(r: dict, label: str) -> int:
     ref = r["referee"]
-    return ref["first_offroad_step"] if label.startswith("off road") else ref["first_collision_step"]
+    off = label.startswith("off road")
+    return ref["first_offroad_step"] if off else ref["first_collision_step"]
 
 
 def report(rows: list[dict]) -> dict[str, str]:

@@ -2,8 +2,9 @@
 
 Baselines: "expert", "idm", "pdm_closed"; "cv_mcts" is D's Planner with a constant-velocity
 proposal refined by MCTS (no model needed). Third-party peers (the ``peers`` extra):
-"reactive_planner" (commonroad-reactive-planner, :mod:`diffusearch.peers.reactive`). DiffuSearch rows (paper tables 3 and 4) are built
-from D's :class:`diffusearch.planner.Planner` with E's model:
+"reactive_planner" (commonroad-reactive-planner, :mod:`diffusearch.peers.reactive`).
+DiffuSearch rows (paper tables 3 and 4) are built from D's :class:`diffusearch.planner.Planner`
+with E's model:
 
 ===================== ========== =========
 row                    guidance   refiner
