@@ -64,7 +64,7 @@ class Planner:
         esdf_resolution_m: grid spacing of the drivable-area ESDF in the context [m].
         num_threads: torch intra-op threads during ``plan`` (restored afterwards; None leaves
             the caller's). 1 by default: the cycle is batch-1 / small-batch work, where two
-            threads stalled it 30-100x on the shared 2-core machine (docs/MCTS.md).
+            threads stalled it to seconds per cycle on the shared 2-core machine (docs/MCTS.md).
     """
 
     def __init__(self, refiner: str | Refiner = "mcts", objectives=None, guidance: bool = True,

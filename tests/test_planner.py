@@ -149,7 +149,7 @@ def test_model_proposal(free_road):
 
 
 def test_plan_runs_on_one_torch_thread_and_restores_the_callers(free_road):
-    """Two intra-op threads stalled the cycle 30-100x on the 2-core machine (docs/MCTS.md)."""
+    """Two intra-op threads stalled the cycle to seconds on the 2-core machine (docs/MCTS.md)."""
     import torch
 
     from diffusearch.proposals import constant_velocity_prediction

@@ -43,8 +43,8 @@ def torch_threads(n: int | None = 1):
 
     The planning cycle's tensors are small (batch 1 to a few hundred trajectories), where
     more than one thread only adds synchronisation: on the shared 2-core machine 2 threads
-    made one MCTS refinement 3.5-10 s instead of ~0.1 s (OpenMP workers spinning against
-    other processes; docs/MCTS.md "Closed-loop cycle"). Switching costs < 1 us.
+    made a closed-loop planning step take seconds instead of ~0.1 s (docs/MCTS.md,
+    "Closed-loop cycle"). Switching costs < 1 us.
     """
     import torch
 
