@@ -51,7 +51,7 @@ def test_referee_fields_and_agreement_table(tmp_path):
 
 
 def test_referee_detects_what_our_tolerance_forgives(tmp_path):
-    y = np.full(STEPS, 3.5 + 1.75 - 0.95 + 0.2)  # box side 0.2 m past lane 2's left edge
+    """Ego 0.2 m past the road edge: inside our 0.3 m DAC tolerance, off road for the referee."""
     scene = road_scene([], name="edge")
     y = np.full(STEPS, 3.5 + 1.75 - 0.95 + 0.2)  # box side 0.2 m past the left edge of lane 2
     scene = dataclasses.replace(scene, ego=dataclasses.replace(scene.ego, y=y[None]))
