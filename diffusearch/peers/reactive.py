@@ -31,6 +31,8 @@ class ReactiveConfig:
     d_min_m: float = -3.0
     d_max_m: float = 3.0
     speed_limit_fraction: float = 1.0  # desired speed = fraction x route speed limit
+    route_end_decel_mps2: float = 1.5  # desired speed <= sqrt(2 b d) before the mapped route ends
+    route_end_margin_m: float = 5.0  # stop this far before the end of the mapped route [m]
 
 
 def _route_reference(scene: Scene, extend_m: float) -> np.ndarray:
@@ -51,6 +53,17 @@ def _route_reference(scene: Scene, extend_m: float) -> np.ndarray:
     head = pts[0] + np.linspace(extend_m, 0, 9)[:-1, None] * d0
     tail = pts[-1] + np.linspace(0, extend_m, 9)[1:, None] * d1
     return np.vstack([head, pts, tail])
+
+
+def _remaining_route_m(scene: Scene) -> float:
+    """Arc length from the ego's projection to the end of the mapped route [m] (inf: no route)."""
+    import shapely
+
+    lanes = [scene.map.lanes[i] for i in scene.route if i in scene.map.lanes]
+    if not lanes:
+        return float("inf")
+    line = shapely.LineString(np.concatenate([ln.centerline for ln in lanes], axis=0))
+    return float(line.length - line.project(shapely.Point(*scene.ego_state[:2])))
 
 
 def _speed_limit(scene: Scene) -> float:
@@ -150,8 +163,13 @@ class ReactivePlannerPeer:
             p.reset(initial_state_cart=x0, initial_state_curv=None,
                     collision_checker=self._collision_checker(scene, self.config.planning_steps),
                     coordinate_system=self._coordinate_system(scene))
-            p.set_desired_velocity(self.config.speed_limit_fraction * _speed_limit(scene),
-                                   current_speed=float(max(s[3], 0.0)))
+            # like our baselines, stop where the mapped route ends (the drone maps are small;
+            # the straight extension of the reference path is not road)
+            room = max(_remaining_route_m(scene) - self.config.route_end_margin_m, 0.0)
+            v_des = min(self.config.speed_limit_fraction * _speed_limit(scene),
+                        float(np.sqrt(2.0 * self.config.route_end_decel_mps2 * room)))
+            # (current_speed == 0 makes the peer read a planning problem, which we do not have)
+            p.set_desired_velocity(v_des, current_speed=float(max(s[3], 0.01)))
             result = p.plan()
         except Exception as exc:  # the peer must not break our loop: record and brake
             result, failed, message = None, True, f"{type(exc).__name__}: {exc}"
