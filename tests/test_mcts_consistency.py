@@ -123,12 +123,15 @@ def test_never_worse_than_the_proposal():
         # the emergency brake is a safety override and may cost reward; none expected here
         assert not ref.info["emergency_brake"], (kind, seed, proposal)
         tol = 1e-4 * max(1.0, abs(r_prop))  # the search rolls out in float32 (~1e-5 m)
+        r_self = float(reward(np.asarray(pred.ego)[None])[0])
         assert r_ref >= r_prop - tol, (kind, seed, proposal, r_ref, r_prop)
-        # the returned actions execute to the returned trajectory
+        assert r_ref >= r_self - tol, (kind, seed, proposal, r_ref, r_self)
+        # the returned actions execute to the returned trajectory (a kept proposal: closely)
         again = rollout(ctx.ego_state0[None], ref.actions[None], ctx.vehicle, ctx.dt_s)[0]
-        assert np.abs(again[:, :2] - ref.trajectory[:, :2]).max() < 5e-3
+        err = np.abs(again[:, :2] - ref.trajectory[:, :2]).max()
+        assert err < (1.0 if ref.info["kept_proposal"] else 5e-3), err
         if ref.info["kept_proposal"]:
-            assert r_ref == pytest.approx(r_prop, rel=1e-3, abs=tol)
+            assert r_ref == pytest.approx(max(r_prop, r_self), rel=1e-3, abs=tol)
         assert first_collision(ref.trajectory, ctx, 30) < 0 or kind == "free_road"
 
 
@@ -136,8 +139,7 @@ def test_zero_objective_proposal_is_returned_unchanged():
     scene, pred, ctx = _case("free_road", 0, "cv")
     ref = _refine(pred, ctx)
     assert ref.info["kept_proposal"] and ref.info["reward"] == 0.0
-    np.testing.assert_allclose(ref.trajectory, _replay(pred, ctx), atol=2e-3)
-    np.testing.assert_allclose(ref.trajectory[:, :2], pred.ego[:, :2], atol=2e-3)
+    np.testing.assert_array_equal(ref.trajectory, pred.ego)
 
 
 def test_completion_option_is_validated_and_replay_still_runs():

@@ -178,7 +178,10 @@ class MCTSRefiner:
         """Refine ``prediction.ego`` by MCTS under ``objectives``' MCTS reward within ``budget``.
 
         ``info``: ``reward``, ``proposal_reward`` (bicycle replay of the proposal),
-        ``kept_proposal`` (the search found nothing better: the plan is that replay),
+        ``proposal_self_reward`` (of ``prediction.ego`` itself), ``kept_proposal`` (the search
+        found nothing better than the proposal: the plan is ``prediction.ego`` itself when that
+        scores at least as well as the search's plan and the replay, else the replay; the
+        actions are the replay's),
         ``best_reward``, ``breakdown``, ``visits`` (root children), ``simulations``,
         ``trajectories``, ``reward_calls``, ``reward_time_s``, ``search_time_s``, ``time_s``,
         ``depth`` (of the plan's tree prefix), ``emergency_brake``, ``failed``, ``message``.
@@ -192,13 +195,19 @@ class MCTSRefiner:
         res = self.search(context.ego_state0, prediction.ego, reward_fn, context.vehicle, budget,
                           context.dt_s, t0)
         traj, acts, braked = res.trajectory, res.actions, False
+        reward, kept = res.reward, res.kept_proposal
+        # the proposal itself (not its replay): at least as good -> return it unchanged
+        self_reward = float(reward_fn(np.asarray(prediction.ego, np.float64)[None])[0])
+        if self_reward >= reward:
+            traj, acts = np.array(prediction.ego, np.float64), res.proposal_actions
+            reward, kept = self_reward, True
         if c.emergency_brake:
             traj, acts, braked = emergency_brake(
                 traj, acts, context, int(round(c.emergency_horizon_s / context.dt_s)),
                 c.emergency_decel_mps2)
         info = {
-            "reward": res.reward, "proposal_reward": res.proposal_reward,
-            "kept_proposal": res.kept_proposal,
+            "reward": reward, "proposal_reward": res.proposal_reward,
+            "proposal_self_reward": self_reward, "kept_proposal": kept,
             "best_reward": res.best_reward, "visits": res.root_visits.copy(),
             "simulations": res.simulations, "trajectories": res.trajectories,
             "reward_calls": res.reward_calls, "reward_time_s": res.reward_time_s,

@@ -69,6 +69,7 @@ class SearchResult:
         kept_proposal: True when the search's result was not better than the proposal, so
             ``actions``/``trajectory`` are the proposal's replay.
         proposal_reward: reward of the pure proposal replay (the root's trajectory).
+        proposal_actions: [T, 2] the actions of that replay (clipped to the vehicle limits).
         best_reward: best reward of any trajectory evaluated.
         principal_variation: [d + 1] node indices root -> plan leaf.
         tree: the search tree (arrays, ``tree.size`` nodes).
@@ -84,6 +85,7 @@ class SearchResult:
     reward: float
     kept_proposal: bool
     proposal_reward: float
+    proposal_actions: np.ndarray
     best_reward: float
     principal_variation: np.ndarray
     tree: Tree
@@ -377,7 +379,8 @@ def search(state0: np.ndarray, proposal_actions: np.ndarray, reward_fn: RewardFn
     return SearchResult(
         actions=acts, trajectory=traj[0], kept_proposal=bool(kept),
         reward=raw(tr.init_value[0 if kept else pv[-1]]),
-        proposal_reward=raw(tr.init_value[0]), best_reward=raw(tr.init_value[: tr.size].max()),
+        proposal_reward=raw(tr.init_value[0]), proposal_actions=st.prop_clipped.copy(),
+        best_reward=raw(tr.init_value[: tr.size].max()),
         principal_variation=pv, tree=tr, simulations=sims, trajectories=st.trajectories,
         reward_calls=st.reward_calls, reward_time_s=st.reward_time_s,
         time_s=time.perf_counter() - t_start)
