@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 CONFIGS = {
-    "absolute / replay, no smoothing (before)": dict(action_grid="absolute", completion="replay",
+    "absolute / replay, no smoothing (old grid and actions)": dict(action_grid="absolute", completion="replay",
                                                      proposal_smoothing_steps=1),
     "absolute / replay": dict(action_grid="absolute", completion="replay"),
     "residual / replay (default)": dict(action_grid="residual", completion="replay"),
