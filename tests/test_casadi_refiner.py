@@ -196,8 +196,12 @@ def test_iteration_limit_is_flagged_and_returns_the_better_of_iterate_and_propos
     assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
 
 
-def test_deadline_is_respected_and_flagged(refiner):
-    scene, pred, ctx, objs = setup(gap_m=30.0)  # a hard case: IPOPT runs into the limit
+def test_deadline_is_respected_and_flagged():
+    from diffusearch.refiners import get_refiner
+
+    # a hard case with an iteration limit out of reach, so that the deadline is what stops IPOPT
+    refiner = get_refiner("casadi", max_iter=100_000)
+    scene, pred, ctx, objs = setup(gap_m=30.0)
     budget = Budget(deadline_s=0.25)
     refiner.refine(pred, ctx, objs, budget)  # builds the solver for this limit
     t0 = time.perf_counter()
