@@ -29,6 +29,12 @@ DIFFUSEARCH_ROWS = ("diffusion_only", "diffusion_guidance", "diffusion_mcts", "d
 _ABLATION_PREFIX = "diffusearch_no_"
 
 
+# In closed loop a planner that has driven off the road must keep planning (the metrics score the
+# excursion: DAC = 0); Planner's default refuses an ego > 5 m off the road, which would turn the
+# simulation into an error row and drop it from the means.
+CLOSED_LOOP_MAX_OFFROAD_M = 1e6
+
+
 class PlannerUnavailable(RuntimeError):
     """A benchmark row cannot be built here (its module, model or weights are missing)."""
 
@@ -57,7 +63,8 @@ def _cv_mcts():
         from diffusearch.planner import Planner
     except Exception as e:  # noqa: BLE001
         raise PlannerUnavailable(f"diffusearch.planner.Planner not importable ({type(e).__name__}: {e})")
-    return Planner(refiner="mcts", guidance=False, proposal="constant_velocity")
+    return Planner(refiner="mcts", guidance=False, proposal="constant_velocity",
+                   max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
 
 
 def _reactive():
@@ -91,7 +98,7 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = ()):
         except Exception as e:  # noqa: BLE001
             raise PlannerUnavailable(f"diffusearch.objectives not importable ({e})")
         objectives = ObjectiveSet.default().without(*without)
-    kw = dict(refiner=refiner, guidance=guidance)
+    kw = dict(refiner=refiner, guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
     if objectives is not None:
         kw["objectives"] = objectives
     try:
