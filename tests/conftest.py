@@ -25,3 +25,16 @@ def data_dir():
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+@pytest.fixture
+def batch1_torch(monkeypatch):
+    """Eager reward (a compile would dominate a short test) on 1 torch thread (2 stall on this
+    2-core CPU); the caller's thread count is restored afterwards."""
+    import torch
+
+    monkeypatch.setenv("DIFFUSEARCH_COMPILE", "0")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -21,15 +21,7 @@ objectives = pytest.importorskip("diffusearch.objectives", reason="needs enginee
 VEH = VehicleParams()
 
 
-@pytest.fixture(autouse=True)
-def _batch1_torch(monkeypatch):
-    import torch
-
-    monkeypatch.setenv("DIFFUSEARCH_COMPILE", "0")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("batch1_torch")  # see tests/conftest.py
 
 
 def _case(kind: str, seed: int, proposal: str):

@@ -22,16 +22,7 @@ COLLIDING = ("cut_in", "stopped_vehicle", "lead_brake")
 SEEDS = range(4)
 
 
-@pytest.fixture(autouse=True)
-def _batch1_torch(monkeypatch):
-    """Eager reward (a 30 s compile would dominate) on 1 torch thread (2 stall on this CPU)."""
-    import torch
-
-    monkeypatch.setenv("DIFFUSEARCH_COMPILE", "0")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("batch1_torch")  # see tests/conftest.py
 
 
 def _case(kind: str, seed: int):

@@ -13,15 +13,7 @@ objectives = pytest.importorskip("diffusearch.objectives", reason="needs enginee
 from diffusearch.planner import Planner  # noqa: E402
 
 
-@pytest.fixture(autouse=True)
-def _batch1_torch(monkeypatch):
-    import torch
-
-    monkeypatch.setenv("DIFFUSEARCH_COMPILE", "0")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("batch1_torch")  # see tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -31,15 +31,7 @@ def _known(request, name: str) -> None:
         request.applymarker(pytest.mark.xfail(reason=reason, strict=False))
 
 
-@pytest.fixture(autouse=True)
-def _batch1_torch(monkeypatch):
-    import torch
-
-    monkeypatch.setenv("DIFFUSEARCH_COMPILE", "0")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("batch1_torch")  # see tests/conftest.py
 
 
 @pytest.fixture(scope="module")
