@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -23,15 +22,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
+from _machine import cpu_and_memory  # noqa: E402
+
 
 def _machine() -> str:
-    try:
-        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo")
-                     if line.startswith("model name"))
-    except (OSError, StopIteration):
-        model = platform.processor() or "?"
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return f"{os.cpu_count()} CPU ({model}), {mem:.0f} GB, no GPU"
+    cpus, model, mem = cpu_and_memory()
+    return f"{cpus} CPU ({model}), {mem:.0f} GB, no GPU"
 
 
 def _scenes(n_syn: int, n_real: int, duration: float):
