@@ -20,14 +20,16 @@ log = logging.getLogger(__name__)
 
 
 def real_scenes(split: str, max_scenes: int | None = None, seed: int = 0,
-                datasets=None, progress: bool = False) -> list:
-    """Real scenes of ``split`` via engineer B's loader ([] if it is not available)."""
+                datasets=None, progress: bool = False, stride_s: float = 5.0) -> list:
+    """Real scenes of ``split`` (start every ``stride_s`` along an ego track; [] without the
+    loader). Only the 8 s the features need are cut after the present."""
     try:
         from diffusearch.data import load_scenes
     except ImportError:
         log.warning("diffusearch.data.load_scenes not available: no real scenes")
         return []
-    return list(load_scenes(split=split, datasets=datasets, max_scenes=max_scenes, seed=seed))
+    return list(load_scenes(split=split, datasets=datasets, max_scenes=max_scenes, seed=seed,
+                            stride_s=stride_s, max_future_steps=ft.HORIZON_STEPS))
 
 
 def synthetic_scenes(n: int, seed: int = 0) -> list:

@@ -43,34 +43,40 @@ def constant_velocity(scene: Scene, st: ft.SceneTensors) -> np.ndarray:
 
 
 def _lane_path(scene: Scene) -> np.ndarray | None:
-    """Centre polyline of the ego's route (or its lane + first successors), map frame."""
+    """Centre polyline of the ego's current lane and its successors, map frame (None: off-map).
+
+    The current lane is the lane under the ego whose direction best matches the ego heading;
+    at a fork the successor on the route is taken (the first successor otherwise). A lane
+    change in the recorded future is *not* followed: this is the constant-lane baseline.
+    """
     lanes = scene.map.lanes
     s0 = scene.ego_state
-    seq = list(scene.route)
     here = scene.map.lanes_at(s0[:2])
-    if not seq:
-        if not here:
-            return None
+    if not here:
+        return None
 
-        def herr(i):
-            c = lanes[i].centerline
-            k = int(np.argmin(np.hypot(*(c - s0[:2]).T)))
-            d = c[min(k + 1, len(c) - 1)] - c[max(k - 1, 0)]
-            return abs(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - s0[2]))))
+    def heading_error(i):
+        c = lanes[i].centerline
+        k = int(np.argmin(np.hypot(*(c - s0[:2]).T)))
+        d = c[min(k + 1, len(c) - 1)] - c[max(k - 1, 0)]
+        return abs(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - s0[2]))))
 
-        seq = [min(here, key=herr)]
-        while lanes[seq[-1]].successors and len(seq) < 50:
-            nxt = lanes[seq[-1]].successors[0]
-            if nxt in seq:
-                break
-            seq.append(nxt)
+    on_route = set(scene.route)
+    seq = [min(here, key=heading_error)]
+    while lanes[seq[-1]].successors and len(seq) < 50:
+        succ = lanes[seq[-1]].successors
+        nxt = next((j for j in succ if j in on_route), succ[0])
+        if nxt in seq:
+            break
+        seq.append(nxt)
     line = np.concatenate([lanes[i].centerline for i in seq]).astype(np.float64)
     keep = np.r_[True, np.hypot(*np.diff(line, axis=0).T) > 1e-6]
     return line[keep] if keep.sum() >= 2 else None
 
 
 def lane_following(scene: Scene) -> np.ndarray:
-    """Ego at constant speed along its route centreline, map frame ``[T, 2]`` (CV if none)."""
+    """Ego at constant speed along its current lane's centreline, map frame ``[T, 2]`` (CV if
+    the ego is on no lane)."""
     s0 = scene.ego_state
     t = np.arange(1, HORIZON_STEPS + 1) * scene.dt_s
     line = _lane_path(scene)

@@ -9,6 +9,7 @@ x0 prediction (ego term + neighbour term), VP-SDE noise, t ~ U(t_min, 1). Resuma
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -32,6 +33,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     p.add_argument("--max-real", type=int, default=None, help="cap on real train scenes")
+    p.add_argument("--stride-s", type=float, default=1.0,
+                   help="spacing of training scene start times along an ego track [s]")
+    p.add_argument("--init-from", type=Path, default=None,
+                   help="start from these weights (and their normalisation) with a fresh optimiser")
+    p.add_argument("--dropout", type=float, default=0.0)
     p.add_argument("--max-val", type=int, default=600, help="cap on real val scenes")
     p.add_argument("--synthetic", type=int, default=100, help="synthetic train scenes")
     p.add_argument("--val-every-s", type=float, default=180.0)
@@ -56,12 +62,14 @@ def _cached(path: Path, build, rebuild: bool) -> dict:
 
 
 def build_data(out: Path, seed: int, max_real: int | None, max_val: int, n_synth: int,
-               rebuild: bool = False, progress: bool = True) -> tuple[dict, dict]:
+               rebuild: bool = False, progress: bool = True,
+               stride_s: float = 1.0) -> tuple[dict, dict]:
     """(train arrays, val arrays), cached in ``out``. Val = real val split (+ synthetic if no
-    real data is available)."""
+    real data is available); train scenes start every ``stride_s`` along each ego track."""
 
     def train():
-        sc = md.real_scenes("train", max_real, seed) + md.synthetic_scenes(n_synth, seed)
+        sc = md.real_scenes("train", max_real, seed, stride_s=stride_s) + \
+            md.synthetic_scenes(n_synth, seed)
         return md.featurize_all(sc, progress)
 
     def val():
@@ -108,6 +116,14 @@ def validate(model: DiffusionModel, arr: dict, n: int = 256, batch: int = 128,
     fde_t = torch.cat(fde)
     return {"ego_ade_m": float(torch.cat(ade).mean()), "ego_fde_m": float(fde_t.nanmean()),
             "nb_ade_m": float(torch.cat(nade).mean())}
+
+
+def _set_dropout(net: torch.nn.Module, p: float) -> None:
+    for m in net.modules():
+        if isinstance(m, torch.nn.Dropout):
+            m.p = p
+        if isinstance(m, torch.nn.MultiheadAttention):
+            m.dropout = p
 
 
 def _lr(base: float, frac: float) -> float:
@@ -191,12 +207,17 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
     train, val = build_data(out, args.seed, args.max_real, args.max_val, args.synthetic,
-                            args.rebuild_cache, not args.no_progress)
+                            args.rebuild_cache, not args.no_progress, args.stride_s)
     n = len(train["target"])
-    cfg = ModelConfig(d_model=args.d_model, dit_layers=args.dit_layers,
-                      encoder_layers=args.encoder_layers)
-    net = JointModel(cfg)
-    net.set_stats(md.compute_stats(train))
+    if args.init_from is not None:  # architecture and normalisation come with the weights
+        net = DiffusionModel.from_pretrained(args.init_from).net
+        net.cfg = dataclasses.replace(net.cfg, dropout=args.dropout)
+        _set_dropout(net, args.dropout)
+    else:
+        cfg = ModelConfig(d_model=args.d_model, dit_layers=args.dit_layers,
+                          encoder_layers=args.encoder_layers, dropout=args.dropout)
+        net = JointModel(cfg)
+        net.set_stats(md.compute_stats(train))
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
     state_file = out / "train_state.pt"
     step, samples, used_s, best = 0, 0, 0.0, float("inf")
@@ -220,7 +241,9 @@ def run(args: argparse.Namespace) -> int:
                                     zip(*np.unique(train["dataset"], return_counts=True))},
                  "val_datasets": {k: int(v) for k, v in
                                   zip(*np.unique(val["dataset"], return_counts=True))},
-                 "seed": args.seed, "batch_size": args.batch_size, "lr": args.lr}
+                 "seed": args.seed, "batch_size": args.batch_size, "lr": args.lr,
+                 "stride_s": args.stride_s, "dropout": args.dropout,
+                 "init_from": str(args.init_from) if args.init_from else None}
     t0 = time.time() - used_s
     last_val = time.time()
     bar = tqdm(total=int(budget), initial=int(used_s), unit="s", disable=args.no_progress,

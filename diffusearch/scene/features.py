@@ -94,28 +94,92 @@ def _resample(poly: np.ndarray, n: int) -> np.ndarray:
     return np.stack([np.interp(q, s, poly[:, 0]), np.interp(q, s, poly[:, 1])], -1)
 
 
+def _chain(lanes: dict, lid: int, back_m: float, ahead_m: float) -> list[int]:
+    """Lane ids of the path through ``lid``: first predecessors back over ``back_m``, first
+    successors ahead over ``ahead_m`` past the lane's end (no lane twice)."""
+    seq, seen = [lid], {lid}
+    got = 0.0
+    while got < back_m and lanes[seq[0]].predecessors:
+        p = next((q for q in lanes[seq[0]].predecessors if q in lanes), None)
+        if p is None or p in seen:
+            break
+        seq.insert(0, p)
+        seen.add(p)
+        got += lanes[p].length_m
+    got = 0.0
+    while got < ahead_m and lanes[seq[-1]].successors:
+        n = next((q for q in lanes[seq[-1]].successors if q in lanes), None)
+        if n is None or n in seen:
+            break
+        seq.append(n)
+        seen.add(n)
+        got += lanes[n].length_m
+    return seq
+
+
+def _pad_rows(rows: list[np.ndarray], width: int, fill: float | None = None) -> np.ndarray:
+    """Stack rows of different lengths into ``[R, width, ...]``, padded with ``fill`` (None:
+    repeat each row's last value)."""
+    if not rows:
+        return np.zeros((0, width))
+    out = np.zeros((len(rows), width) + rows[0].shape[1:])
+    for i, r in enumerate(rows):
+        out[i, :len(r)] = r
+        out[i, len(r):] = r[-1] if fill is None else fill
+    return out
+
+
 def _map_lanes(scene: Scene) -> dict:
-    """Per-map lane arrays resampled every ~1 m, padded to ``[NL, Q]`` (cached on the map)."""
+    """Per-map lane arrays, cached on the map: every lane's own centre polyline (for the
+    distance to the ego) and the polylines of its *chain* (the lane with its first predecessors
+    and successors joined, ~1 m spacing), so that a lane token describes the road ahead whether
+    the map cuts it into 40 m lanelets (exiD, SinD) or keeps 500 m lanes (highD)."""
     cache = scene.map._cache
     if "features.lanes" in cache:
         return cache["features.lanes"]
-    lanes = list(scene.map.lanes.values())
+    by_id = scene.map.lanes
+    lanes = list(by_id.values())
+    index = {ln.id: i for i, ln in enumerate(lanes)}
     lens = np.array([max(ln.length_m, 1e-3) for ln in lanes]) if lanes else np.zeros(0)
-    q = np.clip(np.ceil(lens).astype(int) + 1, 2, 2000) if lanes else np.zeros(0, int)
-    qmax = int(q.max()) if lanes else 2
-    centre = np.zeros((len(lanes), qmax, 2))
-    left, right = np.zeros_like(centre), np.zeros_like(centre)
-    s_cum = np.full((len(lanes), qmax), np.inf)
+    own = [_resample(np.asarray(ln.centerline, np.float64), int(np.clip(np.ceil(n) + 1, 2, 2000)))
+           for ln, n in zip(lanes, lens)]
+    chains, base, spans = [], np.zeros(len(lanes)), []
+    c_rows, l_rows, r_rows, s_rows = [], [], [], []
     for i, ln in enumerate(lanes):  # once per map
-        n = q[i]
-        for arr, poly in ((centre, ln.centerline), (left, ln.left), (right, ln.right)):
-            arr[i, :n] = _resample(np.asarray(poly, np.float64), n)
-            arr[i, n:] = arr[i, n - 1]
-        s_cum[i, :n] = np.linspace(0.0, lens[i], n)
+        seq = _chain(by_id, ln.id, LANE_BACK_M, LANE_AHEAD_M)
+        parts = {k: [] for k in ("c", "l", "r", "s")}
+        start, span = 0.0, []
+        for lid in seq:
+            other = by_id[lid]
+            n_pts = int(np.clip(np.ceil(lens[index[lid]]) + 1, 2, 2000))
+            skip = 1 if parts["c"] else 0  # the joint point appears once
+            parts["c"].append(_resample(np.asarray(other.centerline, np.float64), n_pts)[skip:])
+            parts["l"].append(_resample(np.asarray(other.left, np.float64), n_pts)[skip:])
+            parts["r"].append(_resample(np.asarray(other.right, np.float64), n_pts)[skip:])
+            parts["s"].append(start + np.linspace(0.0, lens[index[lid]], n_pts)[skip:])
+            if lid == ln.id:
+                base[i] = start
+            span.append((index[lid], start, start + lens[index[lid]]))
+            start += lens[index[lid]]
+        c_rows.append(np.concatenate(parts["c"]))
+        l_rows.append(np.concatenate(parts["l"]))
+        r_rows.append(np.concatenate(parts["r"]))
+        s_rows.append(np.concatenate(parts["s"]))
+        chains.append(seq)
+        spans.append(span)
+    q_own = max((len(o) for o in own), default=2)
+    q_ch = max((len(c) for c in c_rows), default=2)
     attrs = np.array([[(ln.speed_limit_mps or 0.0) / 30.0, float(ln.speed_limit_mps is not None),
                        0.0, float(ln.in_intersection)] for ln in lanes], np.float64).reshape(-1, 4)
-    out = dict(ids=np.array([ln.id for ln in lanes], np.int64), centre=centre, left=left,
-               right=right, s=s_cum, length=lens, npts=q, attrs=attrs)
+    own_s = [np.linspace(0.0, n, len(o)) for o, n in zip(own, lens)]
+    out = dict(ids=np.array([ln.id for ln in lanes], np.int64), length=lens, attrs=attrs,
+               centre=_pad_rows(own, q_own), s=_pad_rows(own_s, q_own, np.inf),
+               npts=np.array([len(o) for o in own], int),
+               chain_centre=_pad_rows(c_rows, q_ch), chain_left=_pad_rows(l_rows, q_ch),
+               chain_right=_pad_rows(r_rows, q_ch), chain_s=_pad_rows(s_rows, q_ch, np.inf),
+               chain_npts=np.array([len(c) for c in c_rows], int),
+               chain_length=np.array([r[-1] for r in s_rows]) if s_rows else np.zeros(0),
+               chain_base=base, chain_spans=spans)
     cache["features.lanes"] = out
     return out
 
@@ -153,16 +217,29 @@ def _lane_features(scene: Scene, ox: float, oy: float, c: float, s: float):
     rows = np.arange(len(j))
     dmin = d[rows, j]
     cand = np.flatnonzero(dmin < LANE_RADIUS_M)
-    cand = cand[np.argsort(dmin[cand], kind="stable")][:MAX_LANES]
+    cand = cand[np.argsort(dmin[cand], kind="stable")]
     if len(cand) == 0:
         return feats, attrs, mask
     jc = j[cand]
-    s_star = ml["s"][cand, jc] + u[cand, jc] * (ml["s"][cand, jc + 1] - ml["s"][cand, jc])
+    s_own = ml["s"][cand, jc] + u[cand, jc] * (ml["s"][cand, jc + 1] - ml["s"][cand, jc])
+    s_star = ml["chain_base"][cand] + s_own  # the ego's projection in chain coordinates
     lo = np.maximum(s_star - LANE_BACK_M, 0.0)
-    hi = np.minimum(s_star + LANE_AHEAD_M, ml["length"][cand])
+    hi = np.minimum(s_star + LANE_AHEAD_M, ml["chain_length"][cand])
+    # one token per stretch of road: drop a lane already covered by a nearer lane's window
+    keep, covered = [], set()
+    for k, i in enumerate(cand):
+        if int(i) in covered:
+            continue
+        if len(keep) == MAX_LANES:
+            break
+        keep.append(k)
+        covered |= {j for j, a, b in ml["chain_spans"][i] if b > lo[k] and a < hi[k]}
+    keep = np.array(keep, int)
+    cand, lo, hi = cand[keep], lo[keep], hi[keep]
     q = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, LANE_POINTS)[None]
-    vals = np.concatenate([ml["centre"][cand], ml["left"][cand], ml["right"][cand]], -1)
-    pts = _interp_rows(ml["s"][cand], vals, ml["npts"][cand], q)  # [n, P, 6]
+    vals = np.concatenate([ml["chain_centre"][cand], ml["chain_left"][cand],
+                           ml["chain_right"][cand]], -1)
+    pts = _interp_rows(ml["chain_s"][cand], vals, ml["chain_npts"][cand], q)  # [n, P, 6]
     origin = np.array([ox, oy])
     cen = _rot(pts[..., 0:2] - origin, c, s)
     lft = _rot(pts[..., 2:4] - pts[..., 0:2], c, s)
