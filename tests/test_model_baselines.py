@@ -47,3 +47,25 @@ def test_lane_following_falls_back_to_constant_velocity_off_the_map():
     t = np.arange(1, 81) * 0.1
     np.testing.assert_allclose(xy[:, 0], 150.0 + 10 * np.cos(0.3) * t, atol=1e-9)
     np.testing.assert_allclose(xy[:, 1], -30.0 + 10 * np.sin(0.3) * t, atol=1e-9)
+
+
+def test_evaluate_scenes_baselines_are_exact_on_constant_velocity_traffic():
+    import torch
+    from test_model_scenes import toy_scene
+
+    from diffusearch.model import DiffusionModel, JointModel, ModelConfig
+    from diffusearch.model.evaluate import evaluate_scenes, markdown
+
+    torch.manual_seed(0)
+    model = DiffusionModel(JointModel(ModelConfig(d_model=32, heads=2, encoder_layers=1,
+                                                  dit_layers=1)))
+    scenes = [toy_scene(seed=i) for i in range(3)]
+    res = evaluate_scenes(model, scenes, guided=2, batch=2)
+    ov = res["overall"]
+    assert ov["scenes"] == 3 and ov["guided_scenes"] == 2
+    assert ov["ego_ade_cv"] < 1e-4 and ov["ego_ade_lf"] < 1e-4  # the toy ego is CV on its lane
+    assert ov["nb_ade_cv"] < 1e-4
+    assert ov["ego_ade_model"] > 0.1  # an untrained model is not
+    assert ov["inside_expert"] == 1.0 and 0.0 <= ov["on_inside"] <= 1.0
+    text = markdown(res, "## t")
+    assert "ego footprint inside drivable area on [% scenes]" in text

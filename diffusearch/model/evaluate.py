@@ -156,6 +156,7 @@ def _guided_pair(model: DiffusionModel, scene: Scene, seed: int) -> dict:
             out[f"{tag}_{k}"] = float(np.asarray(v).ravel()[0])
         a, f = _ade_fde(p.ego[:, :2], gt[:, :2], gv)
         out[f"{tag}_ade"], out[f"{tag}_fde"] = float(a), float(f)
+        out[f"{tag}_inside"] = float(footprint_inside(scene, p.ego))
     return out
 
 
@@ -242,7 +243,8 @@ def markdown(res: dict, header: str) -> str:
         r = res[c]
         for k in ("ego_ade", "ego_fde"):
             for base in ("cv", "lf"):
-                r[f"{k}_gain_{base}"] = 1 - r[f"{k}_model"] / r[f"{k}_{base}"]
+                ref = r[f"{k}_{base}"]
+                r[f"{k}_gain_{base}"] = 1 - r[f"{k}_model"] / ref if ref > 0 else float("nan")
     row("ego ADE reduction vs CV [%]", "ego_ade_gain_cv", 1, 100)
     row("ego FDE reduction vs CV [%]", "ego_fde_gain_cv", 1, 100)
     row("ego ADE reduction vs LF [%]", "ego_ade_gain_lf", 1, 100)
@@ -259,10 +261,12 @@ def markdown(res: dict, header: str) -> str:
               "| figure | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     row("scenes", "guided_scenes", 0)
     terms = sorted({k[4:] for c in cols for k in res[c] if k.startswith("off_")} -
-                   {"ade", "fde"})
+                   {"ade", "fde", "inside"})
     for t in terms + ["ade", "fde"]:
         row(f"{t} off", f"off_{t}", 3)
         row(f"{t} on", f"on_{t}", 3)
+    row("ego footprint inside drivable area off [% scenes]", "off_inside", 1, 100)
+    row("ego footprint inside drivable area on [% scenes]", "on_inside", 1, 100)
     return "\n".join(lines) + "\n"
 
 
