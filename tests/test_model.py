@@ -134,3 +134,18 @@ def test_smoothing_projection_keeps_polynomials_and_the_present():
     out = p @ noisy
     assert float(out[0]) == pytest.approx(float(noisy[0]), abs=1e-5)  # the present is kept
     assert float((out - poly)[1:].abs().mean()) < 0.5 * float((noisy - poly)[1:].abs().mean())
+
+
+def test_truncate_lanes_cuts_windows_ahead_only():
+    b = _batch([toy_scene(seed=1), toy_scene(seed=2)])
+    m = b["lanes_mask"]
+    out = md.truncate_lanes(b, torch.Generator().manual_seed(0), prob=1.0, min_keep=0.3)
+    lanes, new = b["lanes"][m], out["lanes"][m]
+    torch.testing.assert_close(new[:, 0], lanes[:, 0])  # the window start stays
+    span = lambda x: torch.linalg.norm(x[:, -1, :2] - x[:, 0, :2], dim=-1)  # noqa: E731
+    ratio = span(new) / span(lanes)
+    assert (ratio < 1.0).all() and (ratio > 0.29).all()
+    torch.testing.assert_close(new[..., 6:8].norm(dim=-1), torch.ones(new.shape[:2]))
+    assert (out["lanes"][~m] == 0).all()
+    same = md.truncate_lanes(b, torch.Generator().manual_seed(0), prob=0.0)
+    torch.testing.assert_close(same["lanes"], b["lanes"])

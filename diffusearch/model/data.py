@@ -160,3 +160,29 @@ def augment(batch: dict, gen: torch.Generator, prob: float = 0.5, pos_m: float =
     lanes = torch.cat([_pt(ln[..., :2], c, s, dx, dy), _vec(ln[..., 2:4], c, s),
                        _vec(ln[..., 4:6], c, s), _vec(ln[..., 6:8], c, s)], -1) * lm
     return dict(batch, target=tgt, agents=agents, lanes=lanes)
+
+
+def truncate_lanes(batch: dict, gen: torch.Generator, prob: float = 0.3,
+                   min_keep: float = 0.3) -> dict:
+    """Cut lane windows short at random, as a drone map's edge does (augmentation).
+
+    Each valid lane token is, with probability ``prob``, resampled over the first fraction
+    ``f ~ U(min_keep, 1)`` of its window (the ego sits at 20 % of a full window, so at least
+    some road ahead stays). The recorded vehicles drive on past a map's edge, so the model learns
+    that a lane polyline ending ahead is not by itself a reason to stop.
+    """
+    lanes = batch["lanes"]
+    b, n_l, n_p, c = lanes.shape
+    cut = (torch.rand(b, n_l, generator=gen) < prob) & batch["lanes_mask"]
+    f = torch.where(cut, min_keep + (1 - min_keep) * torch.rand(b, n_l, generator=gen),
+                    torch.ones(b, n_l))
+    pos = f[..., None] * torch.linspace(0.0, 1.0, n_p) * (n_p - 1)  # [B, L, P] point index
+    i0 = pos.floor().long().clamp(max=n_p - 2)
+    w = (pos - i0)[..., None]
+    at = lambda i: lanes.gather(2, i[..., None].expand(-1, -1, -1, c))  # noqa: E731
+    new = at(i0) * (1 - w) + at(i0 + 1) * w
+    d = new[..., 6:8]
+    new[..., 6:8] = d / d.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+    new = new * batch["lanes_mask"][:, :, None, None]
+    return dict(batch, lanes=new)
+

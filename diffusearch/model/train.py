@@ -38,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--init-from", type=Path, default=None,
                    help="start from these weights (and their normalisation) with a fresh optimiser")
     p.add_argument("--dropout", type=float, default=0.0)
+    p.add_argument("--truncate-lanes", type=float, default=0.3,
+                   help="probability that a lane window is cut short (map-edge augmentation)")
     p.add_argument("--max-val", type=int, default=600, help="cap on real val scenes")
     p.add_argument("--synthetic", type=int, default=100, help="synthetic train scenes")
     p.add_argument("--val-every-s", type=float, default=180.0)
@@ -243,6 +245,7 @@ def run(args: argparse.Namespace) -> int:
                                   zip(*np.unique(val["dataset"], return_counts=True))},
                  "seed": args.seed, "batch_size": args.batch_size, "lr": args.lr,
                  "stride_s": args.stride_s, "dropout": args.dropout,
+                 "truncate_lanes": args.truncate_lanes,
                  "init_from": str(args.init_from) if args.init_from else None}
     t0 = time.time() - used_s
     last_val = time.time()
@@ -260,6 +263,8 @@ def run(args: argparse.Namespace) -> int:
             g["lr"] = _lr(args.lr, (time.time() - t0) / budget)
         idx = rng.integers(0, n, args.batch_size)
         batch = md.augment(md.batch_from(train, idx), gen)
+        if args.truncate_lanes > 0:
+            batch = md.truncate_lanes(batch, gen, args.truncate_lanes)
         loss, parts = diffusion_loss(net, sched, batch, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
