@@ -149,3 +149,31 @@ def test_truncate_lanes_cuts_windows_ahead_only():
     assert (out["lanes"][~m] == 0).all()
     same = md.truncate_lanes(b, torch.Generator().manual_seed(0), prob=0.0)
     torch.testing.assert_close(same["lanes"], b["lanes"])
+
+
+def test_ship_writes_the_lineage_and_notes_into_the_card(tmp_path):
+    from diffusearch.model.train import lineage, ship
+
+    torch.manual_seed(0)
+    root = DiffusionModel(JointModel(SMALL), info={"steps": 11, "train_scenes": 5, "lr": 1e-3,
+                                                   "val": {"ego_ade_m": 3.0}})
+    root.save(tmp_path / "root")
+    child = DiffusionModel(root.net, info={"steps": 7, "train_scenes": 9, "lr": 2e-4,
+                                           "init_from": str(tmp_path / "root"),
+                                           "val": {"ego_ade_m": 2.0}})
+    child.save(tmp_path / "run" / "last")
+    (tmp_path / "notes.md").write_text("hand-written remark")
+    dest = ship(tmp_path / "run", dest=tmp_path / "w1", checkpoint="last",
+                notes=tmp_path / "notes.md")
+    card = (dest / "MODEL_CARD.md").read_text()
+    assert "| 1 | 5 | 11 |" in card and "| 2 | 9 | 7 |" in card
+    assert card.rstrip().endswith("hand-written remark")
+    shipped = DiffusionModel.from_pretrained(dest)
+    assert [st["steps"] for st in lineage(shipped.info)] == [11, 7]
+    # a stage trained from the shipped weights keeps the whole chain, even once the parent is gone
+    grand = DiffusionModel(root.net, info={"steps": 3, "init_from": str(dest)})
+    grand.save(tmp_path / "run2" / "best")
+    chain = lineage(DiffusionModel.from_pretrained(tmp_path / "run2" / "best").info)
+    assert [st["steps"] for st in chain] == [11, 7, 3]
+    ship(tmp_path / "run2", dest=dest)
+    assert [st["steps"] for st in lineage(DiffusionModel.from_pretrained(dest).info)] == [11, 7, 3]

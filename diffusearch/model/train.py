@@ -53,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ship-only", action="store_true", help="only ship an existing OUT/best")
     p.add_argument("--ship-temperature", type=float, default=1.0,
                    help="initial-noise scale stored in the shipped sampler config")
+    p.add_argument("--ship-checkpoint", default="best", choices=("best", "last"))
+    p.add_argument("--card-notes", type=Path, default=None,
+                   help="markdown appended to MODEL_CARD.md as its Notes section")
 
 
 def _cached(path: Path, build, rebuild: bool) -> dict:
@@ -141,18 +144,41 @@ LICENCE_NOTE = (
     "that restriction: these weights are for non-commercial research use. The code is Apache-2.0.")
 
 
-def ship(run_dir: Path, dest: Path | None = None, temperature: float = 1.0) -> Path:
-    """Copy ``run_dir/best`` into the package weights folder and write MODEL_CARD.md from the
-    checkpoint's recorded info (no figure is typed by hand)."""
+def lineage(info: dict) -> list[dict]:
+    """The training stages behind a checkpoint, oldest first: each stage's info, following
+    ``init_from`` (a checkpoint folder with config.json) back to a run from scratch. A shipped
+    checkpoint carries its lineage in ``info["lineage"]``, so the chain survives re-shipping."""
+    stages = [info]
+    seen = set()
+    while stages[0].get("init_from") and "lineage" not in stages[0]:
+        src = Path(stages[0]["init_from"])
+        cfg = src / "config.json"
+        if src in seen or not cfg.is_file():
+            stages.insert(0, {"missing": str(src)})
+            break
+        seen.add(src)
+        stages.insert(0, json.loads(cfg.read_text()).get("info", {}))
+    if "lineage" in stages[0]:
+        stages = list(stages[0]["lineage"]) + stages
+    return [{k: v for k, v in st.items() if k != "lineage"} for st in stages]
+
+
+def ship(run_dir: Path, dest: Path | None = None, temperature: float = 1.0,
+         checkpoint: str = "best", notes: Path | None = None) -> Path:
+    """Copy ``run_dir/<checkpoint>`` into the package weights folder and write MODEL_CARD.md
+    from the checkpoint's recorded info and lineage (no figure is typed by hand); ``notes``
+    (markdown) is appended as the card's "Notes" section."""
     from diffusearch.model.diffusion import WEIGHTS_DIR
 
     dest = dest or WEIGHTS_DIR
     from diffusearch.model.guidance import GuidanceConfig
     from diffusearch.model.sampler import SamplerConfig
 
-    model = DiffusionModel.from_pretrained(run_dir / "best")
+    model = DiffusionModel.from_pretrained(run_dir / checkpoint)
+    stages = lineage(model.info)  # read before dest (maybe a parent) is overwritten
     model.sampler = SamplerConfig(temperature=temperature)  # current defaults
     model.guidance = GuidanceConfig()
+    model.info = dict(model.info, lineage=stages[:-1])
     model.save(dest)
     info = model.info
     hist = json.loads((run_dir / "history.json").read_text()) if (run_dir / "history.json"
@@ -189,9 +215,23 @@ def ship(run_dir: Path, dest: Path | None = None, temperature: float = 1.0) -> P
         "| step | seconds | ego ADE [m] | ego FDE@8s [m] | neighbour ADE [m] |", "|---|---|---|---|---|"]
     lines += [f"| {h['step']} | {h['seconds']} | {h['ego_ade_m']:.2f} | {h['ego_fde_m']:.2f} | "
               f"{h['nb_ade_m']:.2f} |" for h in hist]
-    lines += ["", f"Shipped checkpoint: the best validation ego ADE ({info.get('val', {})}).", "",
-              "Open-loop figures per dataset against baselines: `docs/MODEL.md` "
+    what = "the best validation ego ADE" if checkpoint == "best" else f"`{checkpoint}/`"
+    lines += ["", f"Shipped checkpoint: {what} of the last stage ({info.get('val', {})}).", ""]
+    lines += ["## Training stages (oldest first; each starts from the previous one's weights)", "",
+              "| stage | train scenes | steps | samples | lr | seconds | lane-cut aug. | "
+              "val ego ADE [m] at the end |", "|---|---|---|---|---|---|---|---|"]
+    for i, st in enumerate(stages):
+        if "missing" in st:
+            lines.append(f"| {i + 1} | (checkpoint {st['missing']} not available) |||||||")
+            continue
+        lines.append(f"| {i + 1} | {st.get('train_scenes')} | {st.get('steps')} | "
+                     f"{st.get('samples')} | {st.get('lr')} | {st.get('train_seconds')} | "
+                     f"{st.get('truncate_lanes', 0)} | "
+                     f"{st.get('val', {}).get('ego_ade_m', float('nan')):.2f} |")
+    lines += ["", "Open-loop figures per dataset against baselines: `docs/MODEL.md` "
               "(`diffusearch eval-openloop`).", "", "## Licence", "", LICENCE_NOTE, ""]
+    if notes is not None:
+        lines += ["## Notes", "", Path(notes).read_text().strip(), ""]
     (dest / "MODEL_CARD.md").write_text("\n".join(lines))
     return dest
 
@@ -200,7 +240,9 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     if args.ship_only:
-        print(f"shipped {ship(args.out, temperature=args.ship_temperature)}")
+        dest = ship(args.out, temperature=args.ship_temperature, checkpoint=args.ship_checkpoint,
+                    notes=args.card_notes)
+        print(f"shipped {dest}")
         return 0
 
     torch.set_num_threads(int(args.threads))
@@ -297,5 +339,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"done: {step} steps, {samples} samples ({rate:.0f} samples/s incl. validation), "
           f"best val ego ADE {best:.2f} m, wall {time.time() - t_start:.0f} s -> {out}/best")
     if args.ship:
-        print(f"shipped {ship(out, temperature=args.ship_temperature)}")
+        dest = ship(out, temperature=args.ship_temperature, checkpoint=args.ship_checkpoint,
+                    notes=args.card_notes)
+        print(f"shipped {dest}")
     return 0
