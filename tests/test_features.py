@@ -67,3 +67,52 @@ def test_to_map_round_trip():
     st = np.c_[rng.normal(size=(20, 2)) * 30, rng.uniform(-3, 3, 20)]
     back = ft.to_map(ft.to_local(st, origin), origin)
     np.testing.assert_allclose(back, st, atol=1e-9)
+
+
+def test_another_carriageway_is_left_out_of_the_context():
+    import dataclasses
+
+    import shapely
+
+    from diffusearch.types import Lane, Map, Scene, Tracks
+
+    xs = np.linspace(-100.0, 300.0, 41)
+
+    def lane(i, y, direction, **links):
+        c = np.stack([xs, np.full_like(xs, y)], -1)[::direction]
+        off = np.array([0.0, 1.75 * direction])
+        return Lane(id=i, centerline=c, left=c + off, right=c - off, **links)
+
+    # ego carriageway: lanes 1-2 (+x); the other carriageway: lanes 3-4 (-x), no link between them
+    lanes = {1: lane(1, 0.0, 1, adjacent_left=2), 2: lane(2, 3.5, 1, adjacent_right=1),
+             3: lane(3, 12.0, -1, adjacent_right=4), 4: lane(4, 15.5, -1, adjacent_left=3)}
+    m = Map(lanes=lanes, drivable_area=shapely.union_all([ln.polygon() for ln in lanes.values()]))
+    T, cur = 101, 20
+    t = (np.arange(T) - cur) * 0.1
+
+    def tracks(ids, x0, y0, v):
+        n = len(ids)
+        x = np.array(x0)[:, None] + np.array(v)[:, None] * t
+        z = np.zeros((n, T))
+        return Tracks(ids=np.array(ids), x=x, y=np.repeat(np.array(y0, float)[:, None], T, 1),
+                      heading=np.where(np.array(v)[:, None] < 0, np.pi, 0.0) + z,
+                      speed=np.abs(x * 0 + np.array(v)[:, None]),
+                      vx=x * 0 + np.array(v)[:, None], vy=z, length=np.full(n, 4.5),
+                      width=np.full(n, 1.8), agent_type=np.zeros(n, np.int8),
+                      valid=np.ones((n, T), bool))
+
+    ego = tracks([0], [0.0], [0.0], [25.0])
+    # 1: same carriageway; 2: oncoming on the other carriageway; 3: between them, on no lane
+    agents = tracks([1, 2, 3], [30.0, 40.0, 10.0], [3.5, 12.0, 7.5], [25.0, -25.0, 0.0])
+    sc = Scene(map=m, agents=agents, ego=ego, current=cur, route=(1,), name="two-way")
+    st = ft.featurize(sc)
+    kept = set(st.agent_ids[st.agents_mask].tolist()) - {-1}
+    assert kept == {1, 3}
+    assert st.lanes_mask.sum() == 2
+    assert (st.lanes[st.lanes_mask][:, :, 6] > 0.99).all()  # only +x lanes remain
+    # the same lanes linked into one network: nothing is cut
+    linked = {**lanes, 2: dataclasses.replace(lanes[2], adjacent_left=3)}
+    m2 = Map(lanes=linked, drivable_area=m.drivable_area)
+    st2 = ft.featurize(dataclasses.replace(sc, map=m2))
+    assert set(st2.agent_ids[st2.agents_mask].tolist()) - {-1} == {1, 2, 3}
+    assert st2.lanes_mask.sum() == 4

@@ -2,6 +2,8 @@
 
 Frame: the ego frame of the current step (origin at the ego box centre, x along its heading).
 All positions/velocities below are in that frame; headings are given as (cos, sin).
+Context: the ego's road, i.e. the lanes of the lane-graph components under the ego and the agents
+that are not on another component's lanes (:func:`ego_road`); on a one-component map that is all.
 
 Shape legend: A = 1 + MAX_NEIGHBOURS agent slots (slot 0 = ego), H = HISTORY_STEPS + 1 history
 steps (last = current), L = MAX_LANES lanes, P = LANE_POINTS points per lane, K = 1 + PRED_NEIGHBOURS
@@ -198,8 +200,66 @@ def _interp_rows(s_rows: np.ndarray, v_rows: np.ndarray, npts: np.ndarray,
     return v_rows[rows, lo] * (1 - w) + v_rows[rows, hi] * w
 
 
-def _lane_features(scene: Scene, ox: float, oy: float, c: float, s: float):
-    """Nearest lanes as ``[L, P, 8]`` features, ``[L, 4]`` attributes and ``[L]`` mask."""
+def _components(scene: Scene) -> dict[int, int]:
+    """Connected components of the lane graph (successor, predecessor and adjacency links,
+    undirected): ``{lane id: component label}``, cached on the map."""
+    cache = scene.map._cache
+    if "features.components" not in cache:
+        lanes = scene.map.lanes
+        parent = {i: i for i in lanes}
+
+        def root(i):
+            while parent[i] != i:
+                parent[i] = parent[parent[i]]
+                i = parent[i]
+            return i
+
+        for ln in lanes.values():
+            for j in (*ln.successors, *ln.predecessors, ln.adjacent_left, ln.adjacent_right):
+                if j is not None and j in lanes:
+                    parent[root(ln.id)] = root(j)
+        cache["features.components"] = {i: root(i) for i in lanes}
+    return cache["features.components"]
+
+
+def ego_road(scene: Scene, x: float, y: float) -> set[int] | None:
+    """Lane ids of the ego's road: the lane-graph components under the ego at (x, y) (the
+    nearest lane's if it is on none). None when the map is one component (nothing to cut).
+
+    A road the lane graph does not connect to the ego's, such as the other carriageway of a
+    divided motorway, is left out of the model's context (lanes and the agents on them).
+    """
+    comp = _components(scene)
+    if len(set(comp.values())) <= 1:
+        return None
+    here = scene.map.lanes_at(np.array([x, y]))
+    if not here:
+        import shapely
+
+        tree, ids = scene.map._cache["tree"]
+        here = [ids[int(tree.query_nearest(shapely.Point(x, y))[0])]]
+    labels = {comp[i] for i in here}
+    return {i for i, c in comp.items() if c in labels}
+
+
+def _off_road_agents(scene: Scene, road: set[int], x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """[N] bool: the point lies on some lane and on none of ``road``'s lanes."""
+    import shapely
+
+    tree, ids = scene.map._cache["tree"]
+    pt_idx, lane_idx = tree.query(shapely.points(np.stack([x, y], -1)), predicate="intersects")
+    on_any = np.zeros(len(x), bool)
+    on_road = np.zeros(len(x), bool)
+    on_any[pt_idx] = True
+    ok = np.array([ids[int(k)] in road for k in lane_idx], bool)
+    on_road[pt_idx[ok]] = True
+    return on_any & ~on_road
+
+
+def _lane_features(scene: Scene, ox: float, oy: float, c: float, s: float,
+                   road: set[int] | None = None):
+    """Nearest lanes (of ``road`` when given) as ``[L, P, 8]`` features, ``[L, 4]``
+    attributes and ``[L]`` mask."""
     ml = _map_lanes(scene)
     feats = np.zeros((MAX_LANES, LANE_POINTS, LANE_FEATURES), np.float32)
     attrs = np.zeros((MAX_LANES, LANE_ATTRS), np.float32)
@@ -216,7 +276,10 @@ def _lane_features(scene: Scene, ox: float, oy: float, c: float, s: float):
     j = d.argmin(1)
     rows = np.arange(len(j))
     dmin = d[rows, j]
-    cand = np.flatnonzero(dmin < LANE_RADIUS_M)
+    near = dmin < LANE_RADIUS_M
+    if road is not None:
+        near &= np.isin(ml["ids"], list(road))
+    cand = np.flatnonzero(near)
     cand = cand[np.argsort(dmin[cand], kind="stable")]
     if len(cand) == 0:
         return feats, attrs, mask
@@ -271,10 +334,14 @@ def featurize(scene: Scene, with_target: bool = True) -> SceneTensors:
     ox, oy, oh = float(e[0]), float(e[1]), float(e[2])
     c, s = np.cos(oh), np.sin(oh)
     ag = scene.agents
-    # 1. neighbour selection (observed now, nearest first)
+    road = ego_road(scene, ox, oy)
+    # 1. neighbour selection (observed now, nearest first; not on another road's lanes)
     if ag.num_agents:
         dist = np.hypot(ag.x[:, cur] - ox, ag.y[:, cur] - oy)
         ok = ag.valid[:, cur] & (dist < NEIGHBOUR_RADIUS_M)
+        if road is not None and ok.any():
+            idx = np.flatnonzero(ok)
+            ok[idx[_off_road_agents(scene, road, ag.x[idx, cur], ag.y[idx, cur])]] = False
         sel = np.flatnonzero(ok)
         sel = sel[np.argsort(dist[sel], kind="stable")][:MAX_NEIGHBOURS]
     else:
@@ -323,7 +390,7 @@ def featurize(scene: Scene, with_target: bool = True) -> SceneTensors:
     size[:na, 0], size[:na, 1] = length, width
     types = np.full(1 + MAX_NEIGHBOURS, -1, np.int8)
     types[:na] = atype
-    lanes, lattrs, lmask = _lane_features(scene, ox, oy, c, s)
+    lanes, lattrs, lmask = _lane_features(scene, ox, oy, c, s, road)
     return SceneTensors(agents=agents, agents_static=static, agents_mask=mask, lanes=lanes,
                         lanes_attrs=lattrs, lanes_mask=lmask, target=target, target_mask=tmask,
                         agent_ids=ids, origin=np.array([ox, oy, oh]), agent_size=size,
