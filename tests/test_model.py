@@ -177,3 +177,29 @@ def test_ship_writes_the_lineage_and_notes_into_the_card(tmp_path):
     assert [st["steps"] for st in chain] == [11, 7, 3]
     ship(tmp_path / "run2", dest=dest)
     assert [st["steps"] for st in lineage(DiffusionModel.from_pretrained(dest).info)] == [11, 7, 3]
+
+
+def test_train_cli_runs_validates_and_continues_from_a_checkpoint(tmp_path):
+    import json
+    import shutil
+
+    from diffusearch.cli import main
+    from diffusearch.model.train import lineage
+
+    common = ["--max-real", "0", "--max-val", "0", "--synthetic", "6", "--threads", "1",
+              "--d-model", "32", "--dit-layers", "1", "--encoder-layers", "1",
+              "--batch-size", "8", "--val-every-s", "2", "--no-progress"]
+    a = tmp_path / "a"
+    assert main(["train", "--minutes", "0.08", "--out", str(a), *common]) == 0
+    hist = json.loads((a / "history.json").read_text())
+    assert hist and all(np.isfinite(h["ego_ade_m"]) for h in hist)
+    assert (a / "best" / "diffusion_model.safetensors").is_file()
+    b = tmp_path / "b"
+    b.mkdir()
+    for f in ("cache_train.npz", "cache_val.npz"):
+        shutil.copy(a / f, b / f)
+    assert main(["train", "--minutes", "0.04", "--out", str(b), "--init-from", str(a / "last"),
+                 "--truncate-lanes", "0.5", "--lr", "1e-4", *common]) == 0
+    info = DiffusionModel.from_pretrained(b / "last").info
+    assert info["init_from"] == str(a / "last") and info["truncate_lanes"] == 0.5
+    assert [st.get("lr") for st in lineage(info)] == [5e-4, 1e-4]

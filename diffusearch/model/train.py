@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+from dataclasses import replace
 import math
 import time
 from pathlib import Path
@@ -54,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ship-temperature", type=float, default=1.0,
                    help="initial-noise scale stored in the shipped sampler config")
     p.add_argument("--ship-checkpoint", default="best", choices=("best", "last"))
+    p.add_argument("--val-temperature", type=float, default=0.0,
+                   help="initial-noise scale of the validation samples (0: deterministic, as "
+                        "shipped)")
     p.add_argument("--card-notes", type=Path, default=None,
                    help="markdown appended to MODEL_CARD.md as its Notes section")
 
@@ -106,8 +110,12 @@ def diffusion_loss(net: JointModel, sched: VPSchedule, batch: dict,
 
 
 def validate(model: DiffusionModel, arr: dict, n: int = 256, batch: int = 128,
-             seed: int = 0) -> dict:
-    """Ego/neighbour ADE and ego FDE@8s [m] of 10-step unguided samples on ``n`` val scenes."""
+             seed: int = 0, temperature: float | None = None) -> dict:
+    """Ego/neighbour ADE and ego FDE@8s [m] of 10-step unguided samples on ``n`` val scenes
+    (initial-noise ``temperature``; default: the model's sampler setting)."""
+    if temperature is not None:
+        model = DiffusionModel(model.net, model.schedule,
+                               sampler=replace(model.sampler, temperature=temperature))
     idx = np.sort(np.random.default_rng(12345).permutation(len(arr["target"]))[:n])  # mixed sets
     ade, fde, nade = [], [], []
     for i in range(0, len(idx), batch):
@@ -316,12 +324,12 @@ def run(args: argparse.Namespace) -> int:
         samples += args.batch_size
         if step % 20 == 0:
             bar.n = int(time.time() - t0)
-            bar.set_postfix(loss=f"{float(loss):.4f}", ego=f"{parts['ego']:.4f}", step=step)
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}", ego=f"{parts['ego']:.4f}", step=step)
         done = time.time() - t0 >= budget
         if time.time() - last_val > args.val_every_s or done:
             net.eval()
-            met = validate(model, val, seed=args.seed)
-            met.update(step=step, samples=samples, loss=float(loss),
+            met = validate(model, val, seed=args.seed, temperature=args.val_temperature)
+            met.update(step=step, samples=samples, loss=float(loss.detach()),
                        seconds=round(time.time() - t0, 1))
             history.append(met)
             bar.write(f"val step {step}: ego ADE {met['ego_ade_m']:.2f} m, FDE "
