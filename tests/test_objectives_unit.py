@@ -282,3 +282,28 @@ def test_collision_overlaps_agree_with_python_fcl(rng):
                                             CTX.agent_valid) >= 0 for e in batch])
     assert fcl_hit.any() and (~fcl_hit).any()
     np.testing.assert_array_equal(torch_hit, fcl_hit)
+
+
+def test_planning_context_grid_holds_a_motorway_proposal():
+    """An 8 s proposal at 30 m/s (240 m) must stay on the ESDF grid, not read clamped borders."""
+    from diffusearch.objectives.context import esdf_size_for, planning_context
+    from diffusearch.synthetic.maps import straight_road
+    from diffusearch.types import Prediction
+
+    assert esdf_size_for(np.zeros(2), np.zeros((80, 2))) == (120.0, 0.25)
+    road = straight_road(num_lanes=2, length_m=1200.0)
+    from test_model_baselines import _ego_scene
+
+    sc = _ego_scene(road, 1.75, 0.0, 30.0)
+    t = np.arange(1, 81) * 0.1
+    ego = np.stack([150.0 + 30.0 * t, np.full(80, 1.75), np.zeros(80), np.full(80, 30.0)], -1)
+    pred = Prediction(ego=ego, agents=np.zeros((0, 80, 4)), agent_ids=np.zeros(0, np.int64),
+                      agent_size=np.zeros((0, 2)), agent_type=np.zeros(0, np.int8),
+                      agent_valid=np.zeros((0, 80), bool))
+    ctx = planning_context(sc, pred)
+    x0, x1, y0, y1 = ctx.esdf.extent
+    assert x0 < 150.0 and x1 > ego[-1, 0] + 10.0
+    near_edge = np.array([ego[-1, 0] + 0.3, 4.6])  # off the ridge: bilinear is exact there
+    exact = -road.map.drivable_area.exterior.distance(shapely.Point(*near_edge))
+    assert exact < -0.3
+    assert abs(float(ctx.esdf.lookup(near_edge)) - exact) < 0.05

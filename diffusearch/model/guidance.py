@@ -35,7 +35,7 @@ class GuidanceConfig:
     weight: float = 1.0
     t_min: float = 0.0
     t_max: float = 0.5
-    iterations: int = 2
+    iterations: int = 1
     max_step_m: float = 5.0
 
     def __post_init__(self):

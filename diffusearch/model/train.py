@@ -39,7 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--init-from", type=Path, default=None,
                    help="start from these weights (and their normalisation) with a fresh optimiser")
     p.add_argument("--dropout", type=float, default=0.0)
-    p.add_argument("--truncate-lanes", type=float, default=0.3,
+    p.add_argument("--truncate-lanes", type=float, default=0.0,
                    help="probability that a lane window is cut short (map-edge augmentation)")
     p.add_argument("--max-val", type=int, default=600, help="cap on real val scenes")
     p.add_argument("--synthetic", type=int, default=100, help="synthetic train scenes")

@@ -24,17 +24,34 @@ DEFAULT_SPEED_LIMIT_MPS: float = 50.0 / 3.6
 _ROUTE_BACK_M = 30.0  # route polyline kept behind the ego [m]
 
 
-def planning_context(scene: Scene, prediction: Prediction, *, esdf_size_m: float = 120.0,
-                     esdf_resolution_m: float = 0.25) -> PlanningContext:
+ESDF_SIZES_M = (120.0, 240.0, 480.0)  # grid sides tried, smallest first; each has 480 cells a side
+
+
+def esdf_size_for(p0: np.ndarray, ego_xy: np.ndarray) -> tuple[float, float]:
+    """(side, resolution) of the smallest grid of :data:`ESDF_SIZES_M` that holds the proposal
+    ``ego_xy [T, 2]`` from ``p0`` with a 20 % + 10 m margin (the grid is centred between them and
+    snapped to a quarter of its side); the resolution keeps 480 cells a side."""
+    ok = np.isfinite(ego_xy).all(-1)
+    reach = float(np.hypot(*(ego_xy[ok] - p0).T).max()) if ok.any() else 0.0
+    need = 1.2 * reach + 10.0
+    for size in ESDF_SIZES_M:
+        if 0.5 * need <= 0.5 * size - (size / 8) * np.sqrt(2.0) - 10.0:
+            return size, size / 480.0
+    return ESDF_SIZES_M[-1], ESDF_SIZES_M[-1] / 480.0
+
+
+def planning_context(scene: Scene, prediction: Prediction, *, esdf_size_m: float | None = None,
+                     esdf_resolution_m: float | None = None) -> PlanningContext:
     """Everything the objectives need for one planning cycle, in the map frame.
 
     Args:
         scene: the current scene (``scene.current`` is the present).
         prediction: joint prediction; its agents give the boxes ``[M, T, 5]`` and validity.
         esdf_size_m: side of the square ESDF grid [m]; the grid is centred between the ego and
-            the far end of the proposal (the ego stays >= 10 m inside), so outside it the
-            lookup is clamped to the border value (right for straight roads).
-        esdf_resolution_m: ESDF grid spacing [m].
+            the far end of the proposal (the ego stays >= 10 m inside), and outside it the
+            lookup is clamped to the border value. Default: :func:`esdf_size_for` (120, 240 or
+            480 m, so that an 8 s motorway proposal stays on the grid).
+        esdf_resolution_m: ESDF grid spacing [m] (default: the side / 480).
     Returns:
         A :class:`PlanningContext` (speed limit: the ego lane's, else the next route lane's,
         else ``max(DEFAULT_SPEED_LIMIT_MPS, current ego speed)``).
@@ -49,7 +66,13 @@ def planning_context(scene: Scene, prediction: Prediction, *, esdf_size_m: float
     boxes = prediction.agent_boxes().astype(np.float64)
     valid = prediction.agent_valid.astype(bool) & np.isfinite(boxes).all(-1)
     boxes = np.where(valid[..., None], boxes, 0.0)  # invalid entries hold 0, never NaN
-    centre = _esdf_centre(s0[:2], np.asarray(prediction.ego, np.float64)[:, :2], esdf_size_m)
+    ego_xy = np.asarray(prediction.ego, np.float64)[:, :2]
+    if esdf_size_m is None:
+        esdf_size_m, auto_res = esdf_size_for(s0[:2], ego_xy)
+        esdf_resolution_m = esdf_resolution_m or auto_res
+    elif esdf_resolution_m is None:
+        esdf_resolution_m = 0.25
+    centre = _esdf_centre(s0[:2], ego_xy, esdf_size_m)
     esdf = scene.map.esdf(centre, size_m=esdf_size_m, resolution_m=esdf_resolution_m)
     lane_ids = _ego_lanes(scene)
     return PlanningContext(
