@@ -32,6 +32,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("docs/MODEL.md"))
     p.add_argument("--json", type=Path, default=None, help="also write the numbers as json")
     p.add_argument("--synthetic", action="store_true", help="evaluate on the synthetic suite")
+    p.add_argument("--datasets", default=",".join(DATASETS), help="e.g. exiD (default: all)")
+    p.add_argument("--full-map-context", action="store_true",
+                   help="ablation: feed every nearby lane and agent, not only the ego's road")
+    p.add_argument("--section", default="openloop", help="markdown section written in --out")
 
 
 # ----------------------------------------------------------------------------- baselines
@@ -256,6 +260,8 @@ def markdown(res: dict, header: str) -> str:
     row("ego overlaps predicted neighbour [% scenes]", "overlap_pred", 1, 100)
     row("ego overlaps logged neighbour [% scenes]", "overlap_log", 1, 100)
     row("  (recorded expert, same check) [%]", "overlap_log_expert", 1, 100)
+    if not any(res[c].get("guided_scenes", 0) for c in cols):
+        return "\n".join(lines) + "\n"
     lines += ["", "Guidance on vs off (same seed; objective values from `objectives.breakdown`, "
               "context agents = the model's unguided estimate):", "",
               "| figure | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
@@ -286,25 +292,32 @@ def write_section(path: Path, name: str, text: str) -> None:
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     model = DiffusionModel.from_pretrained(args.weights)
+    ft.EGO_ROAD_ONLY = not args.full_map_context
     t0 = time.time()
     if args.synthetic:
         scenes = md.synthetic_scenes(args.max_scenes, args.seed + 20_000)
     else:
         scenes = []
-        for d in DATASETS:
+        for d in [d for d in DATASETS if d in args.datasets.split(",")]:
             scenes += md.real_scenes("val", args.max_scenes, args.seed, datasets=[d])
     if not scenes:
         print("eval-openloop: no val scenes (data loader missing or data dir absent)")
         return 1
     res = evaluate_scenes(model, scenes, args.seed, args.guided_scenes)
-    hdr = (f"## Open-loop evaluation\n\n`diffusearch eval-openloop --max-scenes {args.max_scenes} "
-           f"--guided-scenes {args.guided_scenes}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
+    flags = "".join([f" --weights {args.weights}" if args.weights else "",
+                     f" --datasets {args.datasets}" if args.datasets != ",".join(DATASETS) else "",
+                     " --full-map-context" if args.full_map_context else "",
+                     f" --section {args.section}" if args.section != "openloop" else ""])
+    title = "Open-loop evaluation" + (" (ablation)" if args.section != "openloop" else "")
+    hdr = (f"## {title}\n\n`diffusearch eval-openloop --max-scenes {args.max_scenes} "
+           f"--guided-scenes {args.guided_scenes}{flags}` on "
+           f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
            f", 2-core KVM Xeon, 24 GB, no GPU; {time.time() - t0:.0f} s; weights "
            f"{args.weights or 'shipped'}; model sampled unguided ({model.sampler.solver}, "
            f"{model.sampler.steps} steps, smoothing degree {model.sampler.smooth_degree}), seed "
            f"{args.seed}; guidance {model.guidance}.")
     text = markdown(res, hdr)
-    write_section(args.out, "openloop", text)
+    write_section(args.out, args.section, text)
     if args.json:
         args.json.write_text(json.dumps(res, indent=1))
     print(text)

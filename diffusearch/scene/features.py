@@ -31,6 +31,7 @@ STATIC_FEATURES = 2 + len(AgentType) + 1  # length, width, type one-hot, is_ego
 LANE_FEATURES = 8  # centre xy, left-centre dxy, right-centre dxy, direction cos/sin
 LANE_ATTRS = 4  # speed limit / 30 m/s, has limit, on route, in intersection
 TARGET_FEATURES = 4  # x, y, cos h, sin h
+EGO_ROAD_ONLY = True  # context = the ego's road (see ego_road); False: every lane and agent near
 
 
 @dataclass(frozen=True, slots=True)
@@ -334,7 +335,7 @@ def featurize(scene: Scene, with_target: bool = True) -> SceneTensors:
     ox, oy, oh = float(e[0]), float(e[1]), float(e[2])
     c, s = np.cos(oh), np.sin(oh)
     ag = scene.agents
-    road = ego_road(scene, ox, oy)
+    road = ego_road(scene, ox, oy) if EGO_ROAD_ONLY else None
     # 1. neighbour selection (observed now, nearest first; not on another road's lanes)
     if ag.num_agents:
         dist = np.hypot(ag.x[:, cur] - ox, ag.y[:, cur] - oy)
