@@ -53,17 +53,31 @@ def test_guide_x0_moves_only_the_ego_and_lowers_cost():
 
 
 def test_guidance_lowers_objective_on_collision_scene(stopped_scene):
+    """On the first synthetic conflict scene whose unguided proposal has a positive objective
+    (a well-trained model already stops for some of them), guidance must lower it."""
+    from diffusearch.synthetic import make_scenario
+
     m = DiffusionModel.from_pretrained()
     objs = ob.ObjectiveSet.default()
-    off = m.propose(stopped_scene, guidance=False, seed=0)
-    ctx = ob.planning_context(stopped_scene, off)
-    on = m.propose(stopped_scene, objectives=objs, guidance=True, seed=0, context=ctx)
-    off_cost = float(ob.guidance_loss(objs, ctx)(torch.as_tensor(off.ego[None]))[0])
+    cands = [stopped_scene] + [make_scenario(k, s) for k in ("stopped_vehicle", "lead_brake",
+                                                             "cut_in", "pedestrian_crossing")
+                               for s in range(1, 4)]
+    found = None
+    for sc in cands:
+        off = m.propose(sc, guidance=False, seed=0)
+        ctx = ob.planning_context(sc, off)
+        off_cost = float(ob.guidance_loss(objs, ctx)(torch.as_tensor(off.ego[None]))[0])
+        if off_cost > 1e-3:
+            found = (sc, off, ctx, off_cost)
+            break
+    assert found is not None, "no conflict scene with a positive unguided objective"
+    sc, off, ctx, off_cost = found
+    on = m.propose(sc, objectives=objs, guidance=True, seed=0, context=ctx)
     on_cost = float(ob.guidance_loss(objs, ctx)(torch.as_tensor(on.ego[None]))[0])
-    assert on_cost < off_cost, (on_cost, off_cost)
+    assert on_cost < off_cost, (sc.name, on_cost, off_cost)
     # guidance off is the plain model: same seed, same sample
-    again = m.propose(stopped_scene, guidance=False, seed=0)
+    again = m.propose(sc, guidance=False, seed=0)
     np.testing.assert_array_equal(again.ego, off.ego)
     # a zero weight is the same as off
     m0 = DiffusionModel(m.net, m.schedule, m.sampler, GuidanceConfig(weight=0.0))
-    np.testing.assert_array_equal(m0.propose(stopped_scene, guidance=True, seed=0).ego, off.ego)
+    np.testing.assert_array_equal(m0.propose(sc, guidance=True, seed=0).ego, off.ego)
