@@ -8,6 +8,7 @@ update rule (STYLE principle 5), nothing else.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -51,11 +52,16 @@ class SolverState:
     h_prev: float | None = None
 
 
+def _alpha_sigma(sched: VPSchedule, t: float) -> tuple[float, float]:
+    """alpha(t), sigma(t) as Python floats (the solver's per-step scalars; no tensor ops)."""
+    a = math.exp(-0.25 * t * t * (sched.beta_max - sched.beta_min) - 0.5 * t * sched.beta_min)
+    return a, math.sqrt(max(1.0 - a * a, 0.0))
+
+
 def _lam(sched: VPSchedule, t: float) -> float:
     """Half log-SNR lambda(t) = log(alpha / sigma) (inf at t = 0)."""
-    tt = torch.tensor(float(t), dtype=torch.float64)
-    a, s = sched.alpha(tt), sched.sigma(tt)
-    return float(torch.log(a / s)) if s > 0 else float("inf")
+    a, s = _alpha_sigma(sched, float(t))
+    return math.log(a / s) if s > 0 else float("inf")
 
 
 def step(sched: VPSchedule, x_t: torch.Tensor, x0: torch.Tensor, t: float, s: float,
@@ -69,9 +75,8 @@ def step(sched: VPSchedule, x_t: torch.Tensor, x0: torch.Tensor, t: float, s: fl
     ``(1 + 1/(2r)) x0 - 1/(2r) x0_prev`` with ``r = h_prev / h`` (Algorithm 2), and falls back to
     first order on the first and the final (s = 0) step.
     """
-    tt = torch.tensor([float(t), float(s)], dtype=torch.float64)
-    a_t, a_s = (float(v) for v in sched.alpha(tt))
-    sg_t, sg_s = (float(v) for v in sched.sigma(tt))
+    a_t, sg_t = _alpha_sigma(sched, float(t))
+    a_s, sg_s = _alpha_sigma(sched, float(s))
     ratio = sg_s / sg_t
     exp_neg_h = (sg_s * a_t) / (a_s * sg_t)
     d = x0
