@@ -213,6 +213,14 @@ class Lane:
         d = np.diff(self.centerline, axis=0)
         return float(np.hypot(d[:, 0], d[:, 1]).sum())
 
+    def heading_error(self, xy: np.ndarray, heading: float) -> float:
+        """|heading - lane direction| [rad] in [0, pi], the direction taken at the centreline
+        point nearest to ``xy`` (central difference)."""
+        c = self.centerline
+        k = int(np.argmin(np.hypot(*(c - np.asarray(xy)[:2]).T)))
+        d = c[min(k + 1, len(c) - 1)] - c[max(k - 1, 0)]
+        return abs(float(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - heading)))))
+
     def polygon(self):
         """shapely Polygon of the lane area (left boundary then reversed right)."""
         import shapely
@@ -316,16 +324,29 @@ class Map:
             self._cache["polys"] = {i: ln.polygon() for i, ln in self.lanes.items()}
         return self._cache["polys"]
 
-    def lanes_at(self, xy: np.ndarray) -> list[int]:
-        """Ids of the lanes whose polygon contains the point ``xy`` [2]."""
+    def lane_tree(self):
+        """Cached (shapely STRtree of the lane polygons, lane id of each tree item)."""
         import shapely
 
         if "tree" not in self._cache:
             ids = list(self.lane_polygons())
             self._cache["tree"] = (shapely.STRtree([self.lane_polygons()[i] for i in ids]), ids)
-        tree, ids = self._cache["tree"]
+        return self._cache["tree"]
+
+    def lanes_at(self, xy: np.ndarray) -> list[int]:
+        """Ids of the lanes whose polygon contains the point ``xy`` [2]."""
+        import shapely
+
+        tree, ids = self.lane_tree()
         hits = tree.query(shapely.Point(float(xy[0]), float(xy[1])), predicate="intersects")
         return [ids[int(k)] for k in hits]
+
+    def nearest_lane(self, xy: np.ndarray) -> int:
+        """Id of the lane whose polygon is nearest to the point ``xy`` [2]."""
+        import shapely
+
+        tree, ids = self.lane_tree()
+        return ids[int(tree.query_nearest(shapely.Point(float(xy[0]), float(xy[1])))[0])]
 
     def validate(self) -> None:
         for i, ln in self.lanes.items():

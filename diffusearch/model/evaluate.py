@@ -58,15 +58,8 @@ def _lane_path(scene: Scene) -> np.ndarray | None:
     here = scene.map.lanes_at(s0[:2])
     if not here:
         return None
-
-    def heading_error(i):
-        c = lanes[i].centerline
-        k = int(np.argmin(np.hypot(*(c - s0[:2]).T)))
-        d = c[min(k + 1, len(c) - 1)] - c[max(k - 1, 0)]
-        return abs(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - s0[2]))))
-
     on_route = set(scene.route)
-    seq = [min(here, key=heading_error)]
+    seq = [min(here, key=lambda i: lanes[i].heading_error(s0[:2], s0[2]))]
     while lanes[seq[-1]].successors and len(seq) < 50:
         succ = lanes[seq[-1]].successors
         nxt = next((j for j in succ if j in on_route), succ[0])

@@ -35,7 +35,7 @@ def esdf_size_for(p0: np.ndarray, ego_xy: np.ndarray) -> tuple[float, float]:
     reach = float(np.hypot(*(ego_xy[ok] - p0).T).max()) if ok.any() else 0.0
     need = 1.2 * reach + 10.0
     for size in ESDF_SIZES_M:
-        if 0.5 * need <= 0.5 * size - (size / 8) * np.sqrt(2.0) - 10.0:
+        if 0.5 * need <= _max_centre_shift(size):
             return size, size / 480.0
     return ESDF_SIZES_M[-1], ESDF_SIZES_M[-1] / 480.0
 
@@ -81,6 +81,12 @@ def planning_context(scene: Scene, prediction: Prediction, *, esdf_size_m: float
         route_centerline=_route_centerline(scene, lane_ids), dt_s=prediction.dt_s, scene=scene)
 
 
+def _max_centre_shift(size_m: float) -> float:
+    """How far the grid centre may be from a point that must stay 10 m inside the grid:
+    map.esdf snaps the centre to size/4 (up to size/8 per axis)."""
+    return 0.5 * size_m - (size_m / 8) * np.sqrt(2.0) - 10.0
+
+
 def _esdf_centre(p0: np.ndarray, ego_xy: np.ndarray, size_m: float) -> np.ndarray:
     """Centre between the ego and the proposal's farthest point, keeping the ego inside."""
     ok = np.isfinite(ego_xy).all(-1)
@@ -88,8 +94,7 @@ def _esdf_centre(p0: np.ndarray, ego_xy: np.ndarray, size_m: float) -> np.ndarra
         return p0
     far = ego_xy[ok][np.argmax(np.hypot(*(ego_xy[ok] - p0).T))]
     shift = 0.5 * (far - p0)
-    # map.esdf snaps the centre to size/4 (up to size/8 per axis): keep the ego 10 m inside
-    max_shift = max(0.5 * size_m - (size_m / 8) * np.sqrt(2.0) - 10.0, 0.0)
+    max_shift = max(_max_centre_shift(size_m), 0.0)
     n = float(np.hypot(*shift))
     return p0 + (shift * (max_shift / n) if n > max_shift else shift)
 
@@ -99,14 +104,8 @@ def _ego_lanes(scene: Scene) -> list[int]:
     s0 = scene.ego_state
     ids = scene.map.lanes_at(s0[:2])
     route = set(scene.route)
-
-    def heading_err(i: int) -> float:
-        c = scene.map.lanes[i].centerline
-        k = int(np.argmin(np.hypot(*(c - s0[:2]).T)))
-        d = c[min(k + 1, len(c) - 1)] - c[max(k - 1, 0)]
-        return abs(float(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - s0[2])))))
-
-    return sorted(ids, key=lambda i: (i not in route, heading_err(i)))
+    return sorted(ids, key=lambda i: (i not in route,
+                                      scene.map.lanes[i].heading_error(s0[:2], s0[2])))
 
 
 def _speed_limit(scene: Scene, lane_ids: list[int]) -> float:

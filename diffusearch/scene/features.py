@@ -144,31 +144,29 @@ def _map_lanes(scene: Scene) -> dict:
     lanes = list(by_id.values())
     index = {ln.id: i for i, ln in enumerate(lanes)}
     lens = np.array([max(ln.length_m, 1e-3) for ln in lanes]) if lanes else np.zeros(0)
-    own = [_resample(np.asarray(ln.centerline, np.float64), int(np.clip(np.ceil(n) + 1, 2, 2000)))
-           for ln, n in zip(lanes, lens)]
-    chains, base, spans = [], np.zeros(len(lanes)), []
+    npts = [int(np.clip(np.ceil(n) + 1, 2, 2000)) for n in lens]
+    res = [[_resample(np.asarray(poly, np.float64), q)  # each lane once: centre, left, right
+            for poly in (ln.centerline, ln.left, ln.right)] for ln, q in zip(lanes, npts)]
+    own = [r[0] for r in res]
+    base, spans = np.zeros(len(lanes)), []
     c_rows, l_rows, r_rows, s_rows = [], [], [], []
     for i, ln in enumerate(lanes):  # once per map
-        seq = _chain(by_id, ln.id, LANE_BACK_M, LANE_AHEAD_M)
         parts = {k: [] for k in ("c", "l", "r", "s")}
         start, span = 0.0, []
-        for lid in seq:
-            other = by_id[lid]
-            n_pts = int(np.clip(np.ceil(lens[index[lid]]) + 1, 2, 2000))
+        for lid in _chain(by_id, ln.id, LANE_BACK_M, LANE_AHEAD_M):
+            j = index[lid]
             skip = 1 if parts["c"] else 0  # the joint point appears once
-            parts["c"].append(_resample(np.asarray(other.centerline, np.float64), n_pts)[skip:])
-            parts["l"].append(_resample(np.asarray(other.left, np.float64), n_pts)[skip:])
-            parts["r"].append(_resample(np.asarray(other.right, np.float64), n_pts)[skip:])
-            parts["s"].append(start + np.linspace(0.0, lens[index[lid]], n_pts)[skip:])
+            for key, arr in zip(("c", "l", "r"), res[j]):
+                parts[key].append(arr[skip:])
+            parts["s"].append(start + np.linspace(0.0, lens[j], npts[j])[skip:])
             if lid == ln.id:
                 base[i] = start
-            span.append((index[lid], start, start + lens[index[lid]]))
-            start += lens[index[lid]]
+            span.append((j, start, start + lens[j]))
+            start += lens[j]
         c_rows.append(np.concatenate(parts["c"]))
         l_rows.append(np.concatenate(parts["l"]))
         r_rows.append(np.concatenate(parts["r"]))
         s_rows.append(np.concatenate(parts["s"]))
-        chains.append(seq)
         spans.append(span)
     q_own = max((len(o) for o in own), default=2)
     q_ch = max((len(c) for c in c_rows), default=2)
@@ -233,12 +231,7 @@ def ego_road(scene: Scene, x: float, y: float) -> set[int] | None:
     comp = _components(scene)
     if len(set(comp.values())) <= 1:
         return None
-    here = scene.map.lanes_at(np.array([x, y]))
-    if not here:
-        import shapely
-
-        tree, ids = scene.map._cache["tree"]
-        here = [ids[int(tree.query_nearest(shapely.Point(x, y))[0])]]
+    here = scene.map.lanes_at(np.array([x, y])) or [scene.map.nearest_lane(np.array([x, y]))]
     labels = {comp[i] for i in here}
     return {i for i, c in comp.items() if c in labels}
 
@@ -247,7 +240,7 @@ def _off_road_agents(scene: Scene, road: set[int], x: np.ndarray, y: np.ndarray)
     """[N] bool: the point lies on some lane and on none of ``road``'s lanes."""
     import shapely
 
-    tree, ids = scene.map._cache["tree"]
+    tree, ids = scene.map.lane_tree()
     pt_idx, lane_idx = tree.query(shapely.points(np.stack([x, y], -1)), predicate="intersects")
     on_any = np.zeros(len(x), bool)
     on_road = np.zeros(len(x), bool)
