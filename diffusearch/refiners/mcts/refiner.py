@@ -99,23 +99,19 @@ class MCTSConfig:
         if self.selections_per_batch < 1:
             raise ValueError(f"MCTSConfig.selections_per_batch must be >= 1, "
                              f"got {self.selections_per_batch}")
-        if self.q_normalization not in ("tree", "siblings"):
-            raise ValueError(f"MCTSConfig.q_normalization must be 'tree' or 'siblings', "
-                             f"got {self.q_normalization!r}")
-        if self.value_transform not in ("log", "none"):
-            raise ValueError(f"MCTSConfig.value_transform must be 'log' or 'none', "
-                             f"got {self.value_transform!r}")
         if self.proposal_smoothing_steps < 1:
             raise ValueError(f"MCTSConfig.proposal_smoothing_steps must be >= 1, "
                              f"got {self.proposal_smoothing_steps}")
-        if self.action_grid not in ("absolute", "residual"):
-            raise ValueError(f"MCTSConfig.action_grid must be 'absolute' or 'residual', "
-                             f"got {self.action_grid!r}")
-        if self.completion not in ("track", "path", "replay"):
-            raise ValueError(f"MCTSConfig.completion must be 'track', 'path' or 'replay', "
-                             f"got {self.completion!r}")
-        if self.backup not in ("max", "mean"):
-            raise ValueError(f"MCTSConfig.backup must be 'max' or 'mean', got {self.backup!r}")
+        for name, allowed in (("q_normalization", ("tree", "siblings")),
+                              ("value_transform", ("log", "none")),
+                              ("action_grid", ("absolute", "residual")),
+                              ("completion", ("track", "path", "replay")),
+                              ("backup", ("max", "mean"))):
+            v = getattr(self, name)
+            if v not in allowed:
+                quoted = [f"'{a}'" for a in allowed]
+                raise ValueError(f"MCTSConfig.{name} must be {', '.join(quoted[:-1])} or "
+                                 f"{quoted[-1]}, got {v!r}")
         if not self.accel_grid_mps2 or not self.steer_grid_rad:
             raise ValueError("MCTSConfig: accel_grid_mps2 and steer_grid_rad must not be empty")
 
