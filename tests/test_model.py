@@ -3,10 +3,12 @@
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from test_model_scenes import toy_scene
 
 from diffusearch.model import DiffusionModel, JointModel, ModelConfig, SamplerConfig, VPSchedule
 from diffusearch.model import data as md
+from diffusearch.model.denoiser import timestep_embedding
 from diffusearch.model.sampler import sample
 from diffusearch.model.scheduler import step
 from diffusearch.model.train import diffusion_loss
@@ -49,6 +51,47 @@ def test_sampler_pins_the_current_state():
     pred = m.propose(toy_scene(seed=1), guidance=False, steps=4)
     assert pred.ego.shape == (80, 4) and pred.agents.shape == (5, 80, 4)
     assert np.isfinite(pred.ego).all()
+
+
+def _attention_reference(mod, q_in, kv_in, mask):
+    """Multi-head attention with the module's own q / kv / o projections and a bool key mask."""
+    b, n, d = q_in.shape
+    m, h = kv_in.shape[1], mod.h
+    q = mod.q(q_in).view(b, n, h, d // h).transpose(1, 2)
+    k, v = mod.kv(kv_in).view(b, m, 2, h, d // h).permute(2, 0, 3, 1, 4)
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None])
+    return mod.o(out.transpose(1, 2).reshape(b, n, d))
+
+
+def test_denoiser_step_matches_the_unfused_blocks():
+    """The sampler's path (scene keys/values cached, q+kv and all adaLN projections stacked)
+    computes what the blocks' separate layers compute."""
+    torch.manual_seed(0)
+    net = JointModel(SMALL)
+    with torch.no_grad():
+        for p in net.parameters():  # adaLN-Zero starts at zero: make every path count
+            p.normal_(0.0, 0.2)
+    b = _batch([toy_scene(seed=1), toy_scene(seed=2, n_agents=2)])
+    tok, tm = net.encode(b)
+    am = b["target_mask"][:, :, 0]
+    x, t = torch.randn(2, 11, 81, 4), torch.tensor([0.3, 0.7])
+    den = net.denoiser
+    got = den.step(x, t, den.context(tok, tm, am))
+    k = am.shape[1]
+    slot = torch.cat([den.slot[:1], den.slot[1:].expand(k - 1, -1)])
+    h = den.inp(x.reshape(2, k, -1)) + den.agent_proj(tok[:, :k]) + slot
+    c = den.time(timestep_embedding(t, h.shape[-1]))
+    for blk in den.blocks:
+        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = blk.ada(F.silu(c))[:, None].chunk(9, -1)
+        y = blk.n1(h) * (1 + sc1) + sh1
+        h = h + g1 * _attention_reference(blk.self_attn, y, y, am)
+        y = blk.n2(h) * (1 + sc2) + sh2
+        h = h + g2 * _attention_reference(blk.cross_attn, y, tok, tm)
+        h = h + g3 * blk.mlp(blk.n3(h) * (1 + sc3) + sh3)
+    sh, sc = den.final_ada(F.silu(c))[:, None].chunk(2, -1)
+    want = den.out(den.final_norm(h) * (1 + sc) + sh).view_as(x)
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(den(x, t, tok, tm, am), got)  # training path = sampling path
 
 
 def test_checkpoint_round_trip(tmp_path):

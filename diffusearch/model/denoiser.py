@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 
 import torch
 import torch.nn.functional as F
@@ -73,12 +74,21 @@ class SceneEncoder(nn.Module):
         return self.norm(tok) * mask[..., None], mask
 
 
+@lru_cache(maxsize=4)
+def _frequencies(half: int) -> torch.Tensor:
+    return torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / half)
+
+
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
     """Sinusoidal embedding of diffusion time ``t [B]`` in (0, 1] -> ``[B, dim]``."""
-    half = dim // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / half)
-    arg = 1000.0 * t[:, None].float() * freqs[None]
+    arg = 1000.0 * t[:, None].float() * _frequencies(dim // 2)[None]
     return torch.cat([torch.cos(arg), torch.sin(arg)], -1)
+
+
+def attention_bias(mask: torch.Tensor) -> torch.Tensor:
+    """[B, M] bool key mask (True = valid) -> [B, 1, 1, M] additive float bias (0 / -inf)."""
+    zero = torch.zeros((), dtype=torch.float32)
+    return torch.where(mask, zero, torch.tensor(float("-inf")))[:, None, None, :]
 
 
 class _Attention(nn.Module):
@@ -89,13 +99,43 @@ class _Attention(nn.Module):
         self.kv = nn.Linear(d, 2 * d)
         self.o = nn.Linear(d, d)
 
-    def forward(self, x, ctx, key_mask):
-        b, n, d = x.shape
-        m = ctx.shape[1]
-        q = self.q(x).view(b, n, self.h, d // self.h).transpose(1, 2)
+    def keys_values(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """ctx [B, M, d] -> keys and values [B, heads, M, d / heads]."""
+        b, m, d = ctx.shape
         k, v = self.kv(ctx).view(b, m, 2, self.h, d // self.h).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask[:, None, None, :])
+        return k, v
+
+    def attend(self, x, k, v, bias):
+        """x [B, N, d] queries against precomputed keys/values; bias from :func:`attention_bias`."""
+        b, n, d = x.shape
+        q = self.q(x).view(b, n, self.h, d // self.h).transpose(1, 2)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
         return self.o(out.transpose(1, 2).reshape(b, n, d))
+
+    def fused_qkv(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Weight and bias of q and kv stacked, for self-attention in one matmul."""
+        return torch.cat([self.q.weight, self.kv.weight]), torch.cat([self.q.bias, self.kv.bias])
+
+    def self_attend(self, x, qkv: tuple[torch.Tensor, torch.Tensor], bias):
+        """Self-attention of x [B, N, d] with the :meth:`fused_qkv` projection."""
+        b, n, d = x.shape
+        q, k, v = F.linear(x, *qkv).view(b, n, 3, self.h, d // self.h).permute(2, 0, 3, 1, 4)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
+        return self.o(out.transpose(1, 2).reshape(b, n, d))
+
+
+@dataclass
+class DenoiserContext:
+    """What stays fixed across the solver steps of one sample: the scene tokens' keys/values of
+    every cross-attention, the agents' scene-token term, the attention biases, and the stacked
+    weights that let each step run one matmul where the blocks would run several."""
+
+    scene_kv: list  # per block: (keys, values) [B, heads, M, d / heads]
+    self_qkv: list  # per block: stacked (weight, bias) of the self-attention q and kv
+    ada: tuple  # (weight, bias) of every block's adaLN projection and the final one, stacked
+    scene_bias: torch.Tensor  # [B, 1, 1, M]
+    agent_bias: torch.Tensor  # [B, 1, 1, K]
+    agent_term: torch.Tensor  # [B, K, d]
 
 
 class DiTBlock(nn.Module):
@@ -111,13 +151,15 @@ class DiTBlock(nn.Module):
         nn.init.zeros_(self.ada.weight)
         nn.init.zeros_(self.ada.bias)
 
-    def forward(self, x, c, agent_mask, scene, scene_mask):
-        """x [B, K, d] agent tokens, c [B, d] time conditioning, masks True = valid."""
-        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = self.ada(F.silu(c))[:, None].chunk(9, -1)
+    def forward(self, x, mod, agent_bias, self_qkv, scene_kv, scene_bias):
+        """x [B, K, d] agent tokens; mod [B, 1, 9d] this block's adaLN output (``ada`` of the
+        time conditioning); biases from :func:`attention_bias`; self_qkv the self-attention's
+        fused projection; scene_kv the cross-attention keys/values of the scene tokens."""
+        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mod.chunk(9, -1)
         h = self.n1(x) * (1 + sc1) + sh1
-        x = x + g1 * self.self_attn(h, h, agent_mask)
+        x = x + g1 * self.self_attn.self_attend(h, self_qkv, agent_bias)
         h = self.n2(x) * (1 + sc2) + sh2
-        x = x + g2 * self.cross_attn(h, scene, scene_mask)
+        x = x + g2 * self.cross_attn.attend(h, *scene_kv, scene_bias)
         h = self.n3(x) * (1 + sc3) + sh3
         return x + g3 * self.mlp(h)
 
@@ -152,16 +194,33 @@ class Denoiser(nn.Module):
         nn.init.zeros_(self.final_ada.weight)
         nn.init.zeros_(self.final_ada.bias)
 
-    def forward(self, x_t, t, scene, scene_mask, agent_mask):
-        b, k = x_t.shape[:2]
+    def context(self, scene, scene_mask, agent_mask) -> DenoiserContext:
+        """The step-independent part of the forward pass (computed once per sample)."""
+        k = agent_mask.shape[1]
         slot = torch.cat([self.slot[:1], self.slot[1:].expand(k - 1, -1)], 0)
-        x = self.inp(x_t.reshape(b, k, -1)) + self.agent_proj(scene[:, :k]) + slot
+        return DenoiserContext(
+            scene_kv=[blk.cross_attn.keys_values(scene) for blk in self.blocks],
+            self_qkv=[blk.self_attn.fused_qkv() for blk in self.blocks],
+            ada=(torch.cat([*(blk.ada.weight for blk in self.blocks), self.final_ada.weight]),
+                 torch.cat([*(blk.ada.bias for blk in self.blocks), self.final_ada.bias])),
+            scene_bias=attention_bias(scene_mask), agent_bias=attention_bias(agent_mask),
+            agent_term=self.agent_proj(scene[:, :k]) + slot)
+
+    def step(self, x_t, t, ctx: DenoiserContext):
+        """x0 prediction for x_t [B, K, T1, 4] at time t [B] given a :meth:`context`."""
+        b, k = x_t.shape[:2]
+        x = self.inp(x_t.reshape(b, k, -1)) + ctx.agent_term
         c = self.time(timestep_embedding(t, x.shape[-1]))
-        for blk in self.blocks:
-            x = blk(x, c, agent_mask, scene, scene_mask)
-        sh, sc = self.final_ada(F.silu(c))[:, None].chunk(2, -1)
+        d = x.shape[-1]
+        mods = F.linear(F.silu(c), *ctx.ada)[:, None].split([9 * d] * len(self.blocks) + [2 * d], -1)
+        for blk, mod, qkv, kv in zip(self.blocks, mods, ctx.self_qkv, ctx.scene_kv):
+            x = blk(x, mod, ctx.agent_bias, qkv, kv, ctx.scene_bias)
+        sh, sc = mods[-1].chunk(2, -1)
         x = self.final_norm(x) * (1 + sc) + sh
         return self.out(x).view(b, k, self.t1, ft.TARGET_FEATURES)
+
+    def forward(self, x_t, t, scene, scene_mask, agent_mask):
+        return self.step(x_t, t, self.context(scene, scene_mask, agent_mask))
 
 
 def cv_offset(cur: torch.Tensor, dt_s: float = 0.1) -> torch.Tensor:

@@ -98,8 +98,10 @@ class DiffusionModel:
             def denorm(xn):
                 return net.denormalize_target(xn, batch)
 
+            dctx = net.denoiser.context(tokens, tmask, amask)  # fixed across the steps
+
             def x0_fn(x_t, t):
-                return net.denoiser(x_t, t, tokens, tmask, amask)
+                return net.denoiser.step(x_t, t, dctx)
 
             guide = None
             if cost is not None:

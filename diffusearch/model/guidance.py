@@ -122,7 +122,7 @@ def guide_x0(x0n: torch.Tensor, denorm: Callable[[torch.Tensor], torch.Tensor],
         g[..., 2:] = 0.0  # move positions only (headings stay the model's)
         g_m = g[..., :2] / target_std[:2]  # gradient w.r.t. positions in metres
         if smooth is not None:
-            g_m = torch.einsum("ts,bksc->bktc", smooth, g_m)
+            g_m = smooth @ g_m
         peak = g_m.norm(dim=-1).amax(dim=(1, 2)).clamp(min=1e-12)  # [B]
         d_m = -g_m / peak[:, None, None, None] * (cfg.weight * cfg.max_step_m)  # metres
         d_n = torch.zeros_like(g)

@@ -7,6 +7,7 @@ The loop knows the denoiser only as a function ``(x_t, t) -> x0``, the scheduler
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Callable, Literal
 
 import torch
@@ -37,10 +38,12 @@ class SamplerConfig:
             raise ValueError("SamplerConfig.smooth_degree must be in [0, 20]")
 
 
+@lru_cache(maxsize=8)
 def smoothing_projection(horizon: int, degree: int) -> torch.Tensor:
     """``[T1, T1]`` least-squares projection onto ``c + sum_k a_k tau^k`` (k = 1..degree,
     tau = step / (T1 - 1)) that keeps step 0 fixed: applied along the time axis it removes
-    jitter from an x0 prediction while leaving the pinned present untouched."""
+    jitter from an x0 prediction while leaving the pinned present untouched (cached: treat the
+    returned tensor as read-only)."""
     tau = torch.linspace(0.0, 1.0, horizon, dtype=torch.float64)
     phi = torch.stack([tau[1:] ** k for k in range(1, degree + 1)], -1)  # [T, D]
     q, _ = torch.linalg.qr(phi)
@@ -78,7 +81,7 @@ def sample(x0_fn: X0Fn, current: torch.Tensor, schedule: VPSchedule, cfg: Sample
         x0 = x0_fn(x, torch.full((b,), t, dtype=current.dtype))
         x0 = torch.cat([current[:, :, None], x0[:, :, 1:]], 2)
         if proj is not None:
-            x0 = torch.einsum("ts,bksc->bktc", proj, x0)
+            x0 = proj @ x0  # [T1, T1] @ [B, K, T1, C]
         if guide is not None:
             x0 = guide(x0, t)
         x, state = step(schedule, x, x0, t, s, state, cfg.solver)
