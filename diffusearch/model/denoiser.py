@@ -212,7 +212,8 @@ class Denoiser(nn.Module):
         x = self.inp(x_t.reshape(b, k, -1)) + ctx.agent_term
         c = self.time(timestep_embedding(t, x.shape[-1]))
         d = x.shape[-1]
-        mods = F.linear(F.silu(c), *ctx.ada)[:, None].split([9 * d] * len(self.blocks) + [2 * d], -1)
+        widths = [9 * d] * len(self.blocks) + [2 * d]
+        mods = F.linear(F.silu(c), *ctx.ada)[:, None].split(widths, -1)
         for blk, mod, qkv, kv in zip(self.blocks, mods, ctx.self_qkv, ctx.scene_kv):
             x = blk(x, mod, ctx.agent_bias, qkv, kv, ctx.scene_bias)
         sh, sc = mods[-1].chunk(2, -1)
