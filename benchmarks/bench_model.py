@@ -70,8 +70,11 @@ def main() -> int:
         x = torch.randn(1, 11, 81, 4)
         tt = torch.full((1,), 0.5)
         am = batch["target_mask"][:, :, 0]
-        rows["denoiser forward (x10 per sample)"] = _median(
-            lambda: net.denoiser(x, tt, tok, tm, am), a.repeats)
+        rows["denoiser context: scene keys/values, stacked weights (once per call)"] = _median(
+            lambda: net.denoiser.context(tok, tm, am), a.repeats)
+        dctx = net.denoiser.context(tok, tm, am)
+        rows["denoiser step (x10 per sample)"] = _median(
+            lambda: net.denoiser.step(x, tt, dctx), a.repeats)
     rows["**unguided propose, 10 steps**"] = _median(
         lambda: model.propose(scene, guidance=False), a.repeats)
     guided_ok = True

@@ -8,7 +8,7 @@ from test_model_scenes import toy_scene
 
 from diffusearch.model import DiffusionModel, JointModel, ModelConfig, SamplerConfig, VPSchedule
 from diffusearch.model import data as md
-from diffusearch.model.denoiser import timestep_embedding
+from diffusearch.model.denoiser import timestep_embedding, trim_padding
 from diffusearch.model.sampler import sample
 from diffusearch.model.scheduler import step
 from diffusearch.model.train import diffusion_loss
@@ -164,6 +164,28 @@ def test_augmentation_keeps_ego_at_origin_and_past_intact():
     d0 = torch.cdist(b["agents"][:, 1:4, -1, :2], b["agents"][:, 1:4, -1, :2])
     d1 = torch.cdist(a["agents"][:, 1:4, -1, :2], a["agents"][:, 1:4, -1, :2])
     torch.testing.assert_close(d0, d1, atol=1e-3, rtol=0)
+
+
+def test_drop_outer_lane_removes_a_side_lane_and_its_vehicles():
+    three = toy_scene(n_agents=12, seed=3, lane_ys=(-3.5, 0.0, 3.5))
+    b = _batch([three, toy_scene(seed=1)])  # a three-lane and a two-lane road
+    out = md.drop_outer_lane(b, torch.Generator().manual_seed(0), prob=1.0)
+    assert int(out["lanes_mask"][0].sum()) == int(b["lanes_mask"][0].sum()) - 1 == 2
+    for k in ("lanes_mask", "agents_mask", "target_mask"):  # two lanes: left alone
+        assert torch.equal(out[k][1], b[k][1])
+    kept = out["lanes"][0][out["lanes_mask"][0]][:, :, 1].mean(1)  # lateral offsets left
+    assert (kept.abs() < 0.1).any()  # the ego's lane stays
+    dropped = ({-3.5, 3.5} - {round(float(y), 1) for y in kept}).pop()
+    y_now = b["agents"][0, :, -1, 1]
+    was_there = b["agents_mask"][0] & ((y_now - dropped).abs() < 1.0)
+    assert was_there.any() and not (out["agents_mask"][0] & was_there).any()
+    assert torch.equal(out["agents_mask"][0], b["agents_mask"][0] & ~was_there)
+    assert out["agents_mask"][0, 0] and torch.equal(out["target"], b["target"])
+    k = b["target_mask"].shape[1]
+    assert not out["target_mask"][0, :k][was_there[:k]].any()
+    # emptied slots in between are kept (masked) when the padding is trimmed
+    last = int(torch.nonzero(out["agents_mask"][0]).max()) + 1
+    assert trim_padding(out)["agents"].shape[1] >= last
 
 
 def test_smoothing_projection_keeps_polynomials_and_the_present():

@@ -17,27 +17,30 @@ def _tracks(ids, x0, y0, v, t):
 
 
 def toy_scene(n_agents: int = 5, seed: int = 0, ego_speed: float = 10.0, T: int = 121,
-              current: int = 20, stopped_ahead_m: float | None = None) -> Scene:
-    """Straight two-lane road along +x; ego at the origin in lane 1 (y = 0) at ``ego_speed``.
+              current: int = 20, stopped_ahead_m: float | None = None,
+              lane_ys: tuple = (0.0, 3.5)) -> Scene:
+    """Straight road along +x with lanes centred at ``lane_ys`` (default two lanes); ego at the
+    origin in lane 1 (y = 0) at ``ego_speed``; agents in random lanes.
 
     With ``stopped_ahead_m`` a stopped car sits in the ego lane that far ahead (the ego's
     constant-velocity future collides with it).
     """
     rng = np.random.default_rng(seed)
     lanes = {}
-    for i, yc in enumerate([0.0, 3.5]):
+    n = len(lane_ys)
+    for i, yc in enumerate(lane_ys):
         xs = np.linspace(-100, 400, 30)
         lanes[i + 1] = Lane(id=i + 1, centerline=np.stack([xs, np.full_like(xs, yc)], -1),
                             left=np.stack([xs, np.full_like(xs, yc + 1.75)], -1),
                             right=np.stack([xs, np.full_like(xs, yc - 1.75)], -1),
-                            adjacent_left=2 if i == 0 else None,
-                            adjacent_right=1 if i == 1 else None, speed_limit_mps=20.0)
+                            adjacent_left=i + 2 if i + 1 < n else None,
+                            adjacent_right=i if i > 0 else None, speed_limit_mps=20.0)
     area = shapely.union_all([ln.polygon() for ln in lanes.values()])
     m = Map(lanes=lanes, drivable_area=area, name="toy")
     t = (np.arange(T) - current) * 0.1
     ego = _tracks([0], np.array([0.0]), np.array([0.0]), np.array([ego_speed]), t)
     ax = rng.uniform(-40, 80, n_agents)
-    ay = rng.choice([0.0, 3.5], n_agents)
+    ay = rng.choice(np.asarray(lane_ys, float), n_agents)
     av = rng.uniform(5, 15, n_agents)
     if stopped_ahead_m is not None:
         ax[0], ay[0], av[0] = stopped_ahead_m, 0.0, 0.0

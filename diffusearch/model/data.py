@@ -186,3 +186,45 @@ def truncate_lanes(batch: dict, gen: torch.Generator, prob: float = 0.3,
     new = new * batch["lanes_mask"][:, :, None, None]
     return dict(batch, lanes=new)
 
+
+
+def drop_outer_lane(batch: dict, gen: torch.Generator, prob: float = 0.5,
+                    half_lane_m: float = 1.9, max_lanes: int = 6) -> dict:
+    """Remove one outer lane of a multi-lane road, with the vehicles on it (augmentation).
+
+    The training motorway has three lanes a direction and the model tied its predictions to
+    that layout; removing the outermost lane token on one side that is not the ego's (and the
+    agents driving in it) shows it the same traffic on a narrower road. Applied with
+    probability ``prob`` to samples with 3..``max_lanes`` lane tokens, and only where the ego's
+    recorded future stays out of the removed lane; neighbours whose recorded future enters it
+    stay as inputs but leave the loss (their targets would run off the road). Lateral
+    positions are read at the lane point nearest the ego (x = 0, ego frame).
+    """
+    lanes, lm = batch["lanes"], batch["lanes_mask"]
+    b = lanes.shape[0]
+    near = lanes[..., 0].abs().argmin(-1, keepdim=True)  # [B, L, 1] point nearest x = 0
+    y = lanes[..., 1].gather(2, near)[..., 0]  # [B, L] lateral offset of each lane token
+    far = torch.tensor(1e6)
+    ego_lane = torch.where(lm, y.abs(), far).argmin(1)
+    lo, hi = torch.where(lm, y, far).argmin(1), torch.where(lm, y, -far).argmax(1)
+    pick_hi = torch.where(hi == ego_lane, False,
+                          torch.where(lo == ego_lane, True, torch.rand(b, generator=gen) < 0.5))
+    drop = torch.where(pick_hi, hi, lo)
+    yd = y.gather(1, drop[:, None])  # [B, 1]
+    tgt, tm = batch["target"], batch["target_mask"]
+    ego_enters = (((tgt[:, 0, :, 1] - yd).abs() < half_lane_m + 0.6) & tm[:, 0]).any(1)
+    n = lm.sum(1)
+    on = ((torch.rand(b, generator=gen) < prob) & (n >= 3) & (n <= max_lanes)
+          & (drop != ego_lane) & ~ego_enters)
+    lanes_mask = lm & ~(on[:, None] & (torch.arange(lm.shape[1]) == drop[:, None]))
+    cur = batch["agents"][:, :, -1]  # [B, A, 7]
+    gone = on[:, None] & ((cur[..., 1] - yd).abs() < half_lane_m) & (cur[..., 6] > 0)
+    gone[:, 0] = False  # never the ego
+    k = tgt.shape[1]
+    enters = on[:, None] & (((tgt[..., 1] - yd[..., None]).abs() < half_lane_m) & tm).any(-1)
+    enters[:, 0] = False
+    target_mask = tm & ~gone[:, :k, None]
+    target_mask[:, :, 1:] &= ~enters[..., None]
+    return dict(batch, lanes=lanes * lanes_mask[..., None, None], lanes_mask=lanes_mask,
+                agents=batch["agents"] * ~gone[..., None, None],
+                agents_mask=batch["agents_mask"] & ~gone, target_mask=target_mask)

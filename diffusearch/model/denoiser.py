@@ -232,11 +232,18 @@ def cv_offset(cur: torch.Tensor, dt_s: float = 0.1) -> torch.Tensor:
     return torch.cat([xy, torch.zeros_like(xy)], -1) * cur[..., None, 6:7]
 
 
+def _slots_used(mask: torch.Tensor) -> int:
+    """1 + the largest index of a valid slot in any batch item ([B, N] bool; 0 if none)."""
+    idx = torch.arange(1, mask.shape[1] + 1)
+    return int((mask * idx).max()) if mask.numel() else 0
+
+
 def trim_padding(b: dict) -> dict:
-    """Drop agent/lane slots that are empty in every batch item (slots are filled nearest
-    first, so valid slots form a prefix); keeps at least the K predicted agent slots."""
-    na = max(int(b["agents_mask"].sum(1).max()), 1 + ft.PRED_NEIGHBOURS)
-    nl = max(int(b["lanes_mask"].sum(1).max()), 1)
+    """Drop the trailing agent/lane slots that are empty in every batch item (features fill
+    slots nearest first; augmentation may empty slots in between, which stay, masked); keeps at
+    least the K predicted agent slots."""
+    na = max(_slots_used(b["agents_mask"]), 1 + ft.PRED_NEIGHBOURS)
+    nl = max(_slots_used(b["lanes_mask"]), 1)
     out = dict(b)
     for k in ("agents", "agents_static", "agents_mask"):
         out[k] = b[k][:, :na]

@@ -41,6 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dropout", type=float, default=0.0)
     p.add_argument("--truncate-lanes", type=float, default=0.0,
                    help="probability that a lane window is cut short (map-edge augmentation)")
+    p.add_argument("--drop-lanes", type=float, default=0.0,
+                   help="probability that one outer lane and its vehicles are removed from a "
+                        "multi-lane road (lane-count augmentation)")
     p.add_argument("--max-val", type=int, default=600, help="cap on real val scenes")
     p.add_argument("--synthetic", type=int, default=100, help="synthetic train scenes")
     p.add_argument("--val-every-s", type=float, default=180.0)
@@ -227,14 +230,14 @@ def ship(run_dir: Path, dest: Path | None = None, temperature: float = 1.0,
     lines += ["", f"Shipped checkpoint: {what} of the last stage ({info.get('val', {})}).", ""]
     lines += ["## Training stages (oldest first; each starts from the previous one's weights)", "",
               "| stage | train scenes | steps | samples | lr | seconds | lane-cut aug. | "
-              "val ego ADE [m] at the end |", "|---|---|---|---|---|---|---|---|"]
+              "lane-drop aug. | val ego ADE [m] at the end |", "|---|---|---|---|---|---|---|---|---|"]
     for i, st in enumerate(stages):
         if "missing" in st:
-            lines.append(f"| {i + 1} | (checkpoint {st['missing']} not available) |||||||")
+            lines.append(f"| {i + 1} | (checkpoint {st['missing']} not available) ||||||||")
             continue
         lines.append(f"| {i + 1} | {st.get('train_scenes')} | {st.get('steps')} | "
                      f"{st.get('samples')} | {st.get('lr')} | {st.get('train_seconds')} | "
-                     f"{st.get('truncate_lanes', 0)} | "
+                     f"{st.get('truncate_lanes', 0)} | {st.get('drop_lanes', 0)} | "
                      f"{st.get('val', {}).get('ego_ade_m', float('nan')):.2f} |")
     lines += ["", "Open-loop figures per dataset against baselines: `docs/MODEL.md` "
               "(`diffusearch eval-openloop`).", "", "## Licence", "", LICENCE_NOTE, ""]
@@ -295,7 +298,7 @@ def run(args: argparse.Namespace) -> int:
                                   zip(*np.unique(val["dataset"], return_counts=True))},
                  "seed": args.seed, "batch_size": args.batch_size, "lr": args.lr,
                  "stride_s": args.stride_s, "dropout": args.dropout,
-                 "truncate_lanes": args.truncate_lanes,
+                 "truncate_lanes": args.truncate_lanes, "drop_lanes": args.drop_lanes,
                  "init_from": str(args.init_from) if args.init_from else None}
     t0 = time.time() - used_s
     last_val = time.time()
@@ -315,6 +318,8 @@ def run(args: argparse.Namespace) -> int:
         batch = md.augment(md.batch_from(train, idx), gen)
         if args.truncate_lanes > 0:
             batch = md.truncate_lanes(batch, gen, args.truncate_lanes)
+        if args.drop_lanes > 0:
+            batch = md.drop_outer_lane(batch, gen, args.drop_lanes)
         loss, parts = diffusion_loss(net, sched, batch, gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
