@@ -6,7 +6,8 @@ carriageway; the training location A has three lanes a direction). This script m
 figures on training-split and validation-split scenes: ego FDE@8s of the model and of constant
 velocity, the signed along-track error at 8 s (negative = behind the recorded car, i.e. predicted
 too slow), and the share of predictions that beat constant velocity, per dataset and split, and by
-the gap to the car ahead on highD.
+the gap to the car ahead on highD. One more row feeds the seen highD scenes with one outer lane
+and its vehicles removed (``model.data.drop_outer_lane``): the same traffic on a narrower road.
 
 Usage: ``python benchmarks/model_domain_shift.py [--scenes 300] [--md docs/MODEL.md]``
 """
@@ -43,20 +44,24 @@ def leader_gap(st: ft.SceneTensors, half_lane_m: float = 1.8) -> float:
     return float(cur[ahead, 0].min()) if ahead.any() else float("inf")
 
 
-def measure(model: DiffusionModel, scenes: list, batch: int = 64) -> list[dict]:
-    """Per scene: final ego error of model and CV (ego frame, 8 s), lane tokens, leader gap."""
+def measure(model: DiffusionModel, scenes: list, batch: int = 64, transform=None) -> list[dict]:
+    """Per scene: final ego error of model and CV (ego frame, 8 s), lane tokens, leader gap;
+    ``transform`` (batch dict -> batch dict) edits the model's input first."""
     rows = []
     for i in range(0, len(scenes), batch):
         chunk = scenes[i:i + batch]
         sts = [ft.featurize(s) for s in chunk]
-        local = model.sample_tensors(ft.as_torch(ft.collate(sts)), seed=i).numpy()
+        b = ft.as_torch(ft.collate(sts))
+        if transform is not None:
+            b = transform(b)
+        local = model.sample_tensors(b, seed=i).numpy()
         for j, (sc, st) in enumerate(zip(chunk, sts)):
             if not st.target_mask[0, -1]:
                 continue
             gt = st.target[0, -1, :2]
             rows.append({"model": local[j, 0, -1, :2] - gt,
                          "cv": constant_velocity(sc, st)[0, -1] - gt,
-                         "lanes": int(st.lanes_mask.sum()), "gap": leader_gap(st),
+                         "lanes": int(b["lanes_mask"][j].sum()), "gap": leader_gap(st),
                          "recording": sc.name.split("/")[0]})
     return rows
 
@@ -86,6 +91,10 @@ def main() -> int:
         scenes = md.real_scenes(split, a.scenes, 0, datasets=[ds])
         if scenes:
             res[(ds, split)] = measure(model, scenes)
+        if scenes and (ds, split) == ("highD", "train"):  # the seen road, one lane narrower
+            gen = torch.Generator().manual_seed(0)
+            res[(ds, "train, one outer lane removed")] = measure(
+                model, scenes, transform=lambda b: md.drop_outer_lane(b, gen, prob=1.0))
     if not res:
         print("model_domain_shift: no real scenes (../shared/data absent?)")
         return 1

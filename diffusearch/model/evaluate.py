@@ -301,7 +301,8 @@ def run(args: argparse.Namespace) -> int:
                      f" --datasets {args.datasets}" if args.datasets != ",".join(DATASETS) else "",
                      " --full-map-context" if args.full_map_context else "",
                      f" --section {args.section}" if args.section != "openloop" else ""])
-    title = "Open-loop evaluation" + (" (ablation)" if args.section != "openloop" else "")
+    title = "Open-loop evaluation" + (f" ({args.section.replace('_', ' ')})"
+                                      if args.section != "openloop" else "")
     hdr = (f"## {title}\n\n`diffusearch eval-openloop --max-scenes {args.max_scenes} "
            f"--guided-scenes {args.guided_scenes}{flags}` on "
            f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
