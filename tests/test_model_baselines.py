@@ -67,5 +67,7 @@ def test_evaluate_scenes_baselines_are_exact_on_constant_velocity_traffic():
     assert ov["nb_ade_cv"] < 1e-4
     assert ov["ego_ade_model"] > 0.1  # an untrained model is not
     assert ov["inside_expert"] == 1.0 and 0.0 <= ov["on_inside"] <= 1.0
+    assert 0 <= ov["drivable_up_collision_down"] <= ov["drivable_up"] <= 2
     text = markdown(res, "## t")
     assert "ego footprint inside drivable area on [% scenes]" in text
+    assert "scenes where guidance raises the drivable term" in text

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--full-map-context", action="store_true",
                    help="ablation: feed every nearby lane and agent, not only the ego's road")
     p.add_argument("--section", default="openloop", help="markdown section written in --out")
+    p.add_argument("--temperature", type=float, default=None,
+                   help="initial-noise scale (default: the checkpoint's; training checkpoints "
+                        "store 1, shipped weights 0)")
 
 
 # ----------------------------------------------------------------------------- baselines
@@ -218,6 +222,11 @@ def _summarise(rows: list, grows: list) -> dict:
         s[k] = mean(k)
     for k in sorted({k for g in grows for k in g if k != "dataset"}):
         s[k] = mean(k, grows)
+    if grows:  # where guidance trades one term for another
+        up = [g for g in grows if g["on_drivable"] > g["off_drivable"] + 1e-6]
+        s["drivable_up"] = float(len(up))
+        s["drivable_up_collision_down"] = float(sum(g["on_collision"] < g["off_collision"]
+                                                    for g in up))
     return s
 
 
@@ -266,6 +275,8 @@ def markdown(res: dict, header: str) -> str:
         row(f"{t} on", f"on_{t}", 3)
     row("ego footprint inside drivable area off [% scenes]", "off_inside", 1, 100)
     row("ego footprint inside drivable area on [% scenes]", "on_inside", 1, 100)
+    row("scenes where guidance raises the drivable term", "drivable_up", 0)
+    row("  of these, scenes where it lowers the collision term", "drivable_up_collision_down", 0)
     return "\n".join(lines) + "\n"
 
 
@@ -285,6 +296,8 @@ def write_section(path: Path, name: str, text: str) -> None:
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     model = DiffusionModel.from_pretrained(args.weights)
+    if args.temperature is not None:
+        model.sampler = replace(model.sampler, temperature=args.temperature)
     ft.EGO_ROAD_ONLY = not args.full_map_context
     t0 = time.time()
     if args.synthetic:
@@ -300,7 +313,9 @@ def run(args: argparse.Namespace) -> int:
     flags = "".join([f" --weights {args.weights}" if args.weights else "",
                      f" --datasets {args.datasets}" if args.datasets != ",".join(DATASETS) else "",
                      " --full-map-context" if args.full_map_context else "",
-                     f" --section {args.section}" if args.section != "openloop" else ""])
+                     f" --section {args.section}" if args.section != "openloop" else "",
+                     f" --temperature {args.temperature:g}" if args.temperature is not None
+                     else ""])
     title = "Open-loop evaluation" + (f" ({args.section.replace('_', ' ')})"
                                       if args.section != "openloop" else "")
     hdr = (f"## {title}\n\n`diffusearch eval-openloop --max-scenes {args.max_scenes} "
@@ -308,7 +323,8 @@ def run(args: argparse.Namespace) -> int:
            f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
            f", 2-core KVM Xeon, 24 GB, no GPU; {time.time() - t0:.0f} s; weights "
            f"{args.weights or 'shipped'}; model sampled unguided ({model.sampler.solver}, "
-           f"{model.sampler.steps} steps, smoothing degree {model.sampler.smooth_degree}), seed "
+           f"{model.sampler.steps} steps, smoothing degree {model.sampler.smooth_degree}, "
+           f"temperature {model.sampler.temperature:g}), seed "
            f"{args.seed}; guidance {model.guidance}.")
     text = markdown(res, hdr)
     write_section(args.out, args.section, text)
