@@ -160,6 +160,33 @@ def test_one_nlp_serves_other_vehicles_and_esdf_grids(refiner):
     _check_dynamics_and_bounds(out, ctx, refiner.config)
 
 
+def test_a_motorway_length_plan_gets_an_nlp_grid_that_spans_it(refiner):
+    """At 30 m/s the plan runs 240 m, so the context's ESDF grid is 240 m. The NLP's grid must
+    span it too: beyond its border the NLP reads clamped edge values, right only where the road
+    runs straight on. The refined plan comes back onto the road."""
+    from diffusearch.objectives import breakdown, planning_context
+    from diffusearch.refiners.casadi_refiner import _fit_world, _grid_config
+
+    scene = road_scene(gap_m=None, ego_speed=30.0)
+    pred = cv_prediction(scene)
+    x = pred.ego[:, 0]
+    y = np.clip(x - 170.0, 0.0, None) * 0.1  # leaves the road (y <= 5.25 m) after ~220 m
+    h = np.arctan2(np.gradient(y), np.gradient(x))
+    pred = dataclasses.replace(pred, ego=np.stack([x, y, h, pred.ego[:, 3]], -1))
+    objs = setup(gap_m=None)[3]
+    ctx = planning_context(scene, pred)
+    x0, x1, _, _ = ctx.esdf.extent
+    assert x1 - x0 > refiner.config.esdf_size_m  # the auto-sized context grid is larger
+    cfg = _grid_config(refiner.config, ctx)
+    fitted = _fit_world(ctx, pred.ego, refiner.config.max_agents, cfg).esdf.extent
+    assert fitted[0] <= pred.ego[:, 0].min() and fitted[1] >= pred.ego[:, 0].max()
+    before = breakdown(objs, ctx, pred.ego[None])["drivable"][0]
+    out = refiner.refine(pred, ctx, objs, Budget())
+    assert before > 0 and not out.info["kept_proposal"], out.info["message"]
+    assert breakdown(objs, ctx, out.trajectory[None])["drivable"][0] < 0.5 * before
+    assert any(k[2] == cfg.esdf_size_m for k in refiner._nlps)  # built for that grid
+
+
 def test_a_proposal_with_zero_objective_is_returned_unchanged(refiner):
     scene, pred, ctx, objs = setup(gap_m=None)  # free road, 10 m/s inside the speed band
     assert cost(objs, ctx, pred.ego) == 0.0

@@ -55,8 +55,10 @@ class CasadiConfig:
         substeps: 0.1 s Euler steps per shooting interval (nlp_dt_s = 0.1 * substeps).
         max_agents: agents in the NLP (nearest to the proposal; fewer are padded as invalid).
         esdf_size_m, esdf_resolution_m: the NLP's own ESDF grid (the context's grid is
-            resampled onto it, same centre), so that one NLP serves every context; the numpy
-            objective that accepts the result uses the context's full grid.
+            resampled onto it, same centre), so that one NLP serves every context up to that
+            side; a larger context grid (a motorway plan) gets an NLP whose grid is 2 or 4 times
+            as large and as coarse (same point count), built once. The numpy objective that
+            accepts the result uses the context's full grid.
         min_improvement: the solution replaces the proposal only if it lowers the numpy
             objective by more than this fraction (and 1e-9 absolute): no change for no gain.
         max_jerk_mps3: bound on |da/dt| between consecutive controls [m/s^3].
@@ -148,13 +150,15 @@ class CasadiRefiner:
         self._get_nlp(objectives or ObjectiveSet.default(), cfg.horizon_steps)
 
     # ------------------------------------------------------------------ build (once per key)
-    def _get_nlp(self, objectives, horizon: int) -> _Nlp:
-        """The NLP for this objective set and horizon (vehicle and world are parameters)."""
-        key = (_objectives_key(objectives), horizon)
+    def _get_nlp(self, objectives, horizon: int, cfg: CasadiConfig | None = None) -> _Nlp:
+        """The NLP for this objective set, horizon and ESDF grid (``cfg``, default the
+        refiner's; vehicle, agents and ESDF values are parameters)."""
+        cfg = cfg or self.config
+        key = (_objectives_key(objectives), horizon, cfg.esdf_size_m, cfg.esdf_resolution_m)
         if key not in self._nlps:
-            if len(self._nlps) >= 4:  # bound the cache (each NLP holds its own solver)
+            if len(self._nlps) >= 6:  # bound the cache (each NLP holds its own solver)
                 self._nlps.pop(next(iter(self._nlps)))
-            self._nlps[key] = _build_nlp(objectives, horizon, self.config)
+            self._nlps[key] = _build_nlp(objectives, horizon, cfg)
         return self._nlps[key]
 
     # ------------------------------------------------------------------ solve (every call)
@@ -190,13 +194,14 @@ class CasadiRefiner:
                                    scorer, t_start, failed=False, status="skipped",
                                    message="proposal has objective 0: nothing to refine",
                                    iterations=0, kept_proposal=True, cost=0.0)
-            nlp = self._get_nlp(objectives, proposal.shape[0])
+            cfg = _grid_config(self.config, context)
+            nlp = self._get_nlp(objectives, proposal.shape[0], cfg)
             stop_at = np.inf
             if budget is not None and budget.deadline_s is not None:
                 # stop IPOPT early enough for one more iteration and the final scoring
                 stop_at = (t_start + budget.deadline_s - self._iter_s.value
                            - self._finish_s.value)
-            result = _solve(nlp, state0, proposal, context, self.config, stop_at)
+            result = _solve(nlp, state0, proposal, context, cfg, stop_at)
             if result.iterations > 0:
                 self._iter_s.update(result.solve_s / result.iterations)
         except Exception as exc:  # noqa: BLE001 -- never raise into the planning loop
@@ -460,6 +465,20 @@ def _fit_world(context: PlanningContext, proposal: np.ndarray, m: int,
     values = g.lookup(np.stack([gx, gy], -1)).astype(np.float32)
     return dataclasses.replace(context, agent_boxes=boxes, agent_valid=valid,
                                esdf=EsdfGrid(origin_xy=origin, resolution_m=res, values=values))
+
+
+def _grid_config(cfg: CasadiConfig, context: PlanningContext) -> CasadiConfig:
+    """``cfg`` with the NLP's ESDF grid scaled by 1, 2 or 4 (side and resolution, so the point
+    count stays) to the smallest that spans the context's grid."""
+    x0, x1, y0, y1 = context.esdf.extent
+    side = max(x1 - x0, y1 - y0)
+    for k in (1, 2, 4):
+        if cfg.esdf_size_m * k >= side - 1e-6:
+            break
+    if k == 1:
+        return cfg
+    return dataclasses.replace(cfg, esdf_size_m=cfg.esdf_size_m * k,
+                               esdf_resolution_m=cfg.esdf_resolution_m * k)
 
 
 def _esdf_points(cfg: CasadiConfig) -> int:
