@@ -6,7 +6,8 @@ into a temporary git worktree and times the two trees in alternating subprocesse
 thread each, same weights: this tree's shipped checkpoint, same scene), then reports each tree's
 median and the median of the per-round ratios.
 
-Usage: ``python benchmarks/ab_propose.py --rev REV [--rounds 7] [--repeats 40] [--md docs/MODEL.md]``
+Usage: ``python benchmarks/ab_propose.py --rev REV [--rounds 7] [--repeats 40]
+[--md docs/MODEL.md]``
 """
 
 from __future__ import annotations
@@ -75,7 +76,8 @@ def main() -> int:
     ap.add_argument("--md", type=Path, default=None, help="write the table into this markdown")
     a = ap.parse_args()
     base_rev, head_rev = _git("rev-parse", "--short", a.rev), _git("rev-parse", "--short", "HEAD")
-    dirty = " (with uncommitted changes)" if _git("status", "--porcelain", "--untracked-files=no") else ""
+    changed = _git("status", "--porcelain", "--untracked-files=no")
+    dirty = " (with uncommitted changes)" if changed else ""
     weights = ROOT / "diffusearch" / "model" / "weights"
     res: dict[str, dict[str, list[float]]] = {}
     with tempfile.TemporaryDirectory(prefix="ab_propose_") as tmp:

@@ -187,7 +187,6 @@ def truncate_lanes(batch: dict, gen: torch.Generator, prob: float = 0.3,
     return dict(batch, lanes=new)
 
 
-
 def drop_outer_lane(batch: dict, gen: torch.Generator, prob: float = 0.5,
                     half_lane_m: float = 1.9, max_lanes: int = 6) -> dict:
     """Remove one outer lane of a multi-lane road, with the vehicles on it (augmentation).

@@ -230,7 +230,7 @@ def ship(run_dir: Path, dest: Path | None = None, temperature: float = 1.0,
     lines += ["", f"Shipped checkpoint: {what} of the last stage ({info.get('val', {})}).", ""]
     lines += ["## Training stages (oldest first; each starts from the previous one's weights)", "",
               "| stage | train scenes | steps | samples | lr | seconds | lane-cut aug. | "
-              "lane-drop aug. | val ego ADE [m] at the end |", "|---|---|---|---|---|---|---|---|---|"]
+              "lane-drop aug. | val ego ADE [m] at the end |", "|---" * 9 + "|"]
     for i, st in enumerate(stages):
         if "missing" in st:
             lines.append(f"| {i + 1} | (checkpoint {st['missing']} not available) ||||||||")
