@@ -19,8 +19,9 @@ def _tracks(ids, x0, y0, v, t):
 def toy_scene(n_agents: int = 5, seed: int = 0, ego_speed: float = 10.0, T: int = 121,
               current: int = 20, stopped_ahead_m: float | None = None,
               lane_ys: tuple = (0.0, 3.5)) -> Scene:
-    """Straight road along +x with lanes centred at ``lane_ys`` (default two lanes); ego at the
-    origin in lane 1 (y = 0) at ``ego_speed``; agents in random lanes.
+    """Straight road along +x with lanes centred at ``lane_ys`` (default two lanes; one at
+    y = 0); ego at the origin in that lane at ``ego_speed``, which is the route; agents in
+    random lanes.
 
     With ``stopped_ahead_m`` a stopped car sits in the ego lane that far ahead (the ego's
     constant-velocity future collides with it).
@@ -45,7 +46,8 @@ def toy_scene(n_agents: int = 5, seed: int = 0, ego_speed: float = 10.0, T: int 
     if stopped_ahead_m is not None:
         ax[0], ay[0], av[0] = stopped_ahead_m, 0.0, 0.0
     ag = _tracks(list(range(1, n_agents + 1)), ax, ay, av, t)
-    return Scene(map=m, agents=ag, ego=ego, current=current, route=(1,), name=f"toy{seed}")
+    return Scene(map=m, agents=ag, ego=ego, current=current, route=(1 + lane_ys.index(0.0),),
+                 name=f"toy{seed}")
 
 
 def transformed(scene: Scene, angle: float, shift: np.ndarray) -> Scene:
