@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("diffusearch.model.train", "train the joint diffusion model on the CPU"),
     "eval-openloop": ("diffusearch.model.evaluate", "open-loop ADE/FDE and safety of the model"),
     "benchmark": ("diffusearch.sim.benchmark", "closed-loop nuPlan-style benchmark"),
+    "decide": ("diffusearch.sim.decision", "the decision benchmark: 6 rows, CIs, failure taxonomy"),
     "render": ("diffusearch.sim.render", "PNG and animation of a closed-loop run"),
 }
 

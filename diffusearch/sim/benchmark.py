@@ -313,55 +313,86 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="check every rollout with commonroad-drivability-checker (peers extra)")
 
 
-def run(args: argparse.Namespace) -> int:
+def machine_line() -> str:
+    """CPUs, CPU model and memory of this machine, for the tables' machine line."""
+    import platform
+
+    try:
+        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo")
+                     if line.startswith("model name"))
+    except (OSError, StopIteration):
+        model = platform.processor() or "unknown CPU"
+    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    return f"{os.cpu_count()} CPU ({model}), {mem:.0f} GB, no GPU"
+
+
+def run_on_scenes(scenes: list[Scene], planners: str, agents: str, out: Path, *,
+                  workers="1", ray_address=None, resume=False, duration_s=15.0, seed=0,
+                  referee=True, save_rollouts=False, progress=True, datasets=None):
+    """Run planner rows x agent modes on ``scenes`` into ``out`` and write the tables.
+
+    Returns:
+        (planner rows run, agent modes, the store rows of these jobs, run statistics).
+    """
     from diffusearch.sim import planners as reg
     from diffusearch.sim import agreement, tables
-    from diffusearch.sim.scenes import DATASETS, benchmark_scenes, hard_reason
+    from diffusearch.sim.scenes import DATASETS, hard_reason
 
-    out = Path(args.out)
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     store_path = out / "results.jsonl"
-    if store_path.exists() and not args.resume:
+    if store_path.exists() and not resume:
         raise SystemExit(f"{store_path} exists: pass --resume to continue it, or another --out")
     rows_names = []
-    for name in [s.strip() for s in args.planners.split(",") if s.strip()]:
+    for name in [s.strip() for s in planners.split(",") if s.strip()]:
         try:
             reg.make_planner(name)
             rows_names.append(name)
         except reg.PlannerUnavailable as e:
             print(f"skipping planner row {name!r}: {e}")
-    modes = [m.strip() for m in args.agents.split(",") if m.strip()]
-    datasets = args.datasets.split(",") if args.datasets else None
-    scenes, short = benchmark_scenes(args.split, datasets, args.data, args.max_scenarios,
-                                     args.seed, args.duration)
-    print(f"{len(scenes)} scenes ({short} skipped: < 8 s of logged ego future); "
-          f"{len(rows_names)} planners x {len(modes)} agent modes")
-    hard = [hard_reason(s, args.duration) for s in scenes]
-    jobs = [Job(p, m, i, s.name, args.seed) for i, s in enumerate(scenes) for m in modes
+    modes = [m.strip() for m in agents.split(",") if m.strip()]
+    print(f"{len(scenes)} scenes; {len(rows_names)} planners x {len(modes)} agent modes")
+    hard = [hard_reason(s, duration_s) for s in scenes]
+    jobs = [Job(p, m, i, s.name, seed) for i, s in enumerate(scenes) for m in modes
             for p in rows_names]  # scene-major: the ETA sees every planner early
-    workers = "ray" if args.workers == "ray" else int(args.workers)
-    referee = bool(args.referee)
+    workers = "ray" if workers == "ray" else int(workers)
     if referee and (why := referee_unavailable()):
         print(f"referee off: {why}")
         referee = False
-    cfg = RunConfig(duration_s=args.duration, referee=referee,
-                    rollout_dir=str(out / "rollouts") if args.save_rollouts else None)
+    cfg = RunConfig(duration_s=duration_s, referee=bool(referee),
+                    rollout_dir=str(out / "rollouts") if save_rollouts else None)
     store = ResultStore(store_path)
-    stats = run_jobs(jobs, scenes, store, cfg, workers, args.ray_address,
-                     progress=not args.no_progress, hard=hard)
+    stats = run_jobs(jobs, scenes, store, cfg, workers, ray_address, progress=progress,
+                     hard=hard)
     keys = {j.key for j in jobs}
     rows = [r for r in store.latest() if r["key"] in keys]
-    ds = list(datasets or {"synthetic": ["synthetic"], "val-hard": ["SinD", "exiD"]}.get(
-        args.split, DATASETS))
-    texts = tables.report(rows, ds)
+    texts = tables.report(rows, list(datasets or DATASETS))
     if agreement.refereed(rows):
         texts.update(agreement.report(rows))
         texts["tables.md"] += "\n" + texts["referee.md"]
     for name, text in texts.items():
         (out / name).write_text(text)
-    stats.update(workers=str(args.workers), scenes=len(scenes), jobs=len(jobs),
-                 hard=sum(h is not None for h in hard))
+    stats.update(workers=str(workers), scenes=len(scenes), jobs=len(jobs),
+                 hard=sum(h is not None for h in hard), scene_names=[s.name for s in scenes])
     (out / "run.json").write_text(json.dumps(stats, indent=1))
+    return rows_names, modes, rows, stats
+
+
+def run(args: argparse.Namespace) -> int:
+    from diffusearch.sim.scenes import benchmark_scenes
+
+    datasets = args.datasets.split(",") if args.datasets else None
+    scenes, short = benchmark_scenes(args.split, datasets, args.data, args.max_scenarios,
+                                     args.seed, args.duration)
+    print(f"{len(scenes)} scenes ({short} skipped: < 8 s of logged ego future)")
+    ds = list(datasets or {"synthetic": ["synthetic"], "val-hard": ["SinD", "exiD"]}.get(
+        args.split, ("highD", "SinD", "exiD")))
+    out = Path(args.out)
+    _, _, _, stats = run_on_scenes(
+        scenes, args.planners, args.agents, out, workers=args.workers,
+        ray_address=args.ray_address, resume=args.resume, duration_s=args.duration,
+        seed=args.seed, referee=args.referee, save_rollouts=args.save_rollouts,
+        progress=not args.no_progress, datasets=ds)
     print((out / "tables.md").read_text())
     print(f"{stats['done']} simulations run now ({stats['skipped']} resumed, {stats['errors']} "
           f"errors) in {stats['wall_s']:.1f} s = {stats['sims_per_min']:.1f} sims/min -> {out}")

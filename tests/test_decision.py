@@ -1,0 +1,101 @@
+"""The decision benchmark: bootstrap intervals, paired differences, failure taxonomy, one command."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from diffusearch.metrics.nuplan import MULTIPLIERS, WEIGHTS, scenario_score
+from diffusearch.sim import decision
+
+
+def _row(planner, scenario, score, mode="log", dataset="highD", hard=None, **metrics):
+    m = {k: 1.0 for k in (*MULTIPLIERS, *WEIGHTS)}
+    m.update(metrics)
+    return {"key": f"{planner}|{mode}|{scenario}|0", "planner": planner, "agents": mode,
+            "scenario": scenario, "dataset": dataset, "hard": hard, "score": score,
+            "error": None, "metrics": m, "ours": {"collisions": []}}
+
+
+def test_bootstrap_interval_contains_the_mean_and_narrows_with_more_scenes():
+    rng = np.random.default_rng(1)
+    few, many = rng.uniform(size=8), rng.uniform(size=800)
+    m, lo, hi = decision.bootstrap_mean(few)
+    assert lo < m < hi and m == pytest.approx(few.mean())
+    _, lo2, hi2 = decision.bootstrap_mean(many)
+    assert hi2 - lo2 < 0.5 * (hi - lo)
+    assert decision.bootstrap_mean([0.7, 0.7, 0.7])[1:] == pytest.approx((0.7, 0.7))
+
+
+metric_values = st.sampled_from([0.0, 0.5, 1.0])
+weighted_values = st.floats(0.0, 1.0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.tuples(*[metric_values] * len(MULTIPLIERS)),
+       st.tuples(*[weighted_values] * len(WEIGHTS)))
+def test_losses_split_one_minus_score_exactly(mult, weighted):
+    m = dict(zip(MULTIPLIERS, mult)) | dict(zip(WEIGHTS, weighted))
+    lost = decision.losses(m)
+    assert all(v >= -1e-12 for v in lost.values())
+    assert sum(lost.values()) == pytest.approx(1.0 - scenario_score(m), abs=1e-9)
+    if mult[0] == 0.0:  # an at-fault collision takes everything; later terms lose nothing
+        assert lost[MULTIPLIERS[0]] == 1.0 and sum(lost.values()) == pytest.approx(1.0)
+
+
+def test_paired_difference_sees_a_consistent_gap_that_unpaired_means_hide():
+    rows = []
+    for i in range(30):  # scene difficulty varies a lot; b is always 0.05 better
+        base = 0.2 + 0.6 * (i % 5) / 4
+        rows += [_row("a", f"s{i}", base), _row("b", f"s{i}", base + 0.05)]
+    h, r = decision.paired_table(rows, ["all"], ["log"], [("b", "a")])
+    cell = r[0][1]
+    m, lo, hi = [float(x) for x in cell.split(" (")[0].replace("[", "").replace("]", "")
+                 .replace(",", "").split()]
+    assert m == pytest.approx(5.0) and lo == pytest.approx(5.0) and hi == pytest.approx(5.0)
+    _, r_ci = decision.cls_ci_table(rows, ["all"], ["log"], ["a", "b"])
+    lo_b = float(r_ci[1][1].split("[")[1].split(",")[0])
+    hi_a = float(r_ci[0][1].split(", ")[1].split("]")[0])
+    assert lo_b < hi_a  # the unpaired intervals overlap: only pairing decides
+
+
+def test_taxonomy_counts_cuts_and_names_the_cause():
+    crash = _row("p", "s1", 0.0, no_ego_at_fault_collisions=0.0)
+    crash["ours"]["collisions"] = [{"type": "ACTIVE_FRONT", "at_fault": True},
+                                   {"type": "STOPPED_EGO", "at_fault": False}]
+    off = _row("p", "s2", 0.0, drivable_area_compliance=0.0)
+    slow = _row("p", "s3", 0.75, ego_progress_along_expert_route=0.2)
+    h, r = decision.taxonomy_table([crash, off, slow], ["p"], ["log"])
+    line = dict(zip(h, r[0]))
+    assert line["NC<1 (types)"] == "1 (ACTIVE_FRONT 1)" and line["DAC=0"] == "1"
+    assert line["MP=0"] == "0" and line["n"] == "3"
+    assert float(line["lost NC"]) == pytest.approx(100 / 3, abs=0.05)
+    assert float(line["lost EP"]) == pytest.approx(100 * 5 * 0.8 / 16 / 3, abs=0.05)
+    assert decision.cause(crash) == "at-fault collision (ACTIVE_FRONT)"
+    assert decision.cause(off) == "off the drivable area"
+    assert decision.cause(slow).startswith("weighted: EP")
+    assert [w["scenario"] for w in decision.worst([crash, off, slow], "p", 2)] == ["s1", "s2"]
+
+
+@pytest.mark.slow
+def test_decide_command_runs_every_row_on_two_scenes(tmp_path):
+    p = argparse.ArgumentParser()
+    decision.add_arguments(p)
+    out = tmp_path / "d"
+    args = p.parse_args(["--split", "synthetic", "--per-dataset", "2", "--hard", "0",
+                         "--workers", "0", "--duration", "2", "--out", str(out),
+                         "--no-progress", "--render-worst", "1", "--section",
+                         str(tmp_path / "doc.md")])
+    assert decision.run(args) == 0
+    rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 * 2 * len(decision.DECISION_ROWS)
+    assert all(r["error"] is None for r in rows), [r["traceback"] for r in rows if r["error"]]
+    md = (out / "decision.md").read_text()
+    for name in decision.DECISION_ROWS:
+        assert f"| {name} |" in md
+    assert "diffusearch - pdm_closed" in md and "Failure taxonomy" in md
+    assert len(list((out / "worst").glob("*/*.png"))) == len(decision.DECISION_ROWS)
+    assert "<!-- decision:begin -->" in (tmp_path / "doc.md").read_text()
