@@ -24,6 +24,21 @@ DT_S: float = 0.1  # the package's time base: 10 Hz
 HISTORY_STEPS: int = 20  # 2 s of history before the current step
 HORIZON_STEPS: int = 80  # 8 s of future after the current step
 
+# Plausibility of the ego's state at the current step (checked by Scene.validate):
+EGO_SPEED_MIN_MPS: float = -0.5  # below this a recorded speed is not noise around a stop
+EGO_SPEED_MAX_MPS: float = 100.0  # 360 km/h: beyond it a speed is a unit or data error
+# The speed field and the velocity vector must agree with the displacement of the positions
+# over the last step within max(EGO_SPEED_TOL_MPS, EGO_SPEED_TOL_REL x the displacement speed).
+# Generous on purpose: the recordings are noisy (on every possible ego start of the shipped
+# data, 294 481 of them, the largest disagreement is under 0.4 m/s).
+EGO_SPEED_TOL_MPS: float = 3.0
+EGO_SPEED_TOL_REL: float = 0.3
+
+
+def ego_speed_tolerance(displacement_speed_mps: float) -> float:
+    """Largest allowed |speed - displacement speed| [m/s]: max(3 m/s, 30 % of the latter)."""
+    return max(EGO_SPEED_TOL_MPS, EGO_SPEED_TOL_REL * abs(float(displacement_speed_mps)))
+
 
 class StateIdx(enum.IntEnum):
     """Columns of a state vector ``[..., S]`` (S = 4)."""
@@ -154,7 +169,14 @@ class Tracks:
         return dataclasses.replace(self, t0_s=self.t0_s + start * self.dt_s, **out)
 
     def validate(self, where: str = "Tracks") -> None:
-        """Raise ValueError naming the field if shapes disagree or values are not finite."""
+        """Raise ValueError naming the field (and the agent) if shapes disagree or values are
+        not finite; sizes must be finite and > 0."""
+        for k in _TRACK_ARRAY_FIELDS:
+            if not isinstance(getattr(self, k), np.ndarray):
+                raise TypeError(f"{where}.{k}: must be a numpy array, got "
+                                f"{type(getattr(self, k)).__name__}")
+        if self.ids.ndim != 1:
+            raise ValueError(f"{where}.ids: shape {self.ids.shape}, expected [N]")
         n = self.ids.shape[0]
         t = self.x.shape[1] if self.x.ndim == 2 else -1
         for k in _TRACK_TIME_FIELDS:
@@ -162,15 +184,30 @@ class Tracks:
             if a.shape != (n, t):
                 raise ValueError(f"{where}.{k}: shape {a.shape}, expected {(n, t)}")
             if a.dtype != bool and not np.all(np.isfinite(a)):
-                raise ValueError(f"{where}.{k}: contains NaN or inf")
+                i, j = (int(v[0]) for v in np.nonzero(~np.isfinite(a)))
+                raise ValueError(f"{where}.{k}: contains NaN or inf ({self._agent(i)}, "
+                                 f"step {j}: {a[i, j]})")
         for k in ("length", "width", "agent_type"):
             a = getattr(self, k)
             if a.shape != (n,):
                 raise ValueError(f"{where}.{k}: shape {a.shape}, expected {(n,)}")
-        if not (np.all(self.length > 0) and np.all(self.width > 0)):
-            raise ValueError(f"{where}: length and width must be > 0")
+        for k in ("length", "width"):
+            a = getattr(self, k)
+            bad = ~(np.isfinite(a) & (a > 0))
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"{where}.{k}: length and width must be finite and > 0; "
+                                 f"{self._agent(i)} has {k} {a[i]}")
         if len(np.unique(self.ids)) != n:
             raise ValueError(f"{where}.ids: not unique")
+        dt = self.dt_s
+        if isinstance(dt, bool) or not isinstance(dt, (int, float, np.floating, np.integer)) \
+                or not np.isfinite(dt) or dt <= 0:
+            raise ValueError(f"{where}.dt_s: must be a finite number > 0, got {dt!r}")
+
+    def _agent(self, row: int) -> str:
+        """'agent id <id> (row <row>)' for error messages."""
+        return f"agent id {int(self.ids[row])} (row {row})"
 
     @classmethod
     def empty(cls, num_steps: int, dt_s: float = DT_S, t0_s: float = 0.0) -> "Tracks":
@@ -405,20 +442,75 @@ class Scene:
         return self.agents.window(self.current + 1, self.current + 1 + steps)
 
     def validate(self) -> None:
-        """Raise ValueError with the field and reason for malformed scenes."""
-        self.agents.validate(f"Scene({self.name}).agents")
-        self.ego.validate(f"Scene({self.name}).ego")
+        """Raise ValueError with the field and reason for malformed scenes (TypeError for a
+        field of the wrong type).
+
+        Besides shapes and finite values, the ego's current state must be plausible: its
+        ``speed`` in [EGO_SPEED_MIN_MPS, EGO_SPEED_MAX_MPS] (-0.5 .. 100 m/s), and, when the
+        ego is also observed one step earlier, its ``speed`` field and the norm of ``vx, vy``
+        must each agree with the displacement of its positions over that step within
+        :func:`ego_speed_tolerance` (max(3 m/s, 30 %)). The positions are taken as the truth:
+        the diffusion proposal reads the position and velocity history, the refiners and the
+        constant-velocity proposal the speed field, so a scene where they disagree would be
+        planned from two different states.
+        """
+        where = f"Scene({self.name})"
+        for k, typ in (("map", Map), ("agents", Tracks), ("ego", Tracks)):
+            if not isinstance(getattr(self, k), typ):
+                raise TypeError(f"{where}.{k}: must be a diffusearch.types.{typ.__name__}, "
+                                f"got {type(getattr(self, k)).__name__}")
+        if isinstance(self.current, bool) or not isinstance(self.current, (int, np.integer)):
+            raise TypeError(f"{where}.current: must be an int, got {type(self.current).__name__}")
+        self.agents.validate(f"{where}.agents")
+        self.ego.validate(f"{where}.ego")
         if self.ego.num_agents != 1:
-            raise ValueError(f"Scene({self.name}).ego: needs exactly 1 track")
+            raise ValueError(f"{where}.ego: needs exactly 1 track")
         if self.agents.num_agents and self.agents.num_steps != self.ego.num_steps:
-            raise ValueError(f"Scene({self.name}): agents and ego time axes differ")
+            raise ValueError(f"{where}: agents and ego time axes differ")
         if not 0 <= self.current < self.ego.num_steps:
-            raise ValueError(f"Scene({self.name}).current={self.current} outside the time axis")
+            raise ValueError(f"{where}.current={self.current} outside the time axis")
         if not self.ego.valid[0, self.current]:
-            raise ValueError(f"Scene({self.name}): ego not observed at the current step")
+            raise ValueError(f"{where}: ego not observed at the current step")
+        self._validate_ego_speed(where)
         for lid in self.route:
             if lid not in self.map.lanes:
-                raise ValueError(f"Scene({self.name}).route: unknown lane {lid}")
+                raise ValueError(f"{where}.route: unknown lane {lid}")
+
+    def _validate_ego_speed(self, where: str) -> None:
+        """The ego's current speed: plausible, and consistent with its last displacement."""
+        e, k = self.ego, self.current
+        v = float(e.speed[0, k])
+        if not EGO_SPEED_MIN_MPS <= v <= EGO_SPEED_MAX_MPS:
+            raise ValueError(f"{where}.ego.speed: {v:g} m/s at the current step ({k}) is "
+                             f"impossible (allowed {EGO_SPEED_MIN_MPS:g} .. "
+                             f"{EGO_SPEED_MAX_MPS:g} m/s)")
+        if k == 0 or not e.valid[0, k - 1]:
+            return  # no previous position to compare with
+        moved = float(np.hypot(e.x[0, k] - e.x[0, k - 1], e.y[0, k] - e.y[0, k - 1]))
+        d = moved / e.dt_s
+        tol = ego_speed_tolerance(d)
+        for name, value in (("speed", abs(v)), ("vx, vy", float(np.hypot(e.vx[0, k],
+                                                                           e.vy[0, k])))):
+            if abs(value - d) > tol:
+                raise ValueError(
+                    f"{where}.ego.{name}: {value:.2f} m/s at the current step ({k}) disagrees "
+                    f"with the positions, which moved {moved:.2f} m over the last step "
+                    f"({d:.2f} m/s); allowed difference max({EGO_SPEED_TOL_MPS:g} m/s, "
+                    f"{EGO_SPEED_TOL_REL:.0%}) = {tol:.2f} m/s")
+
+
+def check_scene_type(obj: Any, where: str = "Planner.plan") -> "Scene":
+    """``obj`` if it is a :class:`Scene`, else a TypeError saying what was passed instead
+    (a dict, None, a path...). Call it before ``obj.validate()`` on caller input."""
+    if isinstance(obj, Scene):
+        return obj
+    hint = ""
+    if isinstance(obj, (str, bytes)) or hasattr(obj, "__fspath__"):
+        hint = " (a path? load scenes with diffusearch.data.load_scenes)"
+    elif isinstance(obj, dict):
+        hint = " (build a Scene, e.g. diffusearch.synthetic.make_scenario)"
+    raise TypeError(f"{where}: scene must be a diffusearch.types.Scene, got "
+                    f"{type(obj).__name__}{hint}")
 
 
 @dataclass(frozen=True)
@@ -487,6 +579,22 @@ class Budget:
 
     simulations: int | None = 256
     deadline_s: float | None = None
+
+    def __post_init__(self):
+        s, d = self.simulations, self.deadline_s
+        if s is not None:
+            if isinstance(s, bool) or not isinstance(s, (int, np.integer)):
+                raise TypeError(f"Budget.simulations: must be None or an int >= 1, got "
+                                f"{type(s).__name__} {s!r}")
+            if s < 1:
+                raise ValueError(f"Budget.simulations: must be None or an int >= 1, got {s}")
+        if d is not None:
+            if isinstance(d, bool) or not isinstance(d, (int, float, np.integer, np.floating)):
+                raise TypeError(f"Budget.deadline_s: must be None or a finite number of seconds "
+                                f"> 0, got {type(d).__name__} {d!r}")
+            if not (np.isfinite(d) and d > 0):
+                raise ValueError(f"Budget.deadline_s: must be None or a finite number of seconds "
+                                 f"> 0, got {d}")
 
 
 @dataclass(frozen=True)
