@@ -1,8 +1,11 @@
 """On-disk cache of stitched recordings: npz arrays + json metadata + WKB geometry (no pickle).
 
 Layout: ``<root>/<key>/{tracks.npz, lanes.npz, lanes.json, area.wkb, meta.json}`` where the key
-hashes the loader version and the content hashes of the recording's files. Root:
-``$DIFFUSEARCH_CACHE`` or ``~/.cache/diffusearch``.
+hashes the loader version and, for each of the recording's files, its path relative to the data
+folder (dataset folder + file name), the dataset its path names and its content hash: a renamed
+file, or one moved to another dataset folder, misses the cache (the recording id, the grouping
+of windows and the dataset come from the path). Root: ``$DIFFUSEARCH_CACHE`` or
+``~/.cache/diffusearch``.
 """
 
 from __future__ import annotations
@@ -45,11 +48,28 @@ def file_hash(path: Path) -> str:
     return hashlib.sha1(Path(path).read_bytes()).hexdigest()
 
 
-def group_key(file_hashes: list[str]) -> str:
-    """Cache key of a recording: loader version + sorted content hashes of its files."""
+def file_entry(path: Path, data_dir: Path | None = None) -> str:
+    """What the cache key holds of one file: ``<path relative to data_dir>|<dataset named by
+    the path>|<sha1 of the content>`` (the full path where it is not under ``data_dir``)."""
+    from diffusearch.data.commonroad import dataset_of
+
+    path = Path(path)
+    rel = path.as_posix()
+    if data_dir is not None:
+        try:
+            rel = path.relative_to(Path(data_dir)).as_posix()
+        except ValueError:
+            pass
+    return f"{rel}|{dataset_of(path)}|{file_hash(path)}"
+
+
+def group_key(file_entries: list[str]) -> str:
+    """Cache key of a recording: loader version + the sorted :func:`file_entry` strings of its
+    files (plain content hashes are accepted too, but then a rename is not noticed)."""
     h = hashlib.sha256(CACHE_VERSION.encode())
-    for fh in sorted(file_hashes):
-        h.update(fh.encode())
+    for fe in sorted(file_entries):
+        h.update(fe.encode())
+        h.update(b"\n")
     return h.hexdigest()[:32]
 
 

@@ -2,7 +2,8 @@
 
 ``load_recordings`` scans a data folder (``<dir>/<dataset>/*.xml[.gz]`` or any tree of such
 files), groups the files by recording id (from the file name), and for each group either reads
-the cached result (keyed by the files' content hashes) or parses, repairs and stitches it.
+the cached result (keyed by the files' paths relative to the data folder and their content
+hashes) or parses, repairs and stitches it.
 Files that fail (:class:`ScenarioFormatError`) are skipped and reported in
 ``LoadResult.failures``; the scan goes on.
 """
@@ -103,6 +104,10 @@ def scan_files(data_dir: Path, datasets=None) -> list[Path]:
     for r in roots:
         files += [p for p in r.rglob("*") if p.is_file() and (p.name.endswith(".xml")
                                                              or p.name.endswith(".xml.gz"))]
+    if not files:
+        where = ", ".join(str(r) for r in roots)
+        raise FileNotFoundError(f"data folder {where}: no CommonRoad files (*.xml or *.xml.gz) "
+                                "in it or its sub-folders")
     return sorted(files)
 
 
@@ -137,7 +142,11 @@ def load_recordings(data_dir=None, datasets=None, cache: bool = True,
     t_start = time.perf_counter()
     data_dir = default_data_dir(data_dir)
     if data_dir is None:
-        raise FileNotFoundError("no data folder: pass data_dir or set DIFFUSEARCH_DATA")
+        from diffusearch.data.paths import PROJECT_ROOT
+
+        raise FileNotFoundError("no data folder: pass data_dir or set DIFFUSEARCH_DATA (the "
+                                f"default {PROJECT_ROOT.parent / 'shared' / 'data' / 'commonroad'} "
+                                "does not exist)")
     files = scan_files(data_dir, datasets)
     groups: dict[str, list[Path]] = defaultdict(list)
     for p in files:
@@ -145,7 +154,7 @@ def load_recordings(data_dir=None, datasets=None, cache: bool = True,
     packed, failures, hits = [], [], 0
     for i, (rec_id, paths) in enumerate(sorted(groups.items())):
         t0 = time.perf_counter()
-        key = _cache.group_key([_cache.file_hash(p) for p in paths]) if cache else None
+        key = _cache.group_key([_cache.file_entry(p, data_dir) for p in paths]) if cache else None
         hit = _cache.load(key) if cache else None
         if hit is not None:
             rec, fails = hit[0], [Failure(**f) for f in hit[1]]
@@ -154,11 +163,11 @@ def load_recordings(data_dir=None, datasets=None, cache: bool = True,
             rec, fails = _build(paths)
             if cache:
                 _cache.save(key, rec, [f.__dict__ for f in fails])
+        by_name = {p.name: str(p) for p in paths}
         if rec is not None:
-            by_name = {p.name: str(p) for p in paths}
             rec = _with_paths(rec, by_name)
             packed.append(rec)
-        failures += fails
+        failures += [Failure(by_name.get(Path(f.path).name, f.path), f.reason) for f in fails]
         if progress:
             print(f"[{i + 1}/{len(groups)}] {rec_id}: {len(paths)} files, "
                   f"{'cache' if hit is not None else 'parsed'} in {time.perf_counter() - t0:.1f} s"
