@@ -151,6 +151,12 @@ def read_window(path: str | Path) -> RawWindow:
     sid = str(scenario.scenario_id)
     stem = path.name.split(".")[0]
     arrays, circles, unmapped = _obstacle_arrays(scenario.dynamic_obstacles, path)
+    n_obs = arrays["ids"].size
+    if n_obs == 0:
+        raise ScenarioFormatError(path, "no dynamic obstacles: nothing to replay")
+    if not (arrays["valid"].sum(axis=1) > 1).any():
+        raise ScenarioFormatError(path, f"none of its {n_obs} dynamic obstacles has a trajectory "
+                                        "(initial states only): nothing to replay")
     n_steps = arrays["x"].shape[1]
     try:
         rec, first, _ = parse_name(stem, n_steps)

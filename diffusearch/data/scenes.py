@@ -124,6 +124,20 @@ def _pack(recording: Recording) -> PackedRecording:
                            source_files=recording.source_files, notes=recording.notes)
 
 
+def _warn_skipped(failures, n_files: int, data_dir, show: int = 20) -> None:
+    """One warning naming the files the scan skipped and why."""
+    import warnings
+
+    from diffusearch.data.paths import default_data_dir
+
+    lines = [f"{f.path}: {f.reason}" for f in failures[:show]]
+    if len(failures) > show:
+        lines.append(f"... and {len(failures) - show} more (see load_recordings().failures)")
+    msg = (f"load_scenes: skipped {len(failures)} of {n_files} files under "
+           f"{default_data_dir(data_dir)} (unusable):\n  " + "\n  ".join(lines))
+    warnings.warn(msg, UserWarning, stacklevel=3)
+
+
 def load_scenes(split: str | None = "val", datasets=None, data_dir=None,
                 max_scenes: int | None = None, future_steps: int = HORIZON_STEPS,
                 max_future_steps: int = 230, seed: int = 0, stride_s: float = 5.0,
@@ -141,6 +155,11 @@ def load_scenes(split: str | None = "val", datasets=None, data_dir=None,
             :func:`draw_scenes`.
     Returns:
         Scenes with ``dataset`` in {"highD", "SinD", "exiD"} and unique names.
+    Raises:
+        FileNotFoundError: the data folder (or a ``datasets`` sub-folder) is missing or holds no
+            CommonRoad file.
+    Warns:
+        UserWarning naming every skipped (unusable) file and the reason.
     """
     from diffusearch.data.loader import load_recordings
     from diffusearch.data.splits import split_of
@@ -148,6 +167,8 @@ def load_scenes(split: str | None = "val", datasets=None, data_dir=None,
     if split not in (None, "train", "val"):
         raise ValueError(f"split must be 'train', 'val' or None, got {split!r}")
     res = load_recordings(data_dir=data_dir, datasets=datasets, cache=cache, progress=progress)
+    if res.failures:
+        _warn_skipped(res.failures, res.files, data_dir)
     recs = sorted((r for r in res.packed if split is None or split_of(r.id) == split),
                   key=lambda r: (r.dataset, r.id))
     specs = [(r, s) for r in recs
