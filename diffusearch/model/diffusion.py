@@ -60,26 +60,80 @@ class DiffusionModel:
         """Load a saved model (default: the checkpoint shipped in ``diffusearch/model/weights``).
 
         ``path`` is a directory holding ``config.json`` + ``diffusion_model.safetensors`` or the
-        safetensors file itself. Uses safetensors only (no pickle, no download).
+        safetensors file itself. Uses safetensors only (no pickle, no download). Everything is
+        checked here, not at plan time: errors name the file and the field or tensor
+        (FileNotFoundError for a missing file, ValueError for an unreadable, truncated or
+        inconsistent one, a bad config value, or a weight tensor with NaN / inf).
         """
+        import math
+
+        from safetensors import SafetensorError
         from safetensors.torch import load_file
 
+        where = "DiffusionModel.from_pretrained"
         p = Path(path) if path is not None else WEIGHTS_DIR
         d, wf = (p.parent, p) if p.suffix == ".safetensors" else (p, p / WEIGHTS_FILE)
         if not wf.is_file():
-            raise FileNotFoundError(f"DiffusionModel.from_pretrained: no weights file {wf}")
+            raise FileNotFoundError(f"{where}: no weights file {wf}")
         cf = d / CONFIG_FILE
         if not cf.is_file():
-            raise FileNotFoundError(f"DiffusionModel.from_pretrained: no {CONFIG_FILE} in {d}")
-        cfg = json.loads(cf.read_text())
-        net = JointModel(ModelConfig(**cfg["model"]))
-        missing, unexpected = net.load_state_dict(load_file(str(wf)), strict=False)
+            raise FileNotFoundError(f"{where}: no {CONFIG_FILE} in {d}")
+        # 1. config.json: valid JSON, an object with a "model" section, known fields
+        try:
+            cfg = json.loads(cf.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ValueError(f"{cf}: not a readable JSON file ({type(e).__name__}: {e})") from e
+        if not isinstance(cfg, dict):
+            raise ValueError(f"{cf}: must hold a JSON object, got a {type(cfg).__name__}")
+        if "model" not in cfg:
+            raise ValueError(f"{cf}: field 'model' is missing (the network sizes)")
+        for k in ("model", "schedule", "sampler", "guidance", "info"):
+            if k in cfg and not isinstance(cfg[k], dict):
+                raise ValueError(f"{cf}: field {k!r} must be an object, got "
+                                 f"{type(cfg[k]).__name__}")
+
+        def build(kind, field, default=None):
+            try:
+                return kind(**cfg.get(field, default if default is not None else {}))
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"{cf}: field {field!r}: {e}") from e
+
+        model_cfg = build(ModelConfig, "model")
+        schedule = build(VPSchedule, "schedule")
+        for k in ("beta_min", "beta_max", "t_min"):
+            v = getattr(schedule, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"{cf}: field 'schedule.{k}' must be a finite number, got {v!r}")
+        if schedule.beta_min < 0:
+            raise ValueError(f"{cf}: field 'schedule.beta_min' must be >= 0, "
+                             f"got {schedule.beta_min}")
+        if not schedule.beta_max > 0 or schedule.beta_max < schedule.beta_min:
+            raise ValueError(f"{cf}: field 'schedule.beta_max' must be > 0 and >= beta_min "
+                             f"({schedule.beta_min}), got {schedule.beta_max}")
+        if not 0 < schedule.t_min < 1:
+            raise ValueError(f"{cf}: field 'schedule.t_min' must be in (0, 1), "
+                             f"got {schedule.t_min}")
+        sampler = build(SamplerConfig, "sampler")
+        guidance = build(GuidanceConfig, "guidance")
+        # 2. the weights: readable safetensors, matching the config, finite
+        try:
+            state = load_file(str(wf))
+        except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+            raise ValueError(f"{wf}: not a readable safetensors file, truncated or corrupt "
+                             f"({type(e).__name__}: {e})") from e
+        for k, v in state.items():
+            if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+                n = int((~torch.isfinite(v)).sum())
+                raise ValueError(f"{wf}: tensor {k!r} has {n} NaN or inf values")
+        net = JointModel(model_cfg)
+        try:
+            missing, unexpected = net.load_state_dict(state, strict=False)
+        except RuntimeError as e:  # shape mismatches
+            raise ValueError(f"{wf}: weights do not match {cf} ({e})") from e
         if missing or unexpected:
             raise ValueError(f"{wf}: weights do not match config (missing {missing[:3]}, "
                              f"unexpected {unexpected[:3]})")
-        return cls(net, VPSchedule(**cfg.get("schedule", {})),
-                   SamplerConfig(**cfg.get("sampler", {})),
-                   GuidanceConfig(**cfg.get("guidance", {})), cfg.get("info", {}))
+        return cls(net, schedule, sampler, guidance, cfg.get("info", {}))
 
     # ------------------------------------------------------------------ sampling
     def sample_tensors(self, batch: dict, seed: int = 0, steps: int | None = None,
