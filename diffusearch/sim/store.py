@@ -2,7 +2,9 @@
 
 Every row is written and flushed (``fsync``) as soon as its simulation finishes, so an
 interrupted run loses nothing computed; on reopening, a half-written last line (the process
-died mid-write) is cut off and the run resumes with the keys not yet present.
+died mid-write) is cut off and the run resumes with the keys not yet present. Lines that are not
+a JSON object with a string ``key`` (garbage, a list, a number, a row without ``key``) are
+skipped with a warning naming the file and line, so a damaged file never blocks a resume.
 
 A row: ``key`` (planner|agents|scenario|seed), ``planner``, ``agents``, ``scenario``,
 ``dataset``, ``hard`` (reason or null), ``seed``, ``metrics`` {name: value}, ``score``,
@@ -50,9 +52,18 @@ class ResultStore:
             if not line.strip():
                 continue
             try:
-                out.append(json.loads(line))
+                row = json.loads(line)
             except json.JSONDecodeError as e:
                 print(f"warning: {self.path}:{n}: skipping unreadable row ({e})")
+                continue
+            if not isinstance(row, dict):
+                print(f"warning: {self.path}:{n}: skipping row that is a JSON "
+                      f"{type(row).__name__}, not an object")
+            elif not isinstance(row.get("key"), str):
+                got = "no 'key'" if "key" not in row else f"'key' {row['key']!r} not a string"
+                print(f"warning: {self.path}:{n}: skipping row with {got}")
+            else:
+                out.append(row)
         return out
 
     def done_keys(self, include_errors: bool = True) -> set[str]:
