@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from test_sim_world import const_speed, road_scene
 
+from diffusearch.peers import PEERS_EXTRA_HINT
 from diffusearch.sim import agreement
 from diffusearch.sim import planners as reg
 from diffusearch.sim.benchmark import Job, RunConfig, add_arguments, run, run_jobs
@@ -68,8 +69,12 @@ def test_referee_detects_what_our_tolerance_forgives(tmp_path):
 
 def test_missing_extra_is_named_in_one_line_and_the_run_goes_on(tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "commonroad_rp", None)  # import fails like a missing package
-    with pytest.raises(reg.PlannerUnavailable, match="commonroad_rp is not installed"):
+    # with the peers extra, commonroad_rp is the one missing; without it (pip install -e
+    # ".[test]") the first of its packages the row imports is named instead
+    with pytest.raises(reg.PlannerUnavailable,
+                       match=r"commonroad_(rp|clcs|route_planner) is not installed") as err:
         reg.make_planner("reactive_planner")
+    assert PEERS_EXTRA_HINT in str(err.value)
     p = argparse.ArgumentParser()
     add_arguments(p)
     argv = ["--planners", "expert,reactive_planner", "--agents", "log", "--split", "synthetic",
