@@ -8,8 +8,53 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", "1000000000")
 
+import atexit  # noqa: E402
+import sys  # noqa: E402
+
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+
+# --------------------------------------------------------------------- nanobind leak reports
+# The drivability checker's and the CLCS's nanobind bindings (commonroad_dc.pycrcc,
+# commonroad_clcs.pycrccosy) print "nanobind: leaked ..." reports to stderr when the interpreter
+# exits (the reactive planner keeps collision objects in module state), ~100 lines after pytest's
+# summary. Neither module exposes nanobind's set_leak_warnings, so at exit stderr is passed
+# through a filter that drops exactly those lines (the same pattern .ci/run filters); any other
+# output at exit still shows. DIFFUSEARCH_SHOW_NANOBIND_LEAKS=1 keeps them.
+_NANOBIND_MODULES = ("commonroad_dc.pycrcc", "commonroad_clcs.pycrccosy")
+_LEAK_FILTER = r"""
+import re, sys
+drop = re.compile(rb"^nanobind: |^ - (leaked |\.\.\. skipped)")
+out = sys.stdout.buffer
+for line in sys.stdin.buffer:
+    if not drop.match(line):
+        out.write(line)
+        out.flush()
+"""
+
+
+def _filter_nanobind_leak_reports() -> None:
+    """Route fd 2 through a child process that drops nanobind's leak lines (at exit only; the
+    child ends when this process has exited and the pipe closes)."""
+    try:
+        sys.stderr.flush()
+        r, w = os.pipe()  # both ends close-on-exec: the child holds only its dup2 copies
+        err = os.dup(2)
+        os.posix_spawn(sys.executable, [sys.executable, "-I", "-S", "-c", _LEAK_FILTER],
+                       os.environ, file_actions=[(os.POSIX_SPAWN_DUP2, r, 0),
+                                                 (os.POSIX_SPAWN_DUP2, err, 1)])
+        os.dup2(w, 2)
+        for fd in (r, w, err):
+            os.close(fd)
+    except (OSError, AttributeError):  # no filter: the reports show, nothing else changes
+        pass
+
+
+def pytest_unconfigure(config):
+    if os.environ.get("DIFFUSEARCH_SHOW_NANOBIND_LEAKS") == "1" or os.name != "posix":
+        return
+    if any(m in sys.modules for m in _NANOBIND_MODULES):
+        atexit.register(_filter_nanobind_leak_reports)
 
 
 @pytest.fixture(scope="session")
