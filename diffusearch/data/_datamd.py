@@ -5,9 +5,12 @@ NOTES = """## How the loader works (`diffusearch.data`)
 **Reading.** `load_file(path)` reads one CommonRoad 2020a file (`.xml` or `.xml.gz`, gzip
 detected by its magic bytes) with commonroad-io 2024.3. A file is rejected with
 `ScenarioFormatError(path, reason)` when its gzip stream or XML is truncated, its
-`commonRoadVersion` is not `2020a`, commonroad-io cannot parse it, or an obstacle state holds
-NaN/inf. `load_recordings()` skips such files, lists them in `LoadResult.failures` (and
-`LoadResult.summary()`), and goes on.
+`commonRoadVersion` is not `2020a`, commonroad-io cannot parse it, an obstacle state holds
+NaN/inf, or it has no dynamic obstacle with a trajectory (nothing to replay). `load_recordings()`
+skips such files, lists them in `LoadResult.failures` (and `LoadResult.summary()`), and goes
+on; `load_scenes()` also warns (`UserWarning`) naming each skipped file and the reason. A data
+folder (or a requested dataset folder) that is missing or holds no `.xml` / `.xml.gz` file is a
+`FileNotFoundError` naming it.
 
 **Map.** Each lanelet becomes a `Lane`: centre line = mean of the left and right boundaries;
 successors / predecessors as in the file; `adjacent_left/right` only for same-direction
@@ -61,8 +64,11 @@ ceil(n/4) are `val`: highD location B recording 1, SinD 8111 and 834, and exiD's
 recording (so exiD is validation-only). `split_of(recording_id)` implements the rule.
 
 **Cache.** `$DIFFUSEARCH_CACHE` or `~/.cache/diffusearch`, one folder per recording keyed by the
-loader version and the sha1 of each file's content; tracks and lane polylines as `.npz`
-(no pickle), metadata and notes as `.json`, the drivable area as WKB. Failures are cached too.
+loader version and, per file, its path relative to the data folder (dataset folder + file
+name), the dataset that path names and the sha1 of its content (a renamed file, or one moved to
+another dataset folder, misses; the whole data folder moved elsewhere still hits); tracks and
+lane polylines as `.npz` (no pickle), metadata and notes as `.json`, the drivable area as WKB.
+Failures are cached too.
 
 **Memory.** Recordings are held packed (one run of samples per track,
 `diffusearch.data.packed.PackedTracks`, `LoadResult.packed`); `LoadResult.recordings[i]`
