@@ -25,7 +25,7 @@ from typing import Callable
 import numpy as np
 
 from diffusearch.proposals import (complete_prediction, constant_velocity_prediction,
-                                   expert_prediction)
+                                   expert_prediction, with_constant_velocity_agents)
 from diffusearch.refiners.base import Refiner, emergency_brake, get_refiner, refiner_class
 from diffusearch.types import HORIZON_STEPS, Budget, Plan, Prediction, Scene
 
@@ -65,6 +65,12 @@ class Planner:
         num_threads: torch intra-op threads during ``plan`` (restored afterwards; None leaves
             the caller's). 1 by default: the cycle is batch-1 / small-batch work, where two
             threads stalled it to seconds per cycle on the shared 2-core machine (docs/MCTS.md).
+        cv_agents: the refiner's context also holds a constant-velocity future of every
+            observed agent not behind the ego (:func:`proposals.with_constant_velocity_agents`),
+            so the plan is checked against agents that do not yield as well.
+        route_proposal: also propose the route's centre line driven by IDM (the PDM-Closed
+            prior); the refiner starts from whichever of the two the shared objectives rate
+            better (the diffusion proposal on ties).
     """
 
     def __init__(self, refiner: str | Refiner = "mcts", objectives=None, guidance: bool = True,
@@ -72,7 +78,8 @@ class Planner:
                  refiner_config: dict | None = None, guidance_objectives=None, seed: int = 0, *,
                  model=None, emergency_horizon_s: float = 3.0, emergency_decel_mps2: float = 6.0,
                  max_offroad_m: float = 5.0, sampling_steps: int = 10,
-                 esdf_resolution_m: float = 0.25, num_threads: int | None = 1):
+                 esdf_resolution_m: float = 0.25, num_threads: int | None = 1,
+                 cv_agents: bool = False, route_proposal: bool = False):
         if not (callable(proposal) or proposal in ("model", *_SCRIPTED)):
             raise ValueError(f"Planner.proposal: {proposal!r}; expected 'model', "
                              f"{', '.join(map(repr, _SCRIPTED))} or a callable scene -> Prediction")
@@ -88,6 +95,9 @@ class Planner:
         self.emergency_decel_mps2 = emergency_decel_mps2
         self.max_offroad_m, self.esdf_resolution_m = max_offroad_m, esdf_resolution_m
         self.num_threads = num_threads
+        self.cv_agents = cv_agents
+        self.route_proposal = route_proposal
+        self._paths: dict = {}
         self.refiner = self._make_refiner(refiner, dict(refiner_config or {}), seed)
 
     @classmethod
@@ -121,7 +131,10 @@ class Planner:
         prediction = complete_prediction(scene, self.propose(scene))
         clock.lap("proposal")
         # 2. Context: agent boxes, ESDF, route and speed limit shared by all objectives
-        ctx = obj.planning_context(scene, prediction, esdf_resolution_m=self.esdf_resolution_m)
+        world = with_constant_velocity_agents(scene, prediction) if self.cv_agents else prediction
+        ctx = obj.planning_context(scene, world, esdf_resolution_m=self.esdf_resolution_m)
+        if self.route_proposal:
+            prediction = self._best_prior(scene, prediction, ctx)
         clock.lap("context")
         # 3. Refine: search around the proposal with the SAME objectives as a reward
         ref = self.refiner.refine(prediction, ctx, self.objectives, self.budget)
@@ -141,6 +154,20 @@ class Planner:
                 "breakdown": {k: float(np.asarray(v).reshape(-1)[0]) for k, v in parts.items()},
                 "refinement": ref.info, "proposal_source": prediction.source}
         return Plan(initial=prediction.ego, refined=traj, prediction=prediction, info=info)
+
+    def _best_prior(self, scene: Scene, prediction: Prediction, ctx) -> Prediction:
+        """The diffusion proposal, or the route-following one if it scores strictly better."""
+        from diffusearch import objectives as obj
+        from diffusearch.baselines.idm_planner import idm_rollout, reference_path, target_speed
+
+        path = reference_path(scene, cache=self._paths)
+        v = target_speed(scene, path, float(path.project(scene.ego_state[:2])[0]))
+        route = idm_rollout(scene, path, np.array([v]), np.zeros(1),
+                            steps=prediction.ego.shape[0], dt_s=scene.dt_s)[0]
+        reward = obj.mcts_reward(self.objectives, ctx)(np.stack([prediction.ego, route]))
+        if reward[1] > reward[0] + 1e-6:
+            return dataclasses.replace(prediction, ego=route, source=prediction.source + "+route")
+        return prediction
 
     def check_scene(self, scene: Scene) -> None:
         """Raise ValueError for a malformed scene, a non-finite ego state or an off-map ego."""

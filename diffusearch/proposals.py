@@ -120,3 +120,35 @@ def complete_prediction(scene: Scene, prediction: Prediction) -> Prediction:
         agent_type=np.concatenate([prediction.agent_type, meta["agent_type"]]).astype(np.int8),
         agent_valid=np.concatenate([prediction.agent_valid.reshape(-1, steps),
                                     np.ones((missing.size, steps), bool)]))
+
+
+def with_constant_velocity_agents(scene: Scene, prediction: Prediction,
+                                  behind_m: float = 0.0) -> Prediction:
+    """``prediction`` plus a constant-velocity hypothesis of every agent observed now that is
+    not behind the ego (its centre more than ``behind_m`` behind the ego's front bumper).
+
+    The planning context then holds both futures of such an agent: the joint prediction's
+    (which reacts to the ego's plan) and the one where it keeps its velocity (it does not
+    yield). Agents behind are left to the prediction: a faster car behind is the follower's
+    to avoid. The extra hypotheses share the agent's id.
+    """
+    rows = _current_agents(scene)
+    if rows.size == 0:
+        return prediction
+    s0 = _check_state(scene)
+    a, k = scene.agents, scene.current
+    lon = (a.x[rows, k] - s0[0]) * np.cos(s0[2]) + (a.y[rows, k] - s0[1]) * np.sin(s0[2])
+    rows = rows[lon > 0.5 * scene.vehicle.length_m - behind_m]
+    if rows.size == 0:
+        return prediction
+    steps = prediction.ego.shape[0]
+    meta = _agent_meta(scene, rows)
+    return dataclasses.replace(
+        prediction,
+        agents=np.concatenate([prediction.agents.reshape(-1, steps, 4),
+                               _cv_agents(scene, rows, steps)]),
+        agent_ids=np.concatenate([prediction.agent_ids, meta["agent_ids"]]),
+        agent_size=np.concatenate([prediction.agent_size.reshape(-1, 2), meta["agent_size"]]),
+        agent_type=np.concatenate([prediction.agent_type, meta["agent_type"]]).astype(np.int8),
+        agent_valid=np.concatenate([prediction.agent_valid.reshape(-1, steps),
+                                    np.ones((rows.size, steps), bool)]))

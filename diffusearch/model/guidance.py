@@ -30,6 +30,13 @@ class GuidanceConfig:
         iterations: gradient steps per denoising step.
         max_step_m: largest per-point displacement of one full gradient step [m] (the line
             search tries fractions of it).
+        step_rule: length of the full step: "peak" scales the descent direction so its largest
+            per-point displacement is ``weight * max_step_m``; "polyak" takes the step
+            ``O / |grad O|^2`` that would bring the cost (>= 0, ideal 0) to 0 to first order,
+            capped at that displacement (no cost, no move; a small cost, a small move).
+        accel_cap_mps2: if set, the displacement of the point ``k`` steps ahead is capped at
+            ``accel_cap_mps2 * (k dt)^2 / 2``, the offset a constant acceleration of that size
+            reaches in that time (guidance cannot jump the near future sideways).
     """
 
     weight: float = 1.0
@@ -37,12 +44,20 @@ class GuidanceConfig:
     t_max: float = 0.5
     iterations: int = 1
     max_step_m: float = 5.0
+    step_rule: str = "peak"
+    accel_cap_mps2: float | None = None
 
     def __post_init__(self):
         if self.weight < 0 or self.iterations < 0 or self.max_step_m <= 0:
             raise ValueError("GuidanceConfig: weight, iterations >= 0 and max_step_m > 0 required")
         if not 0.0 <= self.t_min <= self.t_max <= 1.0:
             raise ValueError("GuidanceConfig: need 0 <= t_min <= t_max <= 1")
+        if self.step_rule not in ("peak", "polyak"):
+            raise ValueError(f"GuidanceConfig.step_rule must be 'peak' or 'polyak', "
+                             f"got {self.step_rule!r}")
+        if self.accel_cap_mps2 is not None and not self.accel_cap_mps2 > 0:
+            raise ValueError(f"GuidanceConfig.accel_cap_mps2 must be > 0 or None, "
+                             f"got {self.accel_cap_mps2}")
 
     def active(self, t: float) -> bool:
         return self.weight > 0 and self.iterations > 0 and self.t_min <= t <= self.t_max
@@ -124,7 +139,16 @@ def guide_x0(x0n: torch.Tensor, denorm: Callable[[torch.Tensor], torch.Tensor],
         if smooth is not None:
             g_m = smooth @ g_m
         peak = g_m.norm(dim=-1).amax(dim=(1, 2)).clamp(min=1e-12)  # [B]
-        d_m = -g_m / peak[:, None, None, None] * (cfg.weight * cfg.max_step_m)  # metres
+        length = torch.full_like(peak, cfg.weight * cfg.max_step_m)  # largest displacement [m]
+        if cfg.step_rule == "polyak":  # O / |g|^2 along -g, in metres
+            g2 = g_m.square().sum(dim=(1, 2, 3)).clamp(min=1e-24)
+            length = torch.minimum(length, c0.detach().to(g_m.dtype) / g2 * peak)
+        d_m = -g_m / peak[:, None, None, None] * length[:, None, None, None]  # metres
+        if cfg.accel_cap_mps2 is not None:
+            k = torch.arange(d_m.shape[2], dtype=d_m.dtype)
+            cap = 0.5 * cfg.accel_cap_mps2 * (k * DT_S) ** 2  # [T1]
+            norm = d_m.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+            d_m = d_m * torch.clamp(cap[:, None] / norm, max=1.0)
         d_n = torch.zeros_like(g)
         d_n[..., :2] = d_m / target_std[:2]
         # batched line search over the step fractions (candidates [S * B], step-major)

@@ -28,6 +28,7 @@ class DrivableParams(ObjectiveParams):
     soft count C / (C + s) of a violating step in the CasADi twin [m]."""
 
     gain: float = 2.0
+    margin_m: float = 0.0
     eps: float = 1e-6
     casadi_sharpness_per_m: float = 50.0
     casadi_count_scale_m: float = 0.02
@@ -36,20 +37,23 @@ class DrivableParams(ObjectiveParams):
         super().validate()
         if self.gain <= 0 or self.eps <= 0:
             raise ValueError("DrivableParams: gain and eps must be > 0")
+        if not 0.0 <= self.margin_m < 5.0:
+            raise ValueError(f"DrivableParams.margin_m must be in [0, 5) m, got {self.margin_m}")
 
 
-def violation(ego, tctx):
-    """C_tau ``[B, T]`` [m]: worst footprint distance outside the drivable area (>= 0)."""
+def violation(ego, tctx, margin_m: float = 0.0):
+    """C_tau ``[B, T]`` [m]: worst footprint distance outside the drivable area shrunk by
+    ``margin_m`` (>= 0)."""
     pts = footprint_points_torch(ego, tctx.ego_size)  # [B, T, 8, 2]
     sd = esdf_lookup_torch(tctx.esdf_quad.to(ego.dtype), tuple(tctx.esdf_values.shape),
                            tctx.esdf_origin.to(ego.dtype), tctx.esdf_inv_res.to(ego.dtype), pts)
-    return sd.amax(-1).clamp_min(0.0)
+    return (sd.amax(-1) + margin_m).clamp_min(0.0)
 
 
 @objective("drivable", weight=30.0, params=DrivableParams, casadi_rtol=0.25)
 def drivable(ego, tctx, p: DrivableParams):
     """Footprint outside the drivable area (eq:guidance_drivable) -> [B] >= 0."""
-    c = violation(ego, tctx)
+    c = violation(ego, tctx, p.margin_m)
     return psi1_torch(p.gain * c).sum(-1) / ((c > 0).sum(-1) + p.eps)
 
 
@@ -65,6 +69,6 @@ def _drivable_casadi(ego, cctx, p: DrivableParams):
         px = ego[:, 0] + ul * length * c - uw * width * s
         py = ego[:, 1] + ul * length * s + uw * width * c
         vals.append(cctx.esdf(px, py))  # [T, 1]
-    worst = ca.fmax(smooth_max_casadi(vals, p.casadi_sharpness_per_m), 0.0)
+    worst = ca.fmax(smooth_max_casadi(vals, p.casadi_sharpness_per_m) + p.margin_m, 0.0)
     count = ca.sum1(worst / (worst + p.casadi_count_scale_m))
     return ca.sum1(psi1_casadi(p.gain * worst)) / (count + p.eps)

@@ -64,7 +64,9 @@ class CasadiConfig:
         max_jerk_mps3: bound on |da/dt| between consecutive controls [m/s^3].
         proposal_weight: weight of the mean squared distance to the proposal [1/m^2].
         max_iter: IPOPT iteration limit.
-        max_wall_time_s: IPOPT wall-time limit [s] (``Budget.deadline_s`` can tighten it).
+        max_wall_time_s: IPOPT wall-time limit [s], or None (default): the result then
+            depends on the iteration limit only, not on the machine's load; a
+            ``Budget.deadline_s`` still stops the solve (iteration callback).
         tol: IPOPT convergence tolerance.
         acceptable_iter: IPOPT 'acceptable' iterations before an early stop.
     """
@@ -78,7 +80,7 @@ class CasadiConfig:
     max_jerk_mps3: float = 8.0
     proposal_weight: float = 1e-4
     max_iter: int = 80
-    max_wall_time_s: float = 0.5
+    max_wall_time_s: float | None = None
     tol: float = 1e-4
     acceptable_iter: int = 5
 
@@ -94,8 +96,10 @@ class CasadiConfig:
                              f"multiple of substeps={self.substeps}")
         if self.max_agents < 1:
             raise ValueError(f"CasadiConfig.max_agents must be >= 1, got {self.max_agents}")
-        for name in ("max_jerk_mps3", "max_wall_time_s", "tol", "esdf_resolution_m",
-                     "esdf_size_m"):
+        if self.max_wall_time_s is not None and not self.max_wall_time_s > 0:
+            raise ValueError(f"CasadiConfig.max_wall_time_s must be > 0 or None, "
+                             f"got {self.max_wall_time_s}")
+        for name in ("max_jerk_mps3", "tol", "esdf_resolution_m", "esdf_size_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"CasadiConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.proposal_weight < 0 or self.max_iter < 1:
@@ -272,11 +276,13 @@ def _build_nlp(objectives, horizon: int, cfg: CasadiConfig) -> _Nlp:
     opti.minimize(casadi_cost(objectives, ego, cctx) + reg)
     stop = _DeadlineStop(opti.nx, opti.ng, opti.np)
     expand = _expandable(opti)
+    ipopt = {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter, "tol": cfg.tol,
+             "acceptable_tol": 10 * cfg.tol, "acceptable_iter": cfg.acceptable_iter,
+             "mu_strategy": "adaptive", "hessian_approximation": "limited-memory"}
+    if cfg.max_wall_time_s is not None:
+        ipopt["max_wall_time"] = cfg.max_wall_time_s
     opti.solver("ipopt", {"expand": expand, "print_time": False, "iteration_callback": stop},
-                {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter,
-                 "max_wall_time": cfg.max_wall_time_s, "tol": cfg.tol,
-                 "acceptable_tol": 10 * cfg.tol, "acceptable_iter": cfg.acceptable_iter,
-                 "mu_strategy": "adaptive", "hessian_approximation": "limited-memory"})
+                ipopt)
     nlp = _Nlp(opti=opti, x=x, u=u, p_state0=p_state0, p_proposal=p_prop, p_vehicle=p_veh,
                cctx=cctx, stop=stop, agents=cfg.max_agents, expandable=expand)
     _warm_up(nlp, cfg, horizon)
