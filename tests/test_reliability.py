@@ -95,9 +95,10 @@ def test_speed_within_the_stated_tolerance_passes(true_v, frac):
 @settings(max_examples=80, deadline=None)
 @given(true_v=st.floats(0.0, 60.0), excess=st.floats(1.05, 3.0), sign=st.sampled_from([-1, 1]))
 def test_speed_disagreeing_with_positions_is_rejected(true_v, excess, sign):
-    field = true_v + sign * excess * ego_speed_tolerance(true_v)
-    if field < 0:  # (|speed| is compared: -0.5 .. 0 is a stop) make it too fast instead
-        field = true_v + excess * ego_speed_tolerance(true_v)
+    off = excess * ego_speed_tolerance(true_v)
+    # too fast or too slow, but inside the plausible range (|speed| is compared, so not < 0)
+    ok = [f for f in (true_v + sign * off, true_v - sign * off) if 0 <= f <= EGO_SPEED_MAX_MPS]
+    field = ok[0]
     with pytest.raises(ValueError, match=r"Scene\(speedcheck\)\.ego\.speed: .* disagrees "
                                          r"with the positions"):
         _ego_scene(true_v, speed_field=field).validate()
