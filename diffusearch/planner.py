@@ -9,7 +9,8 @@ registered with ``@objectives.objective`` is used by both once it is in the set.
 
 Bad input (documented behaviour):
 * a scene without agents plans normally (empty prediction of agents);
-* a non-finite ego state -> ``ValueError`` naming the field (from ``Scene.validate``);
+* not a ``Scene`` -> ``TypeError``; a non-finite ego state, or an ego speed that its positions
+  contradict -> ``ValueError`` naming the field (from ``Scene.validate``);
 * an ego farther than ``max_offroad_m`` from the drivable area, or a map without drivable
   area -> ``ValueError("... ego outside the map ...")``;
 * a proposal with a wrong shape or non-finite values -> ``ValueError`` naming the source.
@@ -27,7 +28,7 @@ import numpy as np
 from diffusearch.proposals import (complete_prediction, constant_velocity_prediction,
                                    expert_prediction, with_constant_velocity_agents)
 from diffusearch.refiners.base import Refiner, emergency_brake, get_refiner, refiner_class
-from diffusearch.types import HORIZON_STEPS, Budget, Plan, Prediction, Scene
+from diffusearch.types import HORIZON_STEPS, Budget, Plan, Prediction, Scene, check_scene_type
 
 ProposalFn = Callable[[Scene], Prediction]
 _SCRIPTED = {"constant_velocity": constant_velocity_prediction, "expert": expert_prediction}
@@ -173,6 +174,7 @@ class Planner:
         """Raise ValueError for a malformed scene, a non-finite ego state or an off-map ego."""
         import shapely
 
+        check_scene_type(scene, "Planner.plan")
         scene.validate()
         xy = np.asarray(scene.ego_state[:2], np.float64)
         area = scene.map.drivable_area

@@ -173,14 +173,15 @@ def test_scene_fields_of_the_wrong_type_are_named():
         dataclasses.replace(_base_scene(), map=None).validate()
 
 
-@pytest.mark.xfail(reason="diffusearch/planner.py does not call types.check_scene_type yet "
-                          "(Planner.check_scene should call it before scene.validate())",
-                   raises=AttributeError, strict=False)
-def test_plan_of_a_dict_is_a_type_error():
+@pytest.mark.parametrize("bad", [{}, None, "scene"])
+def test_plan_of_a_non_scene_is_a_type_error(bad):
     from diffusearch.planner import Planner
+    from diffusearch.sim.simulator import simulate
 
     with pytest.raises(TypeError, match="scene must be a diffusearch.types.Scene"):
-        Planner(refiner="none", proposal="constant_velocity").plan({})
+        Planner(refiner="none", proposal="constant_velocity").plan(bad)
+    with pytest.raises(TypeError, match="scene must be a diffusearch.types.Scene"):
+        simulate(bad, Planner(refiner="none", proposal="constant_velocity"))
 
 
 # ============================================================== 6. agent sizes

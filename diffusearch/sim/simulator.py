@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 
 from diffusearch.sim.agents import AGENT_MODES, make_agents
-from diffusearch.types import HISTORY_STEPS, HORIZON_STEPS, Rollout, Scene, Tracks
+from diffusearch.types import (HISTORY_STEPS, HORIZON_STEPS, Rollout, Scene, Tracks,
+                               check_scene_type)
 
 
 class ScenarioTooShort(ValueError):
@@ -177,6 +178,7 @@ def _simulate(scene, planner, agents, duration_s, seed, min_duration_s, planner_
 
     if agents not in AGENT_MODES:
         raise ValueError(f"agents={agents!r}: unknown agent mode, expected one of {AGENT_MODES}")
+    check_scene_type(scene, "simulate")
     scene.validate()
     steps = sim_steps(scene, duration_s, min_duration_s)
     c, veh, dt = scene.current, scene.vehicle, scene.dt_s
