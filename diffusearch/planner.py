@@ -25,9 +25,12 @@ from typing import Callable
 
 import numpy as np
 
+from diffusearch.baselines.idm_planner import idm_rollout, reference_path, target_speed
+from diffusearch.baselines.pdm_closed import actuators_from_history
 from diffusearch.proposals import (complete_prediction, constant_velocity_prediction,
                                    expert_prediction, with_constant_velocity_agents)
 from diffusearch.refiners.base import Refiner, emergency_brake, get_refiner, refiner_class
+from diffusearch.tracker import track
 from diffusearch.types import HORIZON_STEPS, Budget, Plan, Prediction, Scene, check_scene_type
 
 ProposalFn = Callable[[Scene], Prediction]
@@ -157,14 +160,21 @@ class Planner:
         return Plan(initial=prediction.ego, refined=traj, prediction=prediction, info=info)
 
     def _best_prior(self, scene: Scene, prediction: Prediction, ctx) -> Prediction:
-        """The diffusion proposal, or the route-following one if it scores strictly better."""
-        from diffusearch import objectives as obj
-        from diffusearch.baselines.idm_planner import idm_rollout, reference_path, target_speed
+        """The diffusion proposal, or the route-following one if it scores strictly better.
 
+        The route proposal is IDM along the route's centre line, executed from the current
+        state by the LQR tracker (as PDM-Closed scores its proposals), so it starts where the
+        ego is instead of jumping onto the centre line.
+        """
+        from diffusearch import objectives as obj
+
+        steps = prediction.ego.shape[0]
         path = reference_path(scene, cache=self._paths)
         v = target_speed(scene, path, float(path.project(scene.ego_state[:2])[0]))
-        route = idm_rollout(scene, path, np.array([v]), np.zeros(1),
-                            steps=prediction.ego.shape[0], dt_s=scene.dt_s)[0]
+        line = idm_rollout(scene, path, np.array([v]), np.zeros(1), steps=steps, dt_s=scene.dt_s)
+        a0, d0 = actuators_from_history(scene)
+        route = np.asarray(track(scene.ego_state[None], line, scene.vehicle, steps=steps,
+                                 dt_s=scene.dt_s, accel0=a0, steer0=d0).states, np.float64)[0]
         reward = obj.mcts_reward(self.objectives, ctx)(np.stack([prediction.ego, route]))
         if reward[1] > reward[0] + 1e-6:
             return dataclasses.replace(prediction, ego=route, source=prediction.source + "+route")

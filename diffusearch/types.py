@@ -25,7 +25,8 @@ HISTORY_STEPS: int = 20  # 2 s of history before the current step
 HORIZON_STEPS: int = 80  # 8 s of future after the current step
 
 # Plausibility of the ego's state at the current step (checked by Scene.validate):
-EGO_SPEED_MIN_MPS: float = -0.5  # below this a recorded speed is not noise around a stop
+EGO_SPEED_MIN_MPS: float = -10.0  # reversing (a simulated ego may roll back when it brakes to a
+# stop: the bicycle model has no stop clamp); faster reversing is not plausible driving
 EGO_SPEED_MAX_MPS: float = 100.0  # 360 km/h: beyond it a speed is a unit or data error
 # The speed field and the velocity vector must agree with the displacement of the positions
 # over the last step within max(EGO_SPEED_TOL_MPS, EGO_SPEED_TOL_REL x the displacement speed).
@@ -446,7 +447,7 @@ class Scene:
         field of the wrong type).
 
         Besides shapes and finite values, the ego's current state must be plausible: its
-        ``speed`` in [EGO_SPEED_MIN_MPS, EGO_SPEED_MAX_MPS] (-0.5 .. 100 m/s), and, when the
+        ``speed`` in [EGO_SPEED_MIN_MPS, EGO_SPEED_MAX_MPS] (-10 .. 100 m/s), and, when the
         ego is also observed one step earlier, its ``speed`` field and the norm of ``vx, vy``
         must each agree with the displacement of its positions over that step within
         :func:`ego_speed_tolerance` (max(3 m/s, 30 %)). The positions are taken as the truth:

@@ -39,7 +39,7 @@ def constant_velocity_forecast(scene: Scene, steps: int):
     return boxes, np.ones((m, steps), bool), speed, a.agent_type[ok].copy()
 
 
-def _actuators_from_history(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+def actuators_from_history(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """Current acceleration and steering [1] estimated from the last two observed ego samples."""
     h = scene.ego_history(1)
     dt, veh = scene.dt_s, scene.vehicle
@@ -80,7 +80,7 @@ class PDMClosedPlanner:
         props = idm_rollout(scene, path, vt, off, steps=self.horizon, dt_s=scene.dt_s)  # [K, H, 4]
         # 3. forward-simulate the scored part with the tracker, all proposals at once
         k, ts = props.shape[0], self.score_steps
-        a0, d0 = _actuators_from_history(scene)
+        a0, d0 = actuators_from_history(scene)
         sim = track(np.repeat(scene.ego_state[None], k, 0), props[:, :ts], scene.vehicle,
                     steps=ts, dt_s=scene.dt_s, accel0=np.repeat(a0, k), steer0=np.repeat(d0, k))
         sim_states = np.asarray(sim.states, float)
