@@ -36,6 +36,7 @@ _LAZY = {
     "synthetic_suite": ("diffusearch.synthetic", "suite"),
     "make_scenario": ("diffusearch.synthetic", "make_scenario"),
     "load_scenes": ("diffusearch.data", "load_scenes"),
+    "solve": ("diffusearch.commonroad_io.solver", "solve"),
 }
 
 __all__ = ["Budget", "Lane", "Map", "Plan", "PlanningContext", "Prediction", "Recording",

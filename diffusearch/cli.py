@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "benchmark": ("diffusearch.sim.benchmark", "closed-loop nuPlan-style benchmark"),
     "decide": ("diffusearch.sim.decision", "the decision benchmark: 6 rows, CIs, failure taxonomy"),
     "render": ("diffusearch.sim.render", "PNG and animation of a closed-loop run"),
+    "solve": ("diffusearch.commonroad_io.solver", "plan a CommonRoad file, write + check solution"),
 }
 
 
