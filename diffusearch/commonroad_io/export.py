@@ -205,6 +205,10 @@ def diagnose(pp_solution, dt_s: float, transition: int) -> str:
         acc = np.hypot(b.velocity - a.velocity, b.velocity_y - a.velocity_y) / dt_s
         return (f"{t}: needs |acceleration| {acc:.2f} m/s^2 (PM limit "
                 f"{p.longitudinal.a_max:g} m/s^2) or its positions and velocities disagree")
+    if a.velocity > p.longitudinal.v_max:
+        return (f"{t}: speed {a.velocity:.1f} m/s is above {pp_solution.vehicle_type.name}'s "
+                f"v_max {p.longitudinal.v_max:g} m/s (no positive acceleration exists there, "
+                "and the checker's input search, started at zero input, finds no gradient)")
     wb = p.a + p.b
     dpsi = (b.orientation - a.orientation + math.pi) % (2 * math.pi) - math.pi
     v = max(abs(a.velocity), 1e-3)

@@ -23,8 +23,10 @@ problem needs:
 * the planner's view is made goal-aware (metrics and checker keep the real scene): within
   braking distance of a goal whose velocity interval ends below the speed limit, the goal
   lanelets' limit is lowered to it; a goal that must be crossed moving (its velocity interval
-  excludes 0) on a route that ends the map gets a virtual straight lane past the map's end, so
-  the planner does not brake for the end of the road before the goal; before the goal's time
+  excludes 0, and its lowest velocity is within the speed limit) on a route that ends the map
+  gets a virtual straight lane past the map's end, so the planner does not brake for the end of
+  the road before the goal (until the ego has missed the goal: then the real road applies
+  again); before the goal's time
   interval opens, when the goal allows standing still, a virtual stopped obstacle just past the
   goal region makes the planner stop inside it and wait (otherwise the ego follows the lane).
 """
@@ -54,6 +56,7 @@ from diffusearch.types import DT_S, AgentType, Lane, Map, Rollout, Scene, Tracks
 GOAL_SPEED_MARGIN = 0.95  # planners aim at this fraction of the goal's largest velocity
 COMFORT_DECEL_MPS2 = 2.0  # braking distance used to decide when the goal speed applies
 EXTENSION_M = 200.0  # virtual lane past the end of the map, for goals crossed moving
+PASSED_M = 2.0  # the ego came this close to the goal and is farther again: it missed it
 
 
 @dataclass(frozen=True)
@@ -88,8 +91,10 @@ class _GoalView:
         self.ref = prob.reference
         geoms = [g for g in prob.goal_geoms if g is not None]
         self.goal = shapely.union_all(geoms) if geoms else None
+        limits = [scene.map.lanes[i].speed_limit_mps or np.inf for i in prob.goal_lanes]
+        legal = prob.goal_speed_min is None or prob.goal_speed_min <= max(limits, default=np.inf)
         far, route = _extended(scene.map, scene.route) if (
-            not prob.stop_in_goal and self.goal is not None) else (None, scene.route)
+            not prob.stop_in_goal and legal and self.goal is not None) else (None, scene.route)
         self.route = route
         self.far = far
         self.near = _capped(far or scene.map, prob)
@@ -97,6 +102,7 @@ class _GoalView:
         self.stop_box = self._stop_box(scene) if (prob.stop_in_goal and wait
                                                   and self.goal is not None) else None
         self.used_stop = False
+        self.near_goal = self.passed = False
 
     def _stop_box(self, scene: Scene) -> np.ndarray | None:
         """Box (x, y, heading, length, width) 1 m past the goal along the route."""
@@ -116,12 +122,22 @@ class _GoalView:
 
     def __call__(self, obs: Scene, t_s: float, state: np.ndarray) -> Scene:
         kw = {}
+        if self.goal is not None and not self.passed:  # passed: within 2 m once, now beyond
+            d = float(self.goal.distance(shapely.Point(float(state[0]), float(state[1]))))
+            self.near_goal |= d <= PASSED_M
+            self.passed = self.near_goal and d > PASSED_M
+        if self.passed:  # it missed the goal: the real road (and its end) again
+            return self._stop(obs, t_s, kw)
         if self.far is not None:
             kw["map"], kw["route"] = self.far, self.route
         if self.near is not None and len(self.ref):
             gap = float(np.hypot(*(self.ref[-1] - state[:2])))
             if gap <= state[3] ** 2 / (2 * COMFORT_DECEL_MPS2) + 10.0:
                 kw["map"], kw["route"] = self.near, self.route
+        return self._stop(obs, t_s, kw)
+
+    def _stop(self, obs: Scene, t_s: float, kw: dict) -> Scene:
+        """Add the virtual stop before the goal's time interval opens; apply ``kw``."""
         if self.stop_box is not None and t_s < self.prob.goal_start_s - 1e-9:
             kw["agents"] = _with_static(obs.agents, self.stop_box)
             self.used_stop = True

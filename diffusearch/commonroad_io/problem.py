@@ -53,6 +53,7 @@ class Problem:
         stop_in_goal: whether a goal state allows standing still (velocity interval holds 0).
         goal_start_s: earliest time any goal state accepts [s] (None: from the start).
         goal_speed_max: largest goal velocity accepted [m/s] (None: unconstrained).
+        goal_speed_min: smallest goal velocity accepted [m/s] (None: unconstrained).
     """
 
     id: int
@@ -71,6 +72,7 @@ class Problem:
     stop_in_goal: bool
     goal_start_s: float | None
     goal_speed_max: float | None
+    goal_speed_min: float | None
 
     @property
     def t0_s(self) -> float:
@@ -133,12 +135,13 @@ def prepare(cr: ScenarioInput, pid: int, vehicle: VehicleParams,
     vel = [getattr(s, "velocity", None) for s in pp.goal.state_list]
     stop_ok = any(iv is None or iv.contains(0.0) for iv in vel)
     vmax = None if any(iv is None for iv in vel) else max(float(iv.end) for iv in vel)
+    vmin = None if any(iv is None for iv in vel) else min(float(iv.start) for iv in vel)
     return Problem(id=int(pid), pp=pp, initial=np.array([x, y, h, v]), accel0=accel0,
                    steer0=steer0, k0=k0, dt_file_s=dt, route=route, goal_lanes=tuple(goal_lanes),
                    reference=reference, goal_geoms=geoms, t_end_s=t_end, time_limit=limit,
                    stop_in_goal=stop_ok,
                    goal_start_s=min(starts) if len(starts) == len(pp.goal.state_list) else None,
-                   goal_speed_max=vmax)
+                   goal_speed_max=vmax, goal_speed_min=vmin)
 
 
 def _time_limit(cr: ScenarioInput, pp, t0: float, dt: float, cap_s: float) -> tuple[float, str]:

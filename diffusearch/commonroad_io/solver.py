@@ -61,6 +61,7 @@ class ProblemResult:
         goal_time_step: file time step of the goal state (None: not reached).
         duration_s: simulated time [s]; time_limit: what ended it when the goal was not reached.
         collided, first_collision_s: with an obstacle (nuPlan's collision metric).
+        collision: the first collision in words (track, nuPlan type, fault), empty if none.
         offroad: drivable-area compliance failed.
         metrics: every CLS component and ``score`` (nuPlan definitions).
         progress_reference: what the progress metric (EP) compares with.
@@ -77,6 +78,7 @@ class ProblemResult:
     time_limit: str
     collided: bool
     first_collision_s: float | None
+    collision: str
     offroad: bool
     metrics: dict
     progress_reference: str
@@ -334,6 +336,14 @@ def _problem_result(prob: Problem, res: loop.LoopResult, report, render_dir: Pat
 
         paths = tuple(p.name for p in render_drive(ro, prob, render_dir / f"pp{prob.id}.gif",
                                                    every=every))
+    recs = rep.details.get("collisions") or []
+    what = ""
+    if recs:
+        c = recs[0]
+        what = (f"first at {c['step'] * DT_S:.1f} s with obstacle {c['track_id']} "
+                f"({c['type'].lower()}, {'at fault' if c['at_fault'] else 'not at fault'})")
+        if c["step"] == 0:
+            what += "; the planning problem's initial state already overlaps it"
     ref = ("the route to the goal (no recorded ego: EP = progress / route length to the goal)"
            if len(prob.reference) else "none: the goal has no position, EP not applicable "
                                        "(scored 1 by nuPlan's convention)")
@@ -341,7 +351,7 @@ def _problem_result(prob: Problem, res: loop.LoopResult, report, render_dir: Pat
         planning_problem_id=prob.id, goal_reached=res.goal_step is not None,
         goal_time_step=res.goal_step, duration_s=float((ro.ego.shape[0] - 1) * DT_S),
         time_limit=prob.time_limit, collided=first is not None,
-        first_collision_s=None if first is None else float(first * DT_S),
+        first_collision_s=None if first is None else float(first * DT_S), collision=what,
         offroad=rep.scores["drivable_area_compliance"] < 1.0, metrics=dict(rep.scores),
         progress_reference=ref,
         verdict=None if report is None else report.problems.get(prob.id),
@@ -367,7 +377,7 @@ def summary_text(r: SolveResult) -> str:
         else:
             goal = (f"goal NOT reached in {p.duration_s:.1f} s (stopped at {p.time_limit}: "
                     f"{p.miss_reason})")
-        col = ("none" if not p.collided else f"yes, first at {p.first_collision_s:.1f} s")
+        col = "none" if not p.collided else f"yes, {p.collision}"
         cls = ", ".join(f"{k} {p.metrics[m]:.2f}" for k, m in BREAKDOWN.items())
         lines.append(f"planning problem {p.planning_problem_id}: {goal}; collisions: {col}; "
                      f"off-road: {'yes' if p.offroad else 'no'}; CLS {p.metrics['score']:.3f} "
