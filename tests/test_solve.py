@@ -21,6 +21,7 @@ import diffusearch
 from diffusearch.cli import main
 from diffusearch.commonroad_io.reader import SolveInputError
 from diffusearch.commonroad_io.solver import SolveResult, solve
+from diffusearch.data.commonroad import read_bytes
 
 BENCHMARK_ID = "ZAM_Test-1_1_T-1"
 
@@ -89,7 +90,7 @@ def to_2018b(src: Path, dst: Path) -> Path:
     """The same scenario in the CommonRoad 2018b format (obstacle/role, no location/tags)."""
     s = src.read_text()
     s = s.replace('commonRoadVersion="2020a"', 'commonRoadVersion="2018b" tags="highway"')
-    s = re.sub(r"\s*<location>.*?</location>", "", s, flags=re.S)
+    s = re.sub(r"\s*<location>.*?</location>", "", s, flags=re.DOTALL)
     s = re.sub(r"\s*<scenarioTags\s*/>", "", s)
     s = re.sub(r"\s*<laneletType>[^<]*</laneletType>", "", s)
     s = re.sub(r'<dynamicObstacle id="(\d+)">', r'<obstacle id="\1">\n    <role>dynamic</role>', s)
@@ -104,10 +105,8 @@ def recheck(res: SolveResult) -> bool:
     from commonroad.common.util import FileFormat
     from commonroad_dc.feasibility.solution_checker import valid_solution
 
-    path = Path(res.checked_against)
-    fh = gzip.open(path) if path.name.endswith(".gz") else open(path, "rb")
-    with fh:
-        scenario, problems = CommonRoadFileReader(fh.read(), file_format=FileFormat.XML).open()
+    xml = read_bytes(Path(res.checked_against))  # plain or gzip
+    scenario, problems = CommonRoadFileReader(xml, file_format=FileFormat.XML).open()
     solution = CommonRoadSolutionReader.open(res.solution_file)
     return bool(valid_solution(scenario, problems, solution)[0])
 

@@ -49,7 +49,7 @@ def draw_frame(rollout: Rollout, prob: Problem, t: int, radius_m: float = 40.0, 
                    title=title)
     else:
         cx, cy, hw, hh = view
-        fig, ax = plt.subplots(figsize=(9.0, max(9.0 * hh / hw, 3.2)), dpi=dpi)
+        fig, ax = plt.subplots(figsize=(9.0, max(9.0 * hh / hw + 1.3, 2.6)), dpi=dpi)
         r = 1.3 * max(hw, hh)  # plot_scene draws a 1.2 r box: cover the view
         p, h = rollout.ego[t, :2], rollout.ego[t, 2]
         ahead = float(np.dot([cx, cy] - p, [np.cos(h), np.sin(h)])) / r
@@ -73,7 +73,11 @@ def draw_frame(rollout: Rollout, prob: Problem, t: int, radius_m: float = 40.0, 
                 ax.fill(*poly.exterior.xy, facecolor=GOAL_FACE, alpha=0.35, hatch="//",
                         edgecolor=GOAL_EDGE, lw=1.0, zorder=2.5, label=label)
                 label = None
-    ax.legend(loc="upper left", fontsize=6.5, framealpha=0.85, ncol=4)
+    if view is None:
+        ax.legend(loc="upper left", fontsize=6.5, framealpha=0.85, ncol=4)
+    else:  # below the axes: a wide view has no free corner
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), fontsize=7, ncol=9,
+                  frameon=False)
     ax.title.set_fontsize(8)
     fig.tight_layout()
     buf = io.BytesIO()
@@ -92,7 +96,7 @@ def overview(rollout: Rollout, prob: Problem, dpi: int = 100, margin_m: float = 
     xy = np.concatenate(pts, 0)
     lo, hi = xy.min(0) - margin_m, xy.max(0) + margin_m
     hw, hh = 0.5 * (hi - lo)
-    hw, hh = max(hw, 25.0, 0.3 * hh), max(hh, 12.0, 0.2 * hw)
+    hw, hh = max(hw, 25.0, 0.3 * hh), max(hh, 12.0, 0.12 * hw)
     c = 0.5 * (lo + hi)
     return draw_frame(rollout, prob, rollout.ego.shape[0] - 1, dpi=dpi,
                       view=(float(c[0]), float(c[1]), float(hw), float(hh)), ghosts_every_s=1.0)
