@@ -98,16 +98,16 @@ def to_2018b(src: Path, dst: Path) -> Path:
     return dst
 
 
-def recheck(res: SolveResult) -> bool:
-    """commonroad-drivability-checker's own verdict on the files as written."""
+def recheck(scenario_file: str | Path, solution_file: str | Path) -> bool:
+    """commonroad-drivability-checker's own verdict (``valid_solution``) on the written files."""
     from commonroad.common.file_reader import CommonRoadFileReader
     from commonroad.common.solution import CommonRoadSolutionReader
     from commonroad.common.util import FileFormat
     from commonroad_dc.feasibility.solution_checker import valid_solution
 
-    xml = read_bytes(Path(res.checked_against))  # plain or gzip
+    xml = read_bytes(Path(scenario_file))  # plain or gzip
     scenario, problems = CommonRoadFileReader(xml, file_format=FileFormat.XML).open()
-    solution = CommonRoadSolutionReader.open(res.solution_file)
+    solution = CommonRoadSolutionReader.open(str(solution_file))
     return bool(valid_solution(scenario, problems, solution)[0])
 
 
@@ -121,13 +121,12 @@ def test_built_scenario_solved_and_checked(tmp_path, capsys):
     assert "dataset ZAM_Test from the benchmark id" in text
     assert "declared timeStepSize 0.1 s confirmed" in text
     names = {p.name for p in out.iterdir()}
-    assert f"solution_KS2:JB1:{BENCHMARK_ID}:2020a.xml" in names
+    solution = f"solution_KS2:JB1:{BENCHMARK_ID}:2020a.xml"
+    assert solution in names and recheck(src, out / solution)
     assert {"summary.txt", "summary.json"} <= names
     assert any(n.endswith(".gif") for n in names) and any(n.endswith(".png") for n in names)
     assert not any(n.endswith(".repaired.xml") for n in names)  # the declared step is right
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]  # no temp left
-    res = solve(src, planner="idm", out=out, render=False)  # the same run, as a result
-    assert res.valid and recheck(res)
 
 
 def test_python_api_2018b_and_pm(tmp_path):
@@ -219,7 +218,7 @@ def test_shared_recording_solved_and_checked(data_dir, tmp_path, name, planner, 
     assert res.dt_s == dt and res.dataset == name.split("/")[0]
     (p,) = res.problems
     assert p.goal_reached and res.valid, res.summary
-    assert recheck(res)
+    assert recheck(res.checked_against, res.solution_file)
     steps = [s.time_step for s in _solution_states(res)]
     assert steps == list(range(steps[0], steps[0] + len(steps)))
     if res.dt_declared_s != dt:  # highD, SinD: checked against the corrected copy
@@ -244,4 +243,4 @@ def test_shared_recording_diffusion_mcts(data_dir, tmp_path):
     src = Path(data_dir) / "highD" / "DEU_LocationALower30-1_300_T-75.cr.xml.gz"
     res = solve(src, planner="diffusion_mcts", out=tmp_path / "o", render=False)
     assert res.problems[0].goal_reached and res.valid, res.summary
-    assert recheck(res)
+    assert recheck(res.checked_against, res.solution_file)

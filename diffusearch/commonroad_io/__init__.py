@@ -1,8 +1,11 @@
 """CommonRoad-native planning: a scenario file in, a checked CommonRoad solution out.
 
-    reader.read_scenario -> loop.solve_problem (closed loop, log replay, stops at the goal)
-    -> export.write_solution (+ a repaired scenario where the time step was wrong)
-    -> export.check_solution (commonroad-drivability-checker) -> solver.SolveResult
+    reader.read_scenario   any 2020a / 2018b file: map, obstacles at 10 Hz, time base, checks
+    problem.prepare        per planning problem: ego, goal, route to the goal, time limit
+    loop.run               closed loop: planner + LQR tracker, KS plant, log replay, goal stop
+    export                 solution states, repaired scenario copy, the drivability checker
+    render                 GIF / PNG of the drive
+    solver.solve           all of it, files written at once; ``diffusearch solve`` (CLI)
 
 Entry points: :func:`diffusearch.solve` and ``diffusearch solve SCENARIO.xml[.gz]``.
 """

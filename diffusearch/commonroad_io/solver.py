@@ -49,6 +49,7 @@ from diffusearch.metrics import BREAKDOWN, evaluate
 from diffusearch.types import DT_S, Tracks, VehicleParams
 
 DEFAULT_PLANNER = "pdm_closed"
+GIF_MAX_FRAMES = 60
 
 
 @dataclass(frozen=True)
@@ -151,7 +152,7 @@ def vehicle_for(vehicle_type: str) -> VehicleParams:
 def solve(path: str | Path, planner: str = DEFAULT_PLANNER, out: str | Path | None = None,
           vehicle_model: str = "KS", vehicle_type: str = "BMW_320i",
           cost_function: str = "JB1", max_duration_s: float = MAX_DURATION_S, seed: int = 0,
-          render: bool = True, every: int = 2, check: bool = True,
+          render: bool = True, every: int | None = None, check: bool = True,
           verbose: bool = False) -> SolveResult:
     """Plan every planning problem of a CommonRoad scenario and write a checked solution.
 
@@ -164,7 +165,8 @@ def solve(path: str | Path, planner: str = DEFAULT_PLANNER, out: str | Path | No
         cost_function: CommonRoad cost function named in the solution (JB1, SM1, ...).
         max_duration_s: longest drive when neither the goal nor the log limits it [s].
         seed: seeds every planning call.
-        render: write a GIF and PNG per planning problem (``every``-th step in the GIF).
+        render: write a GIF and PNG per planning problem (``every``-th step in the GIF;
+            default: every 2nd, fewer for long drives, at most ~60 frames).
         check: run the drivability checker's solution checker.
         verbose: print progress to stderr.
     Returns:
@@ -251,7 +253,7 @@ def _egos_as_agents(runs, prob: Problem) -> Tracks | None:
 
 def _write_and_check(cr: ScenarioInput, runs, tmp: Path, out_dir: Path, planner: str,
                      vehicle_model: str, vehicle_type: str, cost_function: str, render: bool,
-                     every: int, check: bool, t_all: float) -> SolveResult:
+                     every: int | None, check: bool, t_all: float) -> SolveResult:
     from commonroad.common.solution import (
         CommonRoadSolutionWriter,
         CostFunction,
@@ -326,7 +328,7 @@ def _report_notes(report) -> tuple[str, ...]:
 
 
 def _problem_result(prob: Problem, res: loop.LoopResult, report, render_dir: Path | None,
-                    every: int, miss: str) -> ProblemResult:
+                    every: int | None, miss: str) -> ProblemResult:
     ro = res.rollout
     rep = evaluate(ro)
     first = rep.details.get("first_collision_step")
@@ -334,8 +336,10 @@ def _problem_result(prob: Problem, res: loop.LoopResult, report, render_dir: Pat
     if render_dir is not None:
         from diffusearch.commonroad_io.render import render_drive
 
+        n = ro.ego.shape[0]
+        step = every if every is not None else max(2, -(-n // GIF_MAX_FRAMES))
         paths = tuple(p.name for p in render_drive(ro, prob, render_dir / f"pp{prob.id}.gif",
-                                                   every=every))
+                                                   every=step))
     recs = rep.details.get("collisions") or []
     what = ""
     if recs:
@@ -433,7 +437,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-duration", type=float, default=MAX_DURATION_S,
                    help="longest drive when neither the goal nor the log limits it [s]")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--every", type=int, default=2, help="GIF: draw every N-th step")
+    p.add_argument("--every", type=int, default=None,
+                   help="GIF: draw every N-th step (default 2, at most ~60 frames)")
     p.add_argument("--no-render", action="store_true", help="skip the GIF/PNG")
 
 
