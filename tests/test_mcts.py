@@ -164,3 +164,22 @@ def test_bad_budget_and_config_rejected():
         MCTSRefiner(MCTSConfig(c_puct=-1.0))
     with pytest.raises(ValueError, match="non-finite"):
         search(STATE0, np.zeros((80, 2)), lambda e: np.full(len(e), np.nan), _grid())
+
+
+def test_a_perfect_proposal_skips_the_search_with_the_same_plan():
+    """Reward 0 is the best possible: refine returns the proposal without searching, exactly
+    what the search would have kept."""
+    from diffusearch.planner import Planner
+    from diffusearch.synthetic import make_scenario
+
+    scene = make_scenario("free_road", seed=0)
+    planner = Planner(refiner="mcts", proposal="constant_velocity", budget=Budget(simulations=32))
+    plan = planner.plan(scene)
+    ref = plan.info["refinement"]
+    assert ref["proposal_self_reward"] == 0.0 and ref["simulations"] == 0
+    assert ref["kept_proposal"]
+    full = planner.refiner.search(scene.ego_state, plan.prediction.ego,
+                                  lambda e: np.zeros(len(e)), scene.vehicle,
+                                  Budget(simulations=32), scene.dt_s, time.perf_counter())
+    assert full.kept_proposal and full.simulations == 32
+    np.testing.assert_allclose(plan.refined, plan.prediction.ego)

@@ -34,7 +34,9 @@ def test_plan_stages_and_info(free_road):
     assert np.all(np.isfinite(plan.refined))
     assert list(plan.info["timings_s"]) == ["proposal", "context", "refine", "emergency_brake"]
     assert set(plan.info["breakdown"]) == set(objectives.ObjectiveSet.default().names)
-    assert plan.info["refinement"]["simulations"] == 64
+    ref = plan.info["refinement"]
+    # a proposal of reward 0 cannot be beaten (rewards are <= 0): the search is skipped
+    assert ref["simulations"] == (0 if ref["proposal_self_reward"] == 0.0 else 64)
     assert plan.prediction.source == "constant_velocity"
     # the prediction holds every agent observed now (complete_prediction)
     now = free_road.agents.valid[:, free_road.current]

@@ -169,6 +169,25 @@ class MCTSRefiner:
             track_horizon_steps=max(1, int(round(c.track_horizon_s / dt_s))), vehicle=vehicle,
             dt_s=dt_s, seed=c.seed)
 
+    def _perfect_proposal(self, context: PlanningContext, proposal: np.ndarray,
+                          t_start: float) -> SearchResult:
+        """What the search would return for a proposal of reward 0 (no node can be strictly
+        better, so it keeps the proposal), without running it."""
+        from diffusearch.dynamics import actions_from_trajectory
+
+        v = context.vehicle
+        acts = actions_from_trajectory(np.asarray(context.ego_state0, np.float64)[None],
+                                       np.asarray(proposal, np.float64)[None], v,
+                                       context.dt_s)[0]
+        acts = np.clip(smooth_actions(acts, self.config.proposal_smoothing_steps),
+                       [-v.max_decel_mps2, -v.max_steer_rad], [v.max_accel_mps2, v.max_steer_rad])
+        return SearchResult(
+            actions=acts, trajectory=np.array(proposal, np.float64), reward=0.0,
+            kept_proposal=True, proposal_reward=0.0, proposal_actions=acts, best_reward=0.0,
+            principal_variation=np.zeros(1, np.int64), tree=None, simulations=0,
+            trajectories=1, reward_calls=1, reward_time_s=0.0,
+            time_s=time.perf_counter() - t_start)
+
     def refine(self, prediction: Prediction, context: PlanningContext, objectives,
                budget: Budget) -> Refinement:
         """Refine ``prediction.ego`` by MCTS under ``objectives``' MCTS reward within ``budget``.
@@ -188,12 +207,15 @@ class MCTSRefiner:
         c = self.config
         _check_inputs(prediction, context)
         reward_fn = obj.mcts_reward(objectives, context, compile=c.compile_reward)
-        res = self.search(context.ego_state0, prediction.ego, reward_fn, context.vehicle, budget,
-                          context.dt_s, t0)
-        traj, acts, braked = res.trajectory, res.actions, False
-        reward, kept = res.reward, res.kept_proposal
         # the proposal itself (not its replay): at least as good -> return it unchanged
         self_reward = float(reward_fn(np.asarray(prediction.ego, np.float64)[None])[0])
+        if self_reward >= 0.0:  # rewards are <= 0: nothing can beat a perfect proposal
+            res = self._perfect_proposal(context, prediction.ego, t0)
+        else:
+            res = self.search(context.ego_state0, prediction.ego, reward_fn, context.vehicle,
+                              budget, context.dt_s, t0)
+        traj, acts, braked = res.trajectory, res.actions, False
+        reward, kept = res.reward, res.kept_proposal
         if self_reward >= reward:
             traj, acts = np.array(prediction.ego, np.float64), res.proposal_actions
             reward, kept = self_reward, True
@@ -204,7 +226,8 @@ class MCTSRefiner:
         info = {
             "reward": reward, "proposal_reward": res.proposal_reward,
             "proposal_self_reward": self_reward, "kept_proposal": kept,
-            "best_reward": res.best_reward, "visits": res.root_visits.copy(),
+            "best_reward": res.best_reward, "visits": (res.root_visits.copy() if res.tree is not None
+                                        else np.zeros(0, np.int64)),
             "simulations": res.simulations, "trajectories": res.trajectories,
             "reward_calls": res.reward_calls, "reward_time_s": res.reward_time_s,
             "search_time_s": res.time_s, "depth": len(res.principal_variation) - 1,
