@@ -27,6 +27,7 @@ import numpy as np
 
 from diffusearch.baselines.idm_planner import idm_rollout, reference_path, target_speed
 from diffusearch.baselines.pdm_closed import actuators_from_history
+from diffusearch.model.guidance import GuidanceConfig
 from diffusearch.proposals import (complete_prediction, constant_velocity_prediction,
                                    expert_prediction, with_constant_velocity_agents)
 from diffusearch.refiners.base import Refiner, emergency_brake, get_refiner, refiner_class
@@ -75,6 +76,8 @@ class Planner:
         route_proposal: also propose the route's centre line driven by IDM (the PDM-Closed
             prior); the refiner starts from whichever of the two the shared objectives rate
             better (the diffusion proposal on ties).
+        guidance_config: the model's guidance settings for this planner (default: those
+            shipped with the weights).
     """
 
     def __init__(self, refiner: str | Refiner = "mcts", objectives=None, guidance: bool = True,
@@ -83,7 +86,8 @@ class Planner:
                  model=None, emergency_horizon_s: float = 3.0, emergency_decel_mps2: float = 6.0,
                  max_offroad_m: float = 5.0, sampling_steps: int = 10,
                  esdf_resolution_m: float = 0.25, num_threads: int | None = 1,
-                 cv_agents: bool = False, route_proposal: bool = False):
+                 cv_agents: bool = False, route_proposal: bool = False,
+                 guidance_config: GuidanceConfig | None = None):
         if not (callable(proposal) or proposal in ("model", *_SCRIPTED)):
             raise ValueError(f"Planner.proposal: {proposal!r}; expected 'model', "
                              f"{', '.join(map(repr, _SCRIPTED))} or a callable scene -> Prediction")
@@ -101,6 +105,7 @@ class Planner:
         self.num_threads = num_threads
         self.cv_agents = cv_agents
         self.route_proposal = route_proposal
+        self.guidance_config = guidance_config
         self._paths: dict = {}
         self.refiner = self._make_refiner(refiner, dict(refiner_config or {}), seed)
 
@@ -207,7 +212,8 @@ class Planner:
                 self.model = _diffusion_model_class().from_pretrained()
             pred = self.model.propose(scene, objectives=self.guidance_objectives,
                                       guidance=self.guidance, seed=self.seed,
-                                      steps=self.sampling_steps)
+                                      steps=self.sampling_steps,
+                                      guidance_config=self.guidance_config)
         else:
             pred = _SCRIPTED[self.proposal](scene, HORIZON_STEPS)
         ego = np.asarray(pred.ego)

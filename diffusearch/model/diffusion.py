@@ -173,7 +173,8 @@ class DiffusionModel:
             return net.denormalize_target(xn, batch)
 
     def propose(self, scene: Scene, objectives=None, guidance: bool = True, seed: int = 0,
-                steps: int = 10, context=None) -> Prediction:
+                steps: int = 10, context=None,
+                guidance_config: GuidanceConfig | None = None) -> Prediction:
         """Joint proposal for ``scene``: ego plan + up to 10 neighbours, map frame, 80 steps.
 
         Args:
@@ -184,15 +185,17 @@ class DiffusionModel:
             steps: solver steps (<= 10 recommended).
             context: a prebuilt ``PlanningContext`` (else built with
                 ``objectives.planning_context`` from a constant-velocity stand-in).
+            guidance_config: guidance settings for this call (default: the model's own).
         """
         # 1. features in the ego frame
         st = ft.featurize(scene, with_target=False)
         batch = ft.as_torch(ft.collate([st]))
         # 2-3. encode + sample (guided by the objectives' gradient when asked)
+        gcfg = guidance_config or self.guidance
         cost = None
-        if guidance and self.guidance.weight > 0:
+        if guidance and gcfg.weight > 0:
             cost = self._cost_fn(scene, st, objectives, context)
-        local = self.sample_tensors(batch, seed=seed, steps=steps, cost=cost)
+        local = self.sample_tensors(batch, seed=seed, steps=steps, cost=cost, guidance=gcfg)
         # 4. back to the map frame
         return _to_prediction(local, batch["origin"], st, scene)
 

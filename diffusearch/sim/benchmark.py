@@ -328,8 +328,11 @@ def machine_line() -> str:
 
 def run_on_scenes(scenes: list[Scene], planners: str, agents: str, out: Path, *,
                   workers="1", ray_address=None, resume=False, duration_s=15.0, seed=0,
-                  referee=True, save_rollouts=False, progress=True, datasets=None):
+                  referee=True, save_rollouts=False, progress=True, datasets=None,
+                  simulate_missing=True):
     """Run planner rows x agent modes on ``scenes`` into ``out`` and write the tables.
+
+    ``simulate_missing=False`` only tabulates what the store in ``out`` already holds.
 
     Returns:
         (planner rows run, agent modes, the store rows of these jobs, run statistics).
@@ -362,8 +365,11 @@ def run_on_scenes(scenes: list[Scene], planners: str, agents: str, out: Path, *,
     cfg = RunConfig(duration_s=duration_s, referee=bool(referee),
                     rollout_dir=str(out / "rollouts") if save_rollouts else None)
     store = ResultStore(store_path)
-    stats = run_jobs(jobs, scenes, store, cfg, workers, ray_address, progress=progress,
-                     hard=hard)
+    if simulate_missing:
+        stats = run_jobs(jobs, scenes, store, cfg, workers, ray_address, progress=progress,
+                         hard=hard)
+    else:
+        stats = {"done": 0, "skipped": len(jobs), "errors": 0, "wall_s": 0.0, "sims_per_min": 0.0}
     keys = {j.key for j in jobs}
     rows = [r for r in store.latest() if r["key"] in keys]
     texts = tables.report(rows, list(datasets or DATASETS))

@@ -51,7 +51,8 @@ def decision_scenes(data_dir=None, per_dataset: int = PER_DATASET,
     needed; for tests and a first look).
 
     Returns:
-        (scenes sorted by dataset and name, number of candidates skipped as too short).
+        (scenes, round-robin over the datasets (:func:`interleave`), number of candidates
+        skipped as too short).
     """
     if split == "synthetic":
         return benchmark_scenes("synthetic", None, None, per_dataset, seed, duration_s,
@@ -63,7 +64,19 @@ def decision_scenes(data_dir=None, per_dataset: int = PER_DATASET,
     hard, short_h = ([], 0) if hard_per_dataset <= 0 else benchmark_scenes(
         "val-hard", None, data_dir, hard_per_dataset, seed, duration_s)
     extra = [s for s in hard if s.name not in names]
-    return sorted(val + extra, key=lambda s: (s.dataset, s.name)), short + short_h
+    return interleave(sorted(val + extra, key=lambda s: (s.dataset, s.name))), short + short_h
+
+
+def interleave(scenes):
+    """Round-robin over the datasets (each in its given order), so that every prefix of the
+    job list (an interrupted run, the first rows of a resumed one) is a balanced sample."""
+    groups: dict[str, list] = {}
+    for s in scenes:
+        groups.setdefault(s.dataset, []).append(s)
+    out = []
+    for i in range(max((len(g) for g in groups.values()), default=0)):
+        out += [g[i] for g in groups.values() if i < len(g)]
+    return out
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -264,6 +277,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--render-worst", type=int, default=5, help="renders per row (0: none)")
     p.add_argument("--referee", action=argparse.BooleanOptionalAction, default=False)
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--report-only", action="store_true",
+                   help="tabulate the store in --out without simulating what is missing")
     p.add_argument("--section", default=None,
                    help="also write the tables into this doc (e.g. docs/CLOSED_LOOP.md)")
 
@@ -281,9 +296,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     planners, modes, rows, stats = benchmark.run_on_scenes(
         scenes, args.planners, args.agents, out, workers=args.workers,
-        ray_address=args.ray_address, resume=args.resume, duration_s=args.duration,
+        ray_address=args.ray_address, resume=args.resume or args.report_only,
+        duration_s=args.duration,
         seed=args.seed, referee=args.referee, save_rollouts=True,
-        progress=not args.no_progress)
+        progress=not args.no_progress, simulate_missing=not args.report_only)
     renders = (render_worst(rows, planners, out / "rollouts", out / "worst", args.render_worst)
                if args.render_worst > 0 else {})
     datasets = ["synthetic"] if args.split == "synthetic" else list(DATASETS)

@@ -14,18 +14,28 @@ diffusion_guidance     on         none
 diffusion_mcts         off        mcts
 diffusearch            on         mcts
 diffusearch_no_<obj>   on         mcts, objective <obj> removed from guidance and MCTS
+diffusearch_paper      on         mcts, the paper's literal settings (below)
 ===================== ========== =========
+
+The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
+departures from the library's paper-literal defaults (docs/CLOSED_LOOP.md):
+``CLOSED_LOOP_DRIVABLE_MARGIN_M`` (the drivable objective starts this far inside the road edge,
+in guidance and MCTS alike), ``CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2`` (guidance may not move the
+plan's point k steps ahead by more than a * (k dt)^2 / 2) and, for the MCTS rows, the
+route-following prior (``Planner(route_proposal=True)``).
 
 A row whose pieces are missing raises :class:`PlannerUnavailable` (one line: what is missing).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable
 
 BASELINES = ("expert", "idm", "pdm_closed", "cv_mcts")
 PEERS = ("reactive_planner",)
-DIFFUSEARCH_ROWS = ("diffusion_only", "diffusion_guidance", "diffusion_mcts", "diffusearch")
+DIFFUSEARCH_ROWS = ("diffusion_only", "diffusion_guidance", "diffusion_mcts", "diffusearch",
+                    "diffusearch_paper")
 _ABLATION_PREFIX = "diffusearch_no_"
 
 
@@ -33,6 +43,8 @@ _ABLATION_PREFIX = "diffusearch_no_"
 # excursion: DAC = 0); Planner's default refuses an ego > 5 m off the road, which would turn the
 # simulation into an error row and drop it from the means.
 CLOSED_LOOP_MAX_OFFROAD_M = 1e6
+CLOSED_LOOP_DRIVABLE_MARGIN_M = 0.5
+CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2 = 2.0
 
 
 class PlannerUnavailable(RuntimeError):
@@ -86,23 +98,27 @@ _REGISTRY: dict[str, Callable[[], object]] = {"expert": _expert, "idm": _idm, "p
                                               "cv_mcts": _cv_mcts, "reactive_planner": _reactive}
 
 
-def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = ()):
+def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
+                 paper: bool = False):
+    """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``."""
     try:
+        from diffusearch.model.guidance import GuidanceConfig
+        from diffusearch.objectives import ObjectiveSet
         from diffusearch.planner import Planner
     except Exception as e:  # noqa: BLE001 - any import failure makes the row unavailable
         raise PlannerUnavailable(f"diffusearch.planner.Planner not importable ({type(e).__name__}: {e})")
-    objectives = None
-    if without:
-        try:
-            from diffusearch.objectives import ObjectiveSet
-        except Exception as e:  # noqa: BLE001
-            raise PlannerUnavailable(f"diffusearch.objectives not importable ({e})")
-        objectives = ObjectiveSet.default().without(*without)
+    objectives = ObjectiveSet.default().without(*without)
     kw = dict(refiner=refiner, guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
-    if objectives is not None:
-        kw["objectives"] = objectives
+    if not paper:
+        objectives = objectives.with_params(drivable={"margin_m": CLOSED_LOOP_DRIVABLE_MARGIN_M})
+        kw["route_proposal"] = refiner != "none"
+    kw["objectives"] = objectives
     try:
-        return Planner.from_pretrained(**kw)
+        planner = Planner.from_pretrained(**kw)
+        if not paper and guidance:
+            planner.guidance_config = dataclasses.replace(
+                planner.model.guidance, accel_cap_mps2=CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2)
+        return planner
     except Exception as e:  # noqa: BLE001 - a missing model/weights file
         raise PlannerUnavailable(f"Planner.from_pretrained failed ({type(e).__name__}: {e})")
 
@@ -137,6 +153,8 @@ def make_planner(name: str):
         return _diffusearch(False, "mcts")
     if name == "diffusearch":
         return _diffusearch(True, "mcts")
+    if name == "diffusearch_paper":
+        return _diffusearch(True, "mcts", paper=True)
     if name.startswith(_ABLATION_PREFIX):
         return _diffusearch(True, "mcts", without=(name[len(_ABLATION_PREFIX):],))
     raise KeyError(f"unknown planner row {name!r}; known: {', '.join(names())}")
