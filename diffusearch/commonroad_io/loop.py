@@ -1,4 +1,4 @@
-"""Closed loop of one planning problem: plan, track one step, replay the log, stop at the goal.
+"""Closed loop of one planning problem: plan, track, move the KS model, replay, stop at the goal.
 
 The protocol of :func:`diffusearch.sim.simulator.simulate` (10 Hz; the planner sees 2 s of
 executed history and the obstacles as logged; the nuPlan LQR tracker turns its plan into
@@ -13,8 +13,8 @@ problem needs:
   A solution step is then one constant-input KS step, which is what the feasibility checker
   reconstructs. (The Euler step ``x += v cos(psi) dt`` with the speed at the start of the step
   is off by ``a dt^2 / 2`` per 0.1 s from the integrated motion: beyond the checker's 2 cm at
-  |a| > 4 m/s^2 on a 0.1 s grid, |a| > 2 m/s^2 on 0.2 s, |a| > 0.7 m/s^2 on 0.5 s);
-
+  |a| > 4 m/s^2 on a 0.1 s grid, |a| > 2 m/s^2 on 0.2 s, |a| > 0.7 m/s^2 on 0.5 s; and a
+  0.5 s step of five different 0.1 s inputs is not one constant input);
 * the run stops at the first solution state (a state on the scenario's time grid) that
   commonroad-io's ``GoalRegion.is_reached`` accepts, or when the time runs out
   (:attr:`Problem.t_end_s`); there is no recorded ego to run out of;
@@ -26,9 +26,9 @@ problem needs:
   excludes 0, and its lowest velocity is within the speed limit) on a route that ends the map
   gets a virtual straight lane past the map's end, so the planner does not brake for the end of
   the road before the goal (until the ego has missed the goal: then the real road applies
-  again); before the goal's time
-  interval opens, when the goal allows standing still, a virtual stopped obstacle just past the
-  goal region makes the planner stop inside it and wait (otherwise the ego follows the lane).
+  again); before the goal's time interval opens, when the goal allows standing still, a
+  virtual stopped obstacle just past the goal region makes the planner stop inside it and wait
+  (otherwise the ego follows the lane).
 """
 
 from __future__ import annotations
