@@ -33,8 +33,8 @@ from diffusearch.scene import features as ft
 from diffusearch.sim.benchmark import machine_line
 from diffusearch.sim.decision import decision_scenes
 
-CONFIGS = {"shipped (peak)": {}, "polyak": {"step_rule": "polyak"},
-           "polyak + cap 2 m/s^2": {"step_rule": "polyak", "accel_cap_mps2": 2.0}}
+CONFIGS = {"shipped (peak step)": {}, "peak + cap 2 m/s^2 (closed-loop rows)": {"accel_cap_mps2": 2.0},
+           "polyak step": {"step_rule": "polyak"}}
 
 
 class _Recorder:
@@ -95,7 +95,7 @@ def measure(model: DiffusionModel, scenes, objs, rec: _Recorder) -> list[dict]:
 
 def table(results: dict[str, list[dict]], names) -> str:
     head = (["config", "guided steps", "active %"]
-            + [f"|grad| {n} (med / p90)" for n in names]
+            + [f"grad {n} (med / p90)" for n in names]
             + ["move max (med / p90) m", "move @1 s p90 m", "lat shift @1/2/8 s (p90) m",
                "drivable up & collision down", "collision free -> guided", "drivable free -> guided"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

@@ -55,7 +55,7 @@ class Planner:
         refiner: registered refiner name (``refiners.names()``) or a :class:`Refiner` object.
         objectives: refiner objective set (``ObjectiveSet``, list of names, or None = default).
         guidance: apply the objective guidance while sampling the diffusion proposal.
-        proposal: "model" (engineer E's ``DiffusionModel``), "constant_velocity", "expert"
+        proposal: "model" (the shipped ``DiffusionModel``), "constant_velocity", "expert"
             (recorded future; tests only) or a callable ``scene -> Prediction``.
         budget: refiner budget (simulations and/or deadline).
         refiner_config: options of the refiner's ``Config`` (dict).
@@ -69,7 +69,7 @@ class Planner:
         esdf_resolution_m: grid spacing of the drivable-area ESDF in the context [m].
         num_threads: torch intra-op threads during ``plan`` (restored afterwards; None leaves
             the caller's). 1 by default: the cycle is batch-1 / small-batch work, where two
-            threads stalled it to seconds per cycle on the shared 2-core machine (docs/MCTS.md).
+            threads stalled it to seconds per cycle on the 2-core machine (docs/MCTS.md).
         cv_agents: the refiner's context also holds a constant-velocity future of every
             observed agent not behind the ego (:func:`proposals.with_constant_velocity_agents`),
             so the plan is checked against agents that do not yield as well.

@@ -15,8 +15,8 @@ from diffusearch.dynamics import actions_from_trajectory, rollout
 from diffusearch.refiners.mcts.completion import ramp_inverses, track_completion
 from diffusearch.types import Budget, VehicleParams
 
-pytest.importorskip("diffusearch.synthetic", reason="needs engineer A's synthetic scenes")
-objectives = pytest.importorskip("diffusearch.objectives", reason="needs engineer C's objectives")
+import diffusearch.synthetic  # noqa: E402,F401
+from diffusearch import objectives  # noqa: E402
 
 VEH = VehicleParams()
 

@@ -1,4 +1,4 @@
-"""MCTS refinement on synthetic scenes with the shared objectives (engineer C's mcts_reward).
+"""MCTS refinement on synthetic scenes with the shared objectives (``objectives.mcts_reward``).
 
 The proposal is the constant-velocity ego with the agents' recorded futures as the joint
 prediction (a perfect predictor): in "cut_in", "stopped_vehicle" and "lead_brake" that ego
@@ -15,8 +15,8 @@ from diffusearch.geometry import box_corners, fcl_first_collision
 from diffusearch.refiners.base import ego_boxes
 from diffusearch.types import Budget
 
-pytest.importorskip("diffusearch.synthetic", reason="needs engineer A's synthetic scenes")
-objectives = pytest.importorskip("diffusearch.objectives", reason="needs engineer C's objectives")
+import diffusearch.synthetic  # noqa: E402,F401
+from diffusearch import objectives  # noqa: E402
 
 COLLIDING = ("cut_in", "stopped_vehicle", "lead_brake")
 SEEDS = range(4)

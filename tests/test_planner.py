@@ -7,8 +7,8 @@ import pytest
 
 from diffusearch.types import Budget, Tracks
 
-pytest.importorskip("diffusearch.synthetic", reason="needs engineer A's synthetic scenes")
-objectives = pytest.importorskip("diffusearch.objectives", reason="needs engineer C's objectives")
+import diffusearch.synthetic  # noqa: E402,F401
+from diffusearch import objectives  # noqa: E402
 
 from diffusearch.planner import Planner  # noqa: E402
 
@@ -133,10 +133,7 @@ def test_emergency_brake_when_the_plan_collides(free_road):
 
 
 def test_model_proposal(free_road):
-    try:
-        planner = Planner.from_pretrained(esdf_resolution_m=1.0, budget=Budget(simulations=32))
-    except (FileNotFoundError, RuntimeError) as e:
-        pytest.skip(f"no diffusion checkpoint yet (engineer E): {e}")
+    planner = Planner.from_pretrained(esdf_resolution_m=1.0, budget=Budget(simulations=32))
     plan = planner.plan(free_road)
     assert plan.prediction.source and np.all(np.isfinite(plan.refined))
     assert plan.info["timings_s"]["proposal"] > 0

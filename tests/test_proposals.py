@@ -8,7 +8,7 @@ import pytest
 from diffusearch.proposals import (complete_prediction, constant_velocity_prediction,
                                    expert_prediction)
 
-pytest.importorskip("diffusearch.synthetic", reason="needs engineer A's synthetic scenes")
+import diffusearch.synthetic  # noqa: E402,F401
 
 
 @pytest.fixture(scope="module")

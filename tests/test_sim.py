@@ -131,10 +131,12 @@ def test_rollout_roundtrip(tmp_path):
 
 @pytest.mark.slow
 def test_diffusearch_planner_runs_in_closed_loop():
-    """D's Planner with E's model (random weights: no trained file needed) in the loop."""
-    torch = pytest.importorskip("torch")
-    planner_mod = pytest.importorskip("diffusearch.planner")
-    model_mod = pytest.importorskip("diffusearch.model")
+    """The Planner with the diffusion model (random weights: no trained file needed) in the loop."""
+    import torch
+
+    import diffusearch.model as model_mod
+    import diffusearch.planner as planner_mod
+
     torch.set_num_threads(1)
     pl = planner_mod.Planner(model=model_mod.DiffusionModel(), refiner="none", guidance=False,
                              proposal="model")

@@ -6,7 +6,7 @@
 3. Forward simulation: the first ``score_steps`` (4 s) of every proposal tracked at once by
    the LQR tracker + bicycle (:func:`diffusearch.tracker.track`).
 4. Forecast: constant-velocity agents (the present box moved at its velocity).
-5. Scoring: G2's :func:`diffusearch.metrics.pdm_scorer.score_candidates` (variant "pdm").
+5. Scoring: :func:`diffusearch.metrics.pdm_scorer.score_candidates` (variant "pdm").
 6. The best proposal is returned over the full 8 s; if every proposal scores 0 (an at-fault
    collision or leaving the road is predicted for all), an emergency brake along the path.
 """

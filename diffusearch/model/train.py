@@ -1,6 +1,6 @@
 """``diffusearch train``: fit the joint diffusion model on the CPU within a time budget.
 
-Data: real train recordings (split by recording, engineer B's loader) plus synthetic scenes;
+Data: real train recordings (split by recording, ``diffusearch.data``) plus synthetic scenes;
 features are computed once and cached in ``OUT/cache_{train,val}.npz``. Loss: masked MSE of the
 x0 prediction (ego term + neighbour term), VP-SDE noise, t ~ U(t_min, 1). Resumable: the weights
 (safetensors) and optimiser state (``torch.load(weights_only=True)``) are written to ``OUT``.
@@ -219,7 +219,7 @@ def ship(run_dir: Path, dest: Path | None = None, temperature: float = 1.0,
         "## Training", "",
         f"- {info.get('steps')} optimiser steps, {info.get('samples')} samples, batch "
         f"{info.get('batch_size')}, AdamW lr {info.get('lr')} (warm-up + cosine), seed "
-        f"{info.get('seed')}, {info.get('train_seconds')} s wall on a shared 2-core CPU "
+        f"{info.get('seed')}, {info.get('train_seconds')} s wall on a 2-core CPU "
         "(`diffusearch train`). Augmentation: small perturbation of the current ego pose with "
         "the first 2 s of the ego target blended back to the record (no future leaks).", "",
         "## Validation (unguided, 10 steps, 256 val scenes, ego frame)", "",

@@ -42,7 +42,7 @@ def torch_threads(n: int | None = 1):
     """Run the block with ``n`` torch intra-op threads (None: leave them), then restore.
 
     The planning cycle's tensors are small (batch 1 to a few hundred trajectories), where
-    more than one thread only adds synchronisation: on the shared 2-core machine 2 threads
+    more than one thread only adds synchronisation: on the 2-core machine 2 threads
     made a closed-loop planning step take seconds instead of ~0.1 s (docs/MCTS.md,
     "Closed-loop cycle"). Switching costs < 1 us.
     """

@@ -22,7 +22,7 @@ import numpy as np
 
 from diffusearch.types import Budget, PlanningContext, Prediction, Refinement, VehicleParams
 
-if TYPE_CHECKING:  # objectives is engineer C's package; only its type is needed here
+if TYPE_CHECKING:  # only the type of the objective set is needed here
     from diffusearch.objectives import ObjectiveSet
 
 

@@ -111,7 +111,7 @@ class IDMAgents:
     mode = "idm"
 
     def __init__(self, scene: Scene, steps: int, seed: int = 0, params: IDMParams = IDMParams()):
-        from diffusearch.idm import idm_accel  # A's vectorised IDM law
+        from diffusearch.idm import idm_accel  # vectorised IDM law
 
         self._idm_accel = idm_accel
         self.p = params

@@ -138,7 +138,7 @@ def losses(metrics: dict[str, float]) -> dict[str, float]:
     """Exact split of ``1 - score`` into the share lost to each metric.
 
     score = M x W with M the product of the multipliers and W the weighted mean. The multipliers
-    are taken in order (NC, DAC, DDC, MP): with p the product of those before, multiplier m costs
+    are taken in order (NC, DAC, MP, DDC): with p the product of those before, multiplier m costs
     p (1 - m); the weighted part costs M (1 - W), split as M w_k (1 - m_k) / sum(w). The values sum
     to ``1 - score``.
     """

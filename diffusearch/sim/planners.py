@@ -1,10 +1,10 @@
 """Registry of the benchmark's planner rows: ``make_planner(name)``.
 
-Baselines: "expert", "idm", "pdm_closed"; "cv_mcts" is D's Planner with a constant-velocity
+Baselines: "expert", "idm", "pdm_closed"; "cv_mcts" is the Planner with a constant-velocity
 proposal refined by MCTS (no model needed). Third-party peers (the ``peers`` extra):
 "reactive_planner" (commonroad-reactive-planner, :mod:`diffusearch.peers.reactive`).
-DiffuSearch rows (paper tables 3 and 4) are built from D's :class:`diffusearch.planner.Planner`
-with E's model:
+DiffuSearch rows (paper tables 3 and 4) are built from :class:`diffusearch.planner.Planner`
+with the shipped diffusion model:
 
 ===================== ========== =========
 row                    guidance   refiner
@@ -70,7 +70,7 @@ def _pdm():
 
 
 def _cv_mcts():
-    """D's Planner without the model: constant-velocity proposal refined by MCTS."""
+    """The Planner without the model: constant-velocity proposal refined by MCTS."""
     try:
         from diffusearch.planner import Planner
     except Exception as e:  # noqa: BLE001
@@ -102,7 +102,6 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
                  paper: bool = False):
     """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``."""
     try:
-        from diffusearch.model.guidance import GuidanceConfig
         from diffusearch.objectives import ObjectiveSet
         from diffusearch.planner import Planner
     except Exception as e:  # noqa: BLE001 - any import failure makes the row unavailable

@@ -2,7 +2,7 @@
 
 Either an existing rollout (``--rollout out/x.npz``) or a scenario simulated on the spot
 (``--scenario NAME --planner idm --agents log [--split val --data PATH]``). Frames are drawn
-with A's :func:`diffusearch.viz.plot_scene` around the ego: the agents and ego at step t, the
+with :func:`diffusearch.viz.plot_scene` around the ego: the agents and ego at step t, the
 driven path so far, the plan of step t and the expert (logged) path.
 
     diffusearch render --rollout out/bench/rollouts/idm__log__X__0.npz --out out/x.gif

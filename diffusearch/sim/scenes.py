@@ -1,7 +1,7 @@
 """Scenario selection of the benchmark and the reproducible "hard" split.
 
-``benchmark_scenes(split, ...)`` returns the scenes of a split (real: B's
-:func:`diffusearch.data.load_scenes`; ``"synthetic"``: A's :func:`diffusearch.synthetic.suite`),
+``benchmark_scenes(split, ...)`` returns the scenes of a split (real:
+:func:`diffusearch.data.load_scenes`; ``"synthetic"``: :func:`diffusearch.synthetic.suite`),
 keeping those with at least ``min_duration_s`` of logged ego future, at most
 ``max_per_dataset`` per dataset chosen by a seeded hash of the scene name (independent of
 load order).

@@ -67,7 +67,7 @@ def _seed_all(seed: int) -> None:
 
 
 def _blas_one_thread():
-    """Context limiting BLAS to 1 thread (small matrices; 2 threads on a shared 2-core CPU made
+    """Context limiting BLAS to 1 thread (small matrices; 2 threads on a 2-core CPU made
     the tracker's 80x80 solves ~25x slower). A no-op without ``threadpoolctl``."""
     try:
         from threadpoolctl import threadpool_limits
@@ -174,7 +174,7 @@ def simulate(scene: Scene, planner, agents: str = "log", duration_s: float = 15.
 
 
 def _simulate(scene, planner, agents, duration_s, seed, min_duration_s, planner_name, horizon):
-    from diffusearch.tracker import track  # A's LQR tracker + nuPlan bicycle
+    from diffusearch.tracker import track  # nuPlan's LQR tracker + bicycle
 
     if agents not in AGENT_MODES:
         raise ValueError(f"agents={agents!r}: unknown agent mode, expected one of {AGENT_MODES}")

@@ -16,11 +16,11 @@ from diffusearch import refiners
 from diffusearch.dynamics import rollout
 from diffusearch.types import Budget, Refinement
 
-objectives = pytest.importorskip("diffusearch.objectives", reason="needs engineer C's objectives")
-pytest.importorskip("diffusearch.synthetic", reason="needs engineer A's synthetic scenes")
+from diffusearch import objectives  # noqa: E402
+import diffusearch.synthetic  # noqa: E402,F401
 
 COMMON_INFO = {"reward": float, "time_s": float, "failed": bool, "message": str}
-# violations this suite found, reported to the owner (engineer F); non-strict xfail, so a fix
+# violations this suite found, reported to the refiner's owner; non-strict xfail, so a fix
 # shows up as XPASS and the entry can go
 KNOWN_VIOLATIONS: dict[tuple[str, str], str] = {}  # (test, refiner) -> reason, marked xfail
 
