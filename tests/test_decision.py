@@ -99,3 +99,30 @@ def test_decide_command_runs_every_row_on_two_scenes(tmp_path):
     assert "diffusearch - pdm_closed" in md and "Failure taxonomy" in md
     assert len(list((out / "worst").glob("*/*.png"))) == len(decision.DECISION_ROWS)
     assert "<!-- decision:begin -->" in (tmp_path / "doc.md").read_text()
+
+
+def test_interleave_makes_every_prefix_balanced():
+    class S:
+        def __init__(self, ds, i):
+            self.dataset, self.name = ds, f"{ds}{i}"
+
+    scenes = [S("a", i) for i in range(3)] + [S("b", i) for i in range(2)] + [S("c", 0)]
+    out = decision.interleave(scenes)
+    assert [s.name for s in out] == ["a0", "b0", "c0", "a1", "b1", "a2"]
+    assert sorted(s.name for s in out) == sorted(s.name for s in scenes)
+
+
+def test_report_only_tabulates_without_simulating(tmp_path):
+    p = argparse.ArgumentParser()
+    decision.add_arguments(p)
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "results.jsonl").write_text(json.dumps(_row("idm", "free_road-s0", 0.5)) + "\n")
+    args = p.parse_args(["--split", "synthetic", "--per-dataset", "1", "--hard", "0",
+                         "--planners", "idm", "--agents", "log", "--workers", "0",
+                         "--out", str(out), "--no-progress", "--render-worst", "0",
+                         "--report-only", "--duration", "2"])
+    assert decision.run(args) == 0
+    rows = (out / "results.jsonl").read_text().splitlines()
+    assert len(rows) == 1  # nothing was simulated
+    assert "Simulations per row: idm" in (out / "decision.md").read_text()

@@ -312,7 +312,10 @@ def run(args: argparse.Namespace) -> int:
             f"{len(scenes)} scenes ({args.per_dataset} val per dataset, seeded hash order, + "
             f"hard val scenes; {n_hard} hard in all; {short} candidates too short), "
             f"{len(rows)} simulations, {sum(bool(r.get('error')) for r in rows)} errors, "
-            f"{stats['wall_s']:.0f} s wall for the {stats['done']} run now.\n\n")
+            f"{stats['wall_s']:.0f} s wall for the {stats['done']} run now.  \n"
+            "Simulations per row: " + ", ".join(
+                f"{p} {sum(r['planner'] == p and not r.get('error') for r in rows)}"
+                for p in planners) + ".\n\n")
     (out / "decision.md").write_text(head + md)
     (out / "decision_scenes.json").write_text(json.dumps([s.name for s in scenes], indent=1))
     print(head + md)
