@@ -1,0 +1,105 @@
+"""The closed-loop settings of the DiffuSearch rows: drivable margin, guidance acceleration cap,
+route-following prior, constant-velocity agent hypotheses."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from test_sim_world import LANE_W, busy_scene, road_scene
+
+from diffusearch import objectives as ob
+from diffusearch.model import GuidanceConfig
+from diffusearch.model.guidance import guide_x0
+from diffusearch.planner import Planner
+from diffusearch.proposals import constant_velocity_prediction, with_constant_velocity_agents
+from diffusearch.sim import planners as rows
+from diffusearch.types import DT_S, Budget
+
+
+def _straight(y: float, v: float = 10.0, steps: int = 80) -> np.ndarray:
+    t = DT_S * np.arange(1, steps + 1)
+    return np.stack([v * t, np.full(steps, y), np.zeros(steps), np.full(steps, v)], -1)
+
+
+def test_drivable_margin_charges_a_plan_near_the_road_edge_only():
+    scene = road_scene([])
+    ctx = ob.planning_context(scene, constant_velocity_prediction(scene))
+    plain = ob.ObjectiveSet.default().only("drivable")
+    margin = plain.with_params(drivable={"margin_m": 0.5})
+    # right road edge at y = -1.75; the ego (1.9 m wide) centred at y = -0.55 has 0.25 m left
+    near_edge, centred = _straight(-0.55)[None], _straight(0.0)[None]
+    assert ob.breakdown(plain, ctx, near_edge)["drivable"][0] == 0.0
+    assert ob.breakdown(margin, ctx, near_edge)["drivable"][0] > 0.0
+    assert ob.breakdown(margin, ctx, centred)["drivable"][0] == 0.0
+    with pytest.raises(ValueError, match="margin_m"):
+        plain.with_params(drivable={"margin_m": -1.0}).validate()
+
+
+def test_accel_cap_bounds_the_near_future_displacement_of_guidance():
+    x0 = torch.zeros(1, 2, 81, 4)
+    x0[..., 0] = torch.arange(81) * 1.0
+    x0[..., 2] = 1.0
+
+    def cost(ego, boxes):  # pull the whole plan 5 m sideways
+        return ((ego[..., 1] - 5.0) ** 2).sum(-1)
+
+    def run(cap):
+        cfg = GuidanceConfig(weight=1.0, max_step_m=5.0, accel_cap_mps2=cap)
+        out = guide_x0(x0, lambda x: x, torch.zeros(1, 3), torch.ones(1, 1, 2), cost, cfg,
+                       torch.ones(4))
+        return (out[0, 0, :, 1] - x0[0, 0, :, 1]).abs()
+
+    free, capped = run(None), run(2.0)
+    k = torch.arange(81, dtype=torch.float32)
+    assert torch.all(capped <= 0.5 * 2.0 * (k * DT_S) ** 2 + 1e-5)
+    assert capped[10] <= 1.0 + 1e-5 and free[10] > 2.0  # 1 m at 1 s instead of metres
+    assert torch.isclose(capped[-1], free[-1], atol=1e-4)  # far ahead the step is the same
+    with pytest.raises(ValueError, match="accel_cap_mps2"):
+        GuidanceConfig(accel_cap_mps2=0.0)
+
+
+def test_route_prior_replaces_a_proposal_that_leaves_the_road():
+    scene = road_scene([])
+
+    def drifting(sc):  # a proposal that drifts off the right road edge
+        pred = constant_velocity_prediction(sc)
+        ego = pred.ego.copy()
+        ego[:, 1] -= np.linspace(0.0, 6.0, ego.shape[0])
+        return dataclasses.replace(pred, ego=ego, source="drifting")
+
+    kw = dict(refiner="none", proposal=drifting, budget=Budget(simulations=8))
+    off = Planner(**kw).plan(scene)
+    on = Planner(route_proposal=True, **kw).plan(scene)
+    assert off.info["proposal_source"] == "drifting"
+    assert on.info["proposal_source"] == "drifting+route"
+    assert on.info["breakdown"]["drivable"] < off.info["breakdown"]["drivable"]
+    assert abs(on.refined[-1, 1]) < 0.5  # the route stays in the ego's lane
+    # a proposal already as good as the route is kept (ties go to the diffusion proposal)
+    keep = Planner(route_proposal=True, refiner="none", proposal="constant_velocity").plan(scene)
+    assert keep.info["proposal_source"] == "constant_velocity"
+
+
+def test_constant_velocity_hypotheses_cover_agents_ahead_not_behind():
+    scene = busy_scene()  # leader 30 m ahead, follower 15 m behind, one in lane 2 5 m ahead
+    pred = constant_velocity_prediction(scene)
+    world = with_constant_velocity_agents(scene, pred)
+    extra = world.agent_ids[len(pred.agent_ids):]
+    lon = {int(i): float(x) for i, x in zip(scene.agents.ids, scene.agents.x[:, scene.current])}
+    assert sorted(extra) == sorted(i for i, x in lon.items() if x > 0)
+    assert world.agents.shape == (len(world.agent_ids), 80, 4)
+    ego_lane = abs(world.agents[len(pred.agent_ids):, 0, 1]) < LANE_W / 2
+    assert ego_lane.any()
+
+
+def test_benchmark_rows_use_the_closed_loop_settings_and_the_paper_row_does_not():
+    ds = rows.make_planner("diffusearch")
+    paper = rows.make_planner("diffusearch_paper")
+    assert ds.route_proposal and not paper.route_proposal
+    assert ds.objectives.params["drivable"].margin_m == rows.CLOSED_LOOP_DRIVABLE_MARGIN_M
+    assert paper.objectives.params["drivable"].margin_m == 0.0
+    assert ds.guidance_config.accel_cap_mps2 == rows.CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2
+    assert paper.guidance_config is None and paper.model.guidance.accel_cap_mps2 is None
+    assert not rows.make_planner("diffusion_only").route_proposal
+    assert rows.make_planner("diffusion_mcts").route_proposal
+
