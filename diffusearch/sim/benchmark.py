@@ -9,6 +9,13 @@ simulation that raises is recorded with its error while the run goes on. At the 
 tables (CLS-NR / CLS-R per dataset, hard split, metric breakdown) are written to
 ``<out>/tables.md``, ``cls.csv`` and ``breakdown.csv``.
 
+Faults: one run at a time owns ``<out>`` (an OS lock on ``<out>/.lock``, :func:`out_lock`; a
+second run on the same folder exits naming the holder's pid, a dead holder's lock is free). A
+pool worker that dies inside a simulation (killed, out of memory, a crash in native code) turns
+that simulation into an error row and is replaced; ``--sim-timeout S`` does the same for a
+simulation running longer than S s (the worker is killed; needs a process pool). Pool workers
+die with the benchmark's process (``PR_SET_PDEATHSIG`` on Linux, else a parent watch).
+
 With ``--referee`` (default) every rollout is also checked by commonroad-drivability-checker
 (:func:`diffusearch.peers.referee.referee_rollout`): the row gets ``referee`` (first collision /
 off-road step, build and check times) beside ``ours`` (the same facts from our metrics), and
@@ -24,13 +31,17 @@ Example::
 from __future__ import annotations
 
 import argparse
+import collections
+import contextlib
 import dataclasses
 import json
 import math
 import os
+import signal
+import sys
+import threading
 import time
 import traceback
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Iterator
 
@@ -198,19 +209,232 @@ def _run_serial(jobs, scenes, hard, cfg) -> Iterator[dict]:
         yield _pool_job(j, cfg)
 
 
-def _run_pool(jobs, scenes, hard, cfg, workers: int) -> Iterator[dict]:
+def _error_row(job: Job, scene: Scene, hard: str | None, error: str, runtime_s: float) -> dict:
+    """The row of a simulation that gave no row of its own (its worker died or timed out)."""
+    return {"key": job.key, "planner": job.planner, "agents": job.agents,
+            "scenario": job.scenario, "dataset": scene.dataset, "hard": hard, "seed": job.seed,
+            "metrics": {}, "score": None, "error": error, "traceback": None,
+            "runtime_s": runtime_s}
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Make this worker die when the benchmark's process does (even by ``kill -9``).
+
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` (sent when the parent's thread that started the
+    worker ends). Elsewhere, or if prctl fails: a daemon thread that polls the parent's pid.
+    """
+    watch = True
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            watch = libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) != 0  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the prctl took effect
+        os._exit(1)
+    if watch:
+        def _poll() -> None:
+            while os.getppid() == parent_pid:
+                time.sleep(1.0)
+            os._exit(1)
+
+        threading.Thread(target=_poll, name="parent-watch", daemon=True).start()
+
+
+def _registered_rows(needed: set[str]) -> dict[str, bytes]:
+    """Planner rows registered in this process (``planners.register``), each factory pickled
+    by name for the spawned workers; a note for those that cannot be sent."""
+    from multiprocessing.reduction import ForkingPickler
+
+    from diffusearch.sim import planners as reg
+
+    rows = {}
+    for name, factory in reg._REGISTRY.items():
+        try:
+            rows[name] = bytes(ForkingPickler.dumps(factory))
+        except Exception:  # noqa: BLE001 - a lambda or local class: the workers lack the row
+            if name in needed:
+                print(f"planner row {name!r}: its factory cannot be sent to the pool workers "
+                      "(define it at module level, or use --workers 0)")
+    return rows
+
+
+def _worker_main(conn, parent_pid: int) -> None:
+    """One pool worker: receive (scenes, hard, rows, cfg), then Jobs; answer each with
+    ("started", None) and ("row", row); None ends."""
+    _die_with_parent(parent_pid)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C: the parent stops (and kills) us
+    try:
+        scenes, hard, rows, cfg = conn.recv()
+    except (EOFError, OSError):
+        return
+    _init_worker(scenes, hard)
+    from multiprocessing.reduction import ForkingPickler
+
+    from diffusearch.sim import planners as reg
+
+    for name, blob in rows.items():
+        if name not in reg._REGISTRY:
+            try:  # its module may not import here: then its jobs say "unknown planner row"
+                reg.register(name, ForkingPickler.loads(blob))
+            except Exception:  # noqa: BLE001
+                pass
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):
+            return
+        if job is None:
+            return
+        conn.send(("started", None))
+        conn.send(("row", _pool_job(job, cfg)))
+
+
+def _exit_text(code: int | None) -> str:
+    if code is None:
+        return "exit code unknown"
+    if code < 0:
+        try:
+            return f"exit code {code}, {signal.Signals(-code).name}"
+        except ValueError:
+            pass
+    return f"exit code {code}"
+
+
+class _Worker:
+    """A pool worker process, its pipe and the job it runs.
+
+    The scenes go through this pipe, not the process's spawn arguments: a child that dies
+    while starting then fails the send (its end closes) instead of blocking the parent's write.
+    """
+
+    def __init__(self, ctx, payload: bytes):
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child, os.getpid()),
+                                name="benchmark-worker")
+        self.proc.start()
+        child.close()
+        self.job: Job | None = None
+        self.started: float | None = None  # monotonic time the worker began the job
+        self.given = 0.0
+        with contextlib.suppress(OSError):  # died already: poll() tells
+            self.conn.send_bytes(payload)
+
+    def give(self, job: Job | None) -> None:
+        self.job, self.started, self.given = job, None, time.monotonic()
+        if job is not None:
+            with contextlib.suppress(OSError):
+                self.conn.send(job)
+
+    def poll(self):
+        """("row", row), ("died", None) or None (still running); notes when the job started."""
+        while True:
+            try:
+                if not self.conn.poll():
+                    break
+                kind, value = self.conn.recv()
+            except (EOFError, OSError):
+                return "died", None
+            if kind == "row":
+                return "row", value
+            self.started = time.monotonic()
+        return ("died", None) if not self.proc.is_alive() else None
+
+    def stop(self, kill: bool) -> None:
+        if kill:
+            self.proc.kill()
+        else:
+            with contextlib.suppress(OSError):
+                self.conn.send(None)
+        self.proc.join(timeout=10.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join()
+        self.conn.close()
+
+
+def _run_pool(jobs, scenes, hard, cfg, workers: int,
+              sim_timeout: float | None = None) -> Iterator[dict]:
+    """``workers`` spawned processes, one job at a time each.
+
+    A worker that dies inside a simulation gives that simulation an error row ("the worker
+    process died") and is replaced; one that runs a simulation longer than ``sim_timeout`` s is
+    killed and replaced, the simulation recorded as timed out. The other workers go on. A job
+    whose worker died before starting it is run again; workers that keep dying before they start
+    a simulation stop the run (RuntimeError).
+    """
     import multiprocessing as mp
+    from multiprocessing.connection import wait as wait_any
+    from multiprocessing.reduction import ForkingPickler
 
     for k, v in _ONE_THREAD.items():  # read by the workers' numpy / torch at import
         os.environ.setdefault(k, v)
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(_strip_caches(scenes), hard)) as ex:
-        pending = {ex.submit(_pool_job, j, cfg) for j in jobs}
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in done:
-                yield f.result()
+    todo = collections.deque(jobs)
+    payload = bytes(ForkingPickler.dumps(
+        (_strip_caches(scenes), hard, _registered_rows({j.planner for j in jobs}), cfg)))
+    pool = [_Worker(ctx, payload) for _ in range(min(workers, len(todo)))]
+    failed_starts = 0  # workers in a row that died before starting their job
+    clean = False
+    try:
+        for w in pool:
+            w.give(todo.popleft())
+        while any(w.job is not None for w in pool):
+            busy = [w for w in pool if w.job is not None]
+            timeout = None
+            if sim_timeout is not None:
+                ends = [w.started + sim_timeout for w in busy if w.started is not None]
+                timeout = max(0.0, min(ends) - time.monotonic()) + 0.01 if ends else 1.0
+            wait_any([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout)
+            for i, w in enumerate(pool):
+                if w.job is None:
+                    continue
+                job, got = w.job, w.poll()
+                ran = time.monotonic() - (w.started or w.given)
+                if got is None and (sim_timeout is None or w.started is None
+                                    or ran < sim_timeout):
+                    continue  # still running
+                if got is not None and got[0] == "row":
+                    failed_starts = 0
+                    w.give(todo.popleft() if todo else None)
+                    yield got[1]
+                    continue
+                if got is None:  # over time
+                    w.stop(kill=True)
+                    row = _error_row(job, scenes[job.scene_index], hard[job.scene_index],
+                                     f"SimulationTimeout: timed out after {sim_timeout:g} s "
+                                     "(the worker process was killed and replaced)", ran)
+                else:  # died
+                    w.proc.join(timeout=5.0)
+                    code = w.proc.exitcode
+                    w.stop(kill=True)
+                    if w.started is None:  # before the job began: run it on the next worker
+                        failed_starts += 1
+                        if failed_starts >= 3:
+                            raise RuntimeError(f"benchmark pool workers die before they start a "
+                                               f"simulation ({_exit_text(code)}); see their "
+                                               "error output above")
+                        todo.appendleft(job)
+                        row = None
+                    else:
+                        failed_starts = 0
+                        row = _error_row(job, scenes[job.scene_index], hard[job.scene_index],
+                                         f"WorkerDied: the worker process running this "
+                                         f"simulation died ({_exit_text(code)}); it was replaced "
+                                         "and the run went on", ran)
+                w.job = None
+                if todo:
+                    pool[i] = _Worker(ctx, payload)
+                    pool[i].give(todo.popleft())
+                if row is not None:
+                    yield row
+        clean = True
+    finally:
+        for w in pool:  # a run cut short (error, Ctrl-C): the busy workers are killed
+            if not w.conn.closed:
+                w.stop(kill=not clean and w.job is not None)
 
 
 def _ray_remote():
@@ -254,16 +478,26 @@ def _run_ray(jobs, scenes, hard, cfg, address: str | None, num_cpus: int | None)
 
 def run_jobs(jobs: list[Job], scenes: list[Scene], store: ResultStore, cfg: RunConfig,
              workers: int | str = 1, ray_address: str | None = None, progress: bool = True,
-             hard: list[str | None] | None = None) -> dict:
+             hard: list[str | None] | None = None, sim_timeout: float | None = None) -> dict:
     """Run ``jobs`` (skipping keys already in ``store``) and stream rows into it.
 
     Args:
         workers: 0 = in this process, N = local process pool, "ray" = Ray.
+        sim_timeout: seconds one simulation may run (None: no limit); a longer one becomes an
+            error row and its worker is killed. Needs the process pool (workers >= 1).
     Returns:
         {"done": n simulations run now, "errors": n, "wall_s": s, "sims_per_min": rate}.
     """
     from tqdm import tqdm
 
+    if sim_timeout is not None:
+        if not (isinstance(sim_timeout, (int, float)) and math.isfinite(sim_timeout)
+                and sim_timeout > 0):
+            raise ValueError(f"sim_timeout={sim_timeout!r}: expected a number of seconds > 0")
+        if workers == "ray" or int(workers) <= 0:
+            raise ValueError(f"sim_timeout needs a local process pool (workers >= 1), not "
+                             f"workers={workers!r}: a simulation in this process cannot be "
+                             "stopped from outside")
     if hard is None:
         from diffusearch.sim.scenes import hard_reason
 
@@ -276,36 +510,176 @@ def run_jobs(jobs: list[Job], scenes: list[Scene], store: ResultStore, cfg: RunC
     elif int(workers) <= 0:
         it = _run_serial(todo, scenes, hard, cfg)
     else:
-        it = _run_pool(todo, scenes, hard, cfg, int(workers))
+        it = _run_pool(todo, scenes, hard, cfg, int(workers), sim_timeout)
     n = errors = 0
     bar = tqdm(total=len(todo), desc="simulations", unit="sim", disable=not progress,
                dynamic_ncols=True, mininterval=1.0)
-    for row in it:
-        store.append(row)
-        n += 1
-        errors += bool(row["error"])
-        bar.update(1)
-        bar.set_postfix(errors=errors)
-    bar.close()
+    try:
+        for row in it:
+            store.append(row)
+            n += 1
+            errors += bool(row["error"])
+            bar.update(1)
+            bar.set_postfix(errors=errors)
+    finally:
+        it.close()  # a run cut short stops its workers now
+        bar.close()
     wall = time.perf_counter() - t0
     return {"done": n, "skipped": len(jobs) - len(todo), "errors": errors, "wall_s": wall,
             "sims_per_min": 60.0 * n / wall if wall > 0 and n else 0.0}
 
 
-# ----------------------------------------------------------------------------- CLI
+# ----------------------------------------------------------------------------- the --out lock
+_HELD: dict[str, list] = {}  # resolved output folder -> [lock fd, depth] held by this process
+
+
+@contextlib.contextmanager
+def out_lock(out):
+    """Own the output folder ``out`` while the block runs: an exclusive ``fcntl.flock`` on
+    ``<out>/.lock``, which holds this process's pid.
+
+    The OS drops the lock when the holder's process ends, however it ends, so a ``.lock`` left
+    by a dead run blocks nothing. Re-entrant within one process (``decide`` holds it around
+    :func:`run_on_scenes`). Without ``fcntl`` (not POSIX) there is no lock.
+
+    Raises:
+        SystemExit: another live process holds the lock (the message names the folder and the
+            holder's pid).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    key = str(out.resolve())
+    try:
+        import fcntl
+    except ImportError:
+        fcntl = None
+    if key in _HELD or fcntl is None:
+        if key in _HELD:
+            _HELD[key][1] += 1
+        try:
+            yield
+        finally:
+            if key in _HELD:
+                _HELD[key][1] -= 1
+        return
+    fd = os.open(out / ".lock", os.O_RDWR | os.O_CREAT, 0o644)  # not inherited by workers
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
+        os.close(fd)
+        raise SystemExit(f"{out} is in use by another benchmark run (pid {holder}): wait for "
+                         "it to end, or pass another --out") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _HELD[key] = [fd, 1]
+    try:
+        yield
+    finally:
+        del _HELD[key]
+        os.close(fd)  # releases the lock
+
+
+# ----------------------------------------------------------------------------- CLI values
+def _int_at_least(lo: int, hint: str = ""):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {lo}, got {text!r}")
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}{hint}, got {v}")
+        return v
+
+    return parse
+
+
+def _seconds(text: str) -> float:
+    """A duration in seconds: finite and > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds > 0, got {text!r}")
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected seconds > 0, got {text!r}")
+    return v
+
+
+def _workers(text) -> int | str:
+    """'ray' or a number of local processes >= 0."""
+    if str(text).strip() == "ray":
+        return "ray"
+    try:
+        v = int(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"expected N >= 0 (0: in this process) or 'ray', "
+                                         f"got {text!r}")
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected N >= 0 (0: in this process) or 'ray', "
+                                         f"got {v}")
+    return v
+
+
+def _names(text: str) -> list[str]:
+    return [s.strip() for s in str(text).split(",") if s.strip()]
+
+
+def _planner_list(text: str) -> str:
+    """Comma-separated planner rows, each a known name (built later: a missing extra skips)."""
+    from diffusearch.sim import planners as reg
+
+    rows = _names(text)
+    if not rows:
+        raise argparse.ArgumentTypeError(f"no planner row in {text!r}; known: "
+                                         f"{', '.join(reg.names())}")
+    unknown = [r for r in rows if r not in reg._REGISTRY and r not in reg.DIFFUSEARCH_ROWS
+               and not r.startswith(reg._ABLATION_PREFIX)]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown planner row(s) {', '.join(map(repr, unknown))};"
+                                         f" known: {', '.join(reg.names())}")
+    return text
+
+
+def _agent_list(text: str) -> str:
+    """Comma-separated agent modes (log, idm)."""
+    from diffusearch.sim.agents import AGENT_MODES
+
+    modes = _names(text)
+    bad = [m for m in modes if m not in AGENT_MODES]
+    if not modes or bad:
+        raise argparse.ArgumentTypeError(f"expected agent modes from {', '.join(AGENT_MODES)} "
+                                         f"(comma-separated), got {text!r}")
+    return text
+
+
+def _check(value, parse, flag: str):
+    """``parse(value)`` or SystemExit naming ``flag`` (library callers, not argparse)."""
+    try:
+        return parse(value)
+    except argparse.ArgumentTypeError as e:
+        raise SystemExit(f"{flag}: {e}") from None
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--planners", default="expert,idm,pdm_closed",
+    p.add_argument("--planners", type=_planner_list, default="expert,idm,pdm_closed",
                    help="comma-separated rows (diffusearch.sim.planners.names())")
-    p.add_argument("--agents", default="log,idm", help="log (CLS-NR) and/or idm (CLS-R)")
+    p.add_argument("--agents", type=_agent_list, default="log,idm",
+                   help="log (CLS-NR) and/or idm (CLS-R)")
     p.add_argument("--split", default="val", help="val | train | val-hard | synthetic")
     p.add_argument("--data", default=None, help="CommonRoad data folder (default: shared data)")
     p.add_argument("--datasets", default=None, help="e.g. highD,SinD,exiD (default: all)")
-    p.add_argument("--max-scenarios", type=int, default=None, help="at most N per dataset")
-    p.add_argument("--workers", default="1", help="N local processes (0: in-process) or 'ray'")
+    p.add_argument("--max-scenarios", type=_int_at_least(1, " (leave it out for no limit)"),
+                   default=None, help="at most N >= 1 per dataset (default: no limit)")
+    p.add_argument("--workers", type=_workers, default="1",
+                   help="N local processes (0: in-process) or 'ray'")
     p.add_argument("--ray-address", default=None, help="existing Ray cluster (default: local)")
-    p.add_argument("--out", default="out/benchmark", help="output folder")
+    p.add_argument("--out", default="out/benchmark",
+                   help="output folder (one run at a time: <out>/.lock)")
     p.add_argument("--resume", action="store_true", help="keep the store and skip done rows")
-    p.add_argument("--duration", type=float, default=15.0, help="seconds per scenario")
+    p.add_argument("--duration", type=_seconds, default=15.0, help="seconds per scenario")
+    p.add_argument("--sim-timeout", type=_seconds, default=None, metavar="S",
+                   help="a simulation running longer than S s becomes an error row (its worker "
+                        "is killed and replaced); needs --workers N >= 1 (default: no limit)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save-rollouts", action="store_true", help="write every rollout (npz+json)")
     p.add_argument("--no-progress", action="store_true")
@@ -329,11 +703,16 @@ def machine_line() -> str:
 def run_on_scenes(scenes: list[Scene], planners: str, agents: str, out: Path, *,
                   workers="1", ray_address=None, resume=False, duration_s=15.0, seed=0,
                   referee=True, save_rollouts=False, progress=True, datasets=None,
-                  simulate_missing=True):
+                  simulate_missing=True, sim_timeout=None):
     """Run planner rows x agent modes on ``scenes`` into ``out`` and write the tables.
 
     ``simulate_missing=False`` only tabulates what the store in ``out`` already holds.
+    ``out`` is locked for the call (:func:`out_lock`); ``sim_timeout``: see :func:`run_jobs`.
 
+    Raises:
+        SystemExit: a bad value (no or unknown planner rows or agent modes, duration <= 0,
+            workers < 0, a timeout without a pool), no row can be built here, ``out`` is in use
+            by another run, or its store exists without ``resume``; all before any simulation.
     Returns:
         (planner rows run, agent modes, the store rows of these jobs, run statistics).
     """
@@ -341,64 +720,89 @@ def run_on_scenes(scenes: list[Scene], planners: str, agents: str, out: Path, *,
     from diffusearch.sim import agreement, tables
     from diffusearch.sim.scenes import DATASETS, hard_reason
 
+    _check(planners, _planner_list, "--planners")
+    _check(agents, _agent_list, "--agents")
+    _check(str(duration_s), _seconds, "--duration")
+    workers = _check(workers, _workers, "--workers")
+    if sim_timeout is not None:
+        _check(str(sim_timeout), _seconds, "--sim-timeout")
+        if workers == "ray" or workers == 0:
+            raise SystemExit(f"--sim-timeout needs a local process pool (--workers N >= 1), not "
+                             f"--workers {workers}")
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    store_path = out / "results.jsonl"
-    if store_path.exists() and not resume:
-        raise SystemExit(f"{store_path} exists: pass --resume to continue it, or another --out")
-    rows_names = []
-    for name in [s.strip() for s in planners.split(",") if s.strip()]:
-        try:
-            reg.make_planner(name)
-            rows_names.append(name)
-        except reg.PlannerUnavailable as e:
-            print(f"skipping planner row {name!r}: {e}")
-    modes = [m.strip() for m in agents.split(",") if m.strip()]
-    print(f"{len(scenes)} scenes; {len(rows_names)} planners x {len(modes)} agent modes")
-    hard = [hard_reason(s, duration_s) for s in scenes]
-    jobs = [Job(p, m, i, s.name, seed) for i, s in enumerate(scenes) for m in modes
-            for p in rows_names]  # scene-major: the ETA sees every planner early
-    workers = "ray" if workers == "ray" else int(workers)
-    if referee and (why := referee_unavailable()):
-        print(f"referee off: {why}")
-        referee = False
-    cfg = RunConfig(duration_s=duration_s, referee=bool(referee),
-                    rollout_dir=str(out / "rollouts") if save_rollouts else None)
-    store = ResultStore(store_path)
-    if simulate_missing:
-        stats = run_jobs(jobs, scenes, store, cfg, workers, ray_address, progress=progress,
-                         hard=hard)
-    else:
-        stats = {"done": 0, "skipped": len(jobs), "errors": 0, "wall_s": 0.0, "sims_per_min": 0.0}
-    keys = {j.key for j in jobs}
-    rows = [r for r in store.latest() if r["key"] in keys]
-    texts = tables.report(rows, list(datasets or DATASETS))
-    if agreement.refereed(rows):
-        texts.update(agreement.report(rows))
-        texts["tables.md"] += "\n" + texts["referee.md"]
-    for name, text in texts.items():
-        (out / name).write_text(text)
-    stats.update(workers=str(workers), scenes=len(scenes), jobs=len(jobs),
-                 hard=sum(h is not None for h in hard), scene_names=[s.name for s in scenes])
-    (out / "run.json").write_text(json.dumps(stats, indent=1))
+    with out_lock(out):
+        store_path = out / "results.jsonl"
+        if store_path.exists() and not resume:
+            raise SystemExit(f"{store_path} exists: pass --resume to continue it, or another "
+                             "--out")
+        rows_names = []
+        for name in _names(planners):
+            try:
+                reg.make_planner(name)
+                rows_names.append(name)
+            except reg.PlannerUnavailable as e:
+                print(f"skipping planner row {name!r}: {e}")
+            except KeyError as e:
+                raise SystemExit(f"--planners: {e.args[0] if e.args else e}") from None
+        if not rows_names:
+            raise SystemExit(f"--planners {planners}: no planner row can be built here (see "
+                             "the lines above)")
+        modes = _names(agents)
+        print(f"{len(scenes)} scenes; {len(rows_names)} planners x {len(modes)} agent modes")
+        hard = [hard_reason(s, duration_s) for s in scenes]
+        jobs = [Job(p, m, i, s.name, seed) for i, s in enumerate(scenes) for m in modes
+                for p in rows_names]  # scene-major: the ETA sees every planner early
+        if referee and (why := referee_unavailable()):
+            print(f"referee off: {why}")
+            referee = False
+        cfg = RunConfig(duration_s=duration_s, referee=bool(referee),
+                        rollout_dir=str(out / "rollouts") if save_rollouts else None)
+        store = ResultStore(store_path)
+        if simulate_missing:
+            stats = run_jobs(jobs, scenes, store, cfg, workers, ray_address, progress=progress,
+                             hard=hard, sim_timeout=sim_timeout)
+        else:
+            stats = {"done": 0, "skipped": len(jobs), "errors": 0, "wall_s": 0.0,
+                     "sims_per_min": 0.0}
+        keys = {j.key for j in jobs}
+        rows = [r for r in store.latest() if r["key"] in keys]
+        texts = tables.report(rows, list(datasets or DATASETS))
+        if agreement.refereed(rows):
+            texts.update(agreement.report(rows))
+            texts["tables.md"] += "\n" + texts["referee.md"]
+        for name, text in texts.items():
+            (out / name).write_text(text)
+        stats.update(workers=str(workers), scenes=len(scenes), jobs=len(jobs),
+                     hard=sum(h is not None for h in hard),
+                     scene_names=[s.name for s in scenes])
+        (out / "run.json").write_text(json.dumps(stats, indent=1))
     return rows_names, modes, rows, stats
 
 
 def run(args: argparse.Namespace) -> int:
     from diffusearch.sim.scenes import benchmark_scenes
 
-    datasets = args.datasets.split(",") if args.datasets else None
-    scenes, short = benchmark_scenes(args.split, datasets, args.data, args.max_scenarios,
-                                     args.seed, args.duration)
-    print(f"{len(scenes)} scenes ({short} skipped: < 8 s of logged ego future)")
-    ds = list(datasets or {"synthetic": ["synthetic"], "val-hard": ["SinD", "exiD"]}.get(
-        args.split, ("highD", "SinD", "exiD")))
+    if args.max_scenarios is not None:
+        _check(str(args.max_scenarios), _int_at_least(1, " (leave it out for no limit)"),
+               "--max-scenarios")
+    sim_timeout = getattr(args, "sim_timeout", None)
+    workers = _check(args.workers, _workers, "--workers")
+    if sim_timeout is not None and workers in ("ray", 0):
+        raise SystemExit(f"--sim-timeout needs a local process pool (--workers N >= 1), not "
+                         f"--workers {workers}")
     out = Path(args.out)
-    _, _, _, stats = run_on_scenes(
-        scenes, args.planners, args.agents, out, workers=args.workers,
-        ray_address=args.ray_address, resume=args.resume, duration_s=args.duration,
-        seed=args.seed, referee=args.referee, save_rollouts=args.save_rollouts,
-        progress=not args.no_progress, datasets=ds)
+    with out_lock(out):  # before the scenes load: a second run on this folder stops at once
+        datasets = args.datasets.split(",") if args.datasets else None
+        scenes, short = benchmark_scenes(args.split, datasets, args.data, args.max_scenarios,
+                                         args.seed, args.duration)
+        print(f"{len(scenes)} scenes ({short} skipped: < 8 s of logged ego future)")
+        ds = list(datasets or {"synthetic": ["synthetic"], "val-hard": ["SinD", "exiD"]}.get(
+            args.split, ("highD", "SinD", "exiD")))
+        _, _, _, stats = run_on_scenes(
+            scenes, args.planners, args.agents, out, workers=args.workers,
+            ray_address=args.ray_address, resume=args.resume, duration_s=args.duration,
+            seed=args.seed, referee=args.referee, save_rollouts=args.save_rollouts,
+            progress=not args.no_progress, datasets=ds, sim_timeout=sim_timeout)
     print((out / "tables.md").read_text())
     print(f"{stats['done']} simulations run now ({stats['skipped']} resumed, {stats['errors']} "
           f"errors) in {stats['wall_s']:.1f} s = {stats['sims_per_min']:.1f} sims/min -> {out}")

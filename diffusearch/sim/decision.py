@@ -260,19 +260,22 @@ def render_worst(rows, planners, rollout_dir: Path, out_dir: Path, k: int) -> di
 
 # ----------------------------------------------------------------------------- CLI
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--planners", default=",".join(DECISION_ROWS))
-    p.add_argument("--agents", default="log,idm")
+    from diffusearch.sim import benchmark as b
+
+    p.add_argument("--planners", type=b._planner_list, default=",".join(DECISION_ROWS))
+    p.add_argument("--agents", type=b._agent_list, default="log,idm")
     p.add_argument("--data", default=None, help="CommonRoad data folder (default: shared data)")
     p.add_argument("--split", default="val", help="val (the decision split) | synthetic")
-    p.add_argument("--per-dataset", type=int, default=PER_DATASET,
+    p.add_argument("--per-dataset", type=b._int_at_least(1), default=PER_DATASET,
                    help="val scenes per dataset (seeded hash order)")
-    p.add_argument("--hard", type=int, default=HARD_PER_DATASET,
+    p.add_argument("--hard", type=b._int_at_least(0), default=HARD_PER_DATASET,
                    help="extra hard val scenes per dataset (SinD, exiD)")
-    p.add_argument("--workers", default="2", help="N local processes (0: in-process) or 'ray'")
+    p.add_argument("--workers", type=b._workers, default="2",
+                   help="N local processes (0: in-process) or 'ray'")
     p.add_argument("--ray-address", default=None)
-    p.add_argument("--out", default="out/decision")
+    p.add_argument("--out", default="out/decision", help="one run at a time: <out>/.lock")
     p.add_argument("--resume", action="store_true")
-    p.add_argument("--duration", type=float, default=15.0)
+    p.add_argument("--duration", type=b._seconds, default=15.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--render-worst", type=int, default=5, help="renders per row (0: none)")
     p.add_argument("--referee", action=argparse.BooleanOptionalAction, default=False)
@@ -288,6 +291,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.per_dataset < 1 or args.hard < 0:
         raise SystemExit("--per-dataset must be >= 1 and --hard >= 0")
+    benchmark._check(args.workers, benchmark._workers, "--workers")
+    with benchmark.out_lock(args.out):  # the whole run: simulations, renders, decision.md
+        return _run(args, benchmark)
+
+
+def _run(args: argparse.Namespace, benchmark) -> int:
     started = _dt.datetime.now(_dt.timezone.utc)
     scenes, short = decision_scenes(args.data, args.per_dataset, args.hard, args.seed,
                                     args.duration, args.split)
