@@ -268,6 +268,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="val", help="val (the decision split) | synthetic")
     p.add_argument("--per-dataset", type=b._int_at_least(1), default=PER_DATASET,
                    help="val scenes per dataset (seeded hash order)")
+    p.add_argument("--max-scenes", type=b._int_at_least(1), default=None,
+                   help="only the first N scenes of the split (datasets interleaved)")
     p.add_argument("--hard", type=b._int_at_least(0), default=HARD_PER_DATASET,
                    help="extra hard val scenes per dataset (SinD, exiD)")
     p.add_argument("--workers", type=b._workers, default="2",
@@ -302,6 +304,8 @@ def _run(args: argparse.Namespace, benchmark) -> int:
                                     args.duration, args.split)
     if not scenes:
         raise SystemExit("decide: no scenes (is the data folder there? see --data)")
+    total = len(scenes)
+    scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
     out = Path(args.out)
     planners, modes, rows, stats = benchmark.run_on_scenes(
         scenes, args.planners, args.agents, out, workers=args.workers,
@@ -314,12 +318,16 @@ def _run(args: argparse.Namespace, benchmark) -> int:
     datasets = ["synthetic"] if args.split == "synthetic" else list(DATASETS)
     md = report(rows, datasets, planners, modes, renders)
     n_hard = sum(1 for s in {r["scenario"]: r.get("hard") for r in rows}.values() if s)
+    limit = f" --max-scenes {args.max_scenes}" if args.max_scenes else ""
     head = (f"Command: `diffusearch decide --split {args.split} --per-dataset {args.per_dataset} "
-            f"--hard {args.hard} --workers {args.workers} --out {args.out}`  \n"
+            f"--hard {args.hard}{limit} --workers {args.workers} --out {args.out}`  \n"
             f"Date: {started:%Y-%m-%d %H:%M} UTC (start)  \n"
             f"Machine: {benchmark.machine_line()}  \n"
-            f"{len(scenes)} scenes ({args.per_dataset} val per dataset, seeded hash order, + "
-            f"hard val scenes; {n_hard} hard in all; {short} candidates too short), "
+            f"{len(scenes)} scenes (" + (f"the first {len(scenes)} of {total}: " if len(scenes) < total
+                                        else "") +
+            f"{args.per_dataset} val per dataset, seeded hash order, + "
+            f"hard val scenes, interleaved by dataset; {n_hard} hard in all; {short} candidates "
+            f"too short), "
             f"{len(rows)} simulations, {sum(bool(r.get('error')) for r in rows)} errors, "
             f"{stats['wall_s']:.0f} s wall for the {stats['done']} run now.  \n"
             "Simulations per row: " + ", ".join(
