@@ -249,7 +249,8 @@ def render_worst(rows, planners, rollout_dir: Path, out_dir: Path, k: int) -> di
             src = rollout_dir / (r["key"].replace("|", "__") + ".npz")
             if not src.is_file():
                 continue
-            dst = out_dir / p / f"{i + 1}_{r['scenario']}_{r['agents']}.gif"
+            scene = r["scenario"].replace("/", "_")
+            dst = out_dir / p / f"{i + 1}_{scene}_{r['agents']}.gif"
             try:
                 render(load_rollout(src), dst, every=3)
                 paths[r["key"]] = str(dst.with_suffix(".png"))
