@@ -63,8 +63,45 @@ class CasadiContext:
         return cubic_bspline(self.esdf_coef, self.esdf_shape, qx, qy)
 
     # ------------------------------------------------------------------ values
-    def values(self, ctx: PlanningContext) -> dict:
-        """Numeric values of every parameter for ``ctx`` ({attribute name: array})."""
+    def values(self, ctx: PlanningContext, fields=None) -> dict:
+        """Numeric values of the parameters for ``ctx`` ({attribute name: array}); ``fields``:
+        only these attributes (default all; e.g. a solver whose terms use a few of them)."""
+        want = set(fields) if fields is not None else None
+        def need(*names):
+            return want is None or not want.isdisjoint(names)
+
+        out = {}
+        if need("x0"):
+            out["x0"] = np.asarray(ctx.ego_state0, np.float64)
+        if need("ego_size"):
+            out["ego_size"] = np.array([ctx.vehicle.length_m, ctx.vehicle.width_m])
+        agent_fields = ("agent_x", "agent_y", "agent_h", "agent_len", "agent_wid", "agent_valid")
+        if need(*agent_fields):
+            boxes, valid = self._agents(ctx)
+            out.update(agent_x=boxes[..., 0].T, agent_y=boxes[..., 1].T,
+                       agent_h=boxes[..., 2].T, agent_len=boxes[..., 3].T,
+                       agent_wid=boxes[..., 4].T, agent_valid=valid.T.astype(float))
+        if need("speed_limit_mps"):
+            out["speed_limit_mps"] = float(ctx.speed_limit_mps)
+        if need("route_centerline"):
+            out["route_centerline"] = _resample(np.asarray(ctx.route_centerline, np.float64),
+                                                self.route_points)
+        if need("esdf_coef", "esdf_origin"):
+            g = ctx.esdf
+            coef = np.asarray(g.values, np.float64)[::self.esdf_stride, ::self.esdf_stride]
+            if coef.shape != self.esdf_shape or not np.isclose(
+                    g.resolution_m * self.esdf_stride, self.esdf_resolution_m):
+                raise ValueError(f"CasadiContext.set_values: ESDF grid {coef.shape} at "
+                                 f"{g.resolution_m * self.esdf_stride} m differs from the one "
+                                 f"the NLP was built for {self.esdf_shape} at "
+                                 f"{self.esdf_resolution_m} m")
+            out.update(esdf_coef=coef.ravel(order="C"),
+                       esdf_origin=np.asarray(g.origin_xy, np.float64))
+        return out if want is None else {k: v for k, v in out.items() if k in want}
+
+    def _agents(self, ctx: PlanningContext) -> tuple[np.ndarray, np.ndarray]:
+        """Agent boxes [m, T, 5] (invalid ones parked far) and validity [m, T]: the ``m``
+        agents that come closest to the ego's start, padded with invalid ones."""
         t, m = self.horizon, self.max_agents
         boxes = np.asarray(ctx.agent_boxes, np.float64)
         valid = np.asarray(ctx.agent_valid, bool)
@@ -82,23 +119,7 @@ class CasadiContext:
         boxes = np.concatenate([boxes, far]) if pad else boxes
         valid = np.concatenate([valid, np.zeros((pad, t), bool)]) if pad else valid
         boxes = np.where(valid[..., None], boxes, [FAR_M, FAR_M, 0.0, 1.0, 1.0])
-        g = ctx.esdf
-        coef = np.asarray(g.values, np.float64)[::self.esdf_stride, ::self.esdf_stride]
-        if coef.shape != self.esdf_shape or not np.isclose(
-                g.resolution_m * self.esdf_stride, self.esdf_resolution_m):
-            raise ValueError(f"CasadiContext.set_values: ESDF grid {coef.shape} at "
-                             f"{g.resolution_m * self.esdf_stride} m differs from the one the NLP "
-                             f"was "
-                             f"built for {self.esdf_shape} at {self.esdf_resolution_m} m")
-        return dict(
-            x0=np.asarray(ctx.ego_state0, np.float64),
-            ego_size=np.array([ctx.vehicle.length_m, ctx.vehicle.width_m]),
-            agent_x=boxes[..., 0].T, agent_y=boxes[..., 1].T, agent_h=boxes[..., 2].T,
-            agent_len=boxes[..., 3].T, agent_wid=boxes[..., 4].T, agent_valid=valid.T.astype(float),
-            speed_limit_mps=float(ctx.speed_limit_mps),
-            route_centerline=_resample(np.asarray(ctx.route_centerline, np.float64),
-                                       self.route_points),
-            esdf_coef=coef.ravel(order="C"), esdf_origin=np.asarray(g.origin_xy, np.float64))
+        return boxes, valid
 
     def set_values(self, opti, ctx: PlanningContext) -> None:
         """Fill every parameter of ``opti`` from ``ctx`` (call before each solve)."""
