@@ -53,7 +53,8 @@ class CasadiConfig:
             by its start value) and the "acceptable" stop after this many iterations below
             ``acceptable_tol``.
         mu_init: initial barrier parameter (monotone strategy: the warm start is good).
-        ipopt_options: extra IPOPT options as (name, value) pairs (override the defaults).
+        solver_options: extra options of the solver (IPOPT's or fatrop's) as (name, value)
+            pairs (override the defaults).
         brake_factors: when the proposal collides, its path driven at these fractions of its
             speed (reached over 2 s) are candidate warm starts besides the proposal; the best
             on the shared objective starts the solve (() = the proposal only).
@@ -89,7 +90,7 @@ class CasadiConfig:
     acceptable_tol: float = 1e-3
     acceptable_iter: int = 5
     mu_init: float = 1e-3
-    ipopt_options: tuple = ()
+    solver_options: tuple = ()
     jit: bool = False
     brake_factors: tuple = (0.5, 0.0)
     max_agents: int = 10
@@ -124,5 +125,5 @@ class CasadiConfig:
                                  f"got {getattr(self, name)!r}")
         if self.form == "slack" and self.check_every != self.substeps:
             raise ValueError("CasadiConfig: form='slack' needs check_every == substeps")
-        if not all(isinstance(o, (tuple, list)) and len(o) == 2 for o in self.ipopt_options):
-            raise ValueError("CasadiConfig.ipopt_options must be (name, value) pairs")
+        if not all(isinstance(o, (tuple, list)) and len(o) == 2 for o in self.solver_options):
+            raise ValueError("CasadiConfig.solver_options must be (name, value) pairs")

@@ -420,14 +420,15 @@ def _make_solver(nlp, cfg: CasadiConfig, expand: bool, stop, equality):
         opts = {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter, "tol": cfg.tol,
                 "acceptable_tol": cfg.acceptable_tol, "acceptable_iter": cfg.acceptable_iter,
                 "hessian_approximation": cfg.hessian, "mu_strategy": "monotone",
-                "mu_init": cfg.mu_init, "barrier_tol_factor": 100.0, **dict(cfg.ipopt_options)}
+                "mu_init": cfg.mu_init, "barrier_tol_factor": 100.0, **dict(cfg.solver_options)}
         return ca.nlpsol("casadi_refiner", "ipopt", nlp, {**common, "ipopt": opts})
     if cfg.solver == "fatrop":
         common.pop("iteration_callback", None)
         opts = {"structure_detection": "auto", "equality": equality,
                 "fatrop": {"max_iter": cfg.max_iter, "tol": cfg.tol, "mu_init": cfg.mu_init,
                            "acceptable_tol": cfg.acceptable_tol,
-                           "acceptable_iter": cfg.acceptable_iter, "print_level": 0}}
+                           "acceptable_iter": cfg.acceptable_iter, "print_level": 0,
+                           **dict(cfg.solver_options)}}
         return ca.nlpsol("casadi_refiner", "fatrop", nlp, {**common, **opts})
     opts = {"max_iter": cfg.max_iter, "tol_pr": cfg.tol, "tol_du": cfg.tol,
             "hessian_approximation": cfg.hessian, "qpsol": "qrqp",

@@ -116,9 +116,10 @@ class CasadiRefiner:
             result = self._solve_scored(problem, state0, proposal, context, stop_at, scorer)
             if (problem.cfg.brake_factors and result["terms"].get("collision", 0.0) > 0
                     and time.perf_counter() < stop_at):
-                # still in collision: once more from the proposal's path driven slower (a
-                # local solver started inside an obstacle can stall there: the penalty's
-                # pushes towards the obstacle's near faces cancel along the trajectory)
+                # still too close to an agent: once more from the proposal's path driven
+                # slower (a local solver started inside an obstacle can stall there: the
+                # penalty's pushes towards the obstacle's near faces cancel along the
+                # trajectory)
                 start = _brake_start(problem.cfg, state0, proposal, vehicle, scorer)
                 other = self._solve_scored(problem, state0, proposal, context, stop_at, scorer,
                                            start)
