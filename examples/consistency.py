@@ -5,13 +5,16 @@ by each refiner ("mcts", "casadi", "pluto" and the reference "none"). As in the 
 consistency table, it reports the deviation between the initial and the refined ego trajectory,
 ΔL2 [m], Δheading [rad], Δspeed [m/s] (time-averaged, then mean ± std over scenes), and per
 refiner: the exact (python-fcl) collision rate with the predicted and with the recorded agents,
-drivable-area violations, the mean shared objective value and the runtime (median, p90).
+drivable-area violations, the mean shared objective value and the runtime (median, p90); for a
+refiner that reports solver statuses (casadi) also, over the scenes it did not skip, the share
+of optimal or acceptable ends, the statuses, iterations and the solve and refine times.
 
 Usage (public API only)::
 
     python examples/consistency.py                      # embedded synthetic suite, shipped model
     python examples/consistency.py --data shared --n 40  # real recorded val scenes
     python examples/consistency.py --data /path/to/commonroad --out out/consistency_real
+    python examples/consistency.py --refiners none,casadi --casadi-config solver=fatrop
 
 Outputs in ``--out`` (default out/consistency): ``consistency.csv`` (one row per scene and
 refiner), ``consistency.json`` (summary + settings), ``consistency.png`` (a few scenes).
@@ -47,6 +50,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--refiners", default=",".join(REFINERS), help="comma-separated names")
     p.add_argument("--simulations", type=int, default=256, help="MCTS budget (simulations)")
     p.add_argument("--casadi-max-iter", type=int, default=None, help="IPOPT iteration limit")
+    p.add_argument("--casadi-config", action="append", default=[], metavar="KEY=VALUE",
+                   help="a CasadiConfig field for the casadi refiner (value parsed as JSON if "
+                        "it can be, e.g. solver=fatrop, form=slack, hessian=limited-memory); "
+                        "repeatable")
     p.add_argument("--proposal", choices=("model", "constant_velocity"), default="model",
                    help="proposal source (model falls back to constant velocity if absent)")
     p.add_argument("--checkpoint", default=None,
@@ -105,10 +112,24 @@ def make_proposer(kind: str, checkpoint: str | None = None):
     return (lambda scene, objs, seed: constant_velocity_prediction(scene)), "constant_velocity"
 
 
+def make_casadi_config(args) -> dict:
+    """The CasadiConfig overrides of ``--casadi-max-iter`` and ``--casadi-config``."""
+    casadi = {"max_iter": args.casadi_max_iter} if args.casadi_max_iter else {}
+    for item in args.casadi_config:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--casadi-config: expected KEY=VALUE, got {item!r}")
+        try:
+            casadi[key] = json.loads(value)
+        except json.JSONDecodeError:
+            casadi[key] = value
+    return casadi
+
+
 def make_refiners(names: list[str], args) -> dict:
     from diffusearch.refiners import get_refiner
 
-    cfg = {"casadi": {"max_iter": args.casadi_max_iter} if args.casadi_max_iter else {}}
+    cfg = {"casadi": make_casadi_config(args)}
     return {n: get_refiner(n, **cfg.get(n, {})) for n in names}
 
 
@@ -171,6 +192,8 @@ def evaluate(scene, prediction, ctx, objs, name, refinement, runtime_s) -> dict:
         "failed": int(bool(refinement.info.get("failed", False))),
         "emergency_brake": int(bool(refinement.info.get("emergency_brake", False))),
         "status": str(refinement.info.get("status", "")),
+        "iterations": int(refinement.info.get("iterations", 0)),
+        "solve_s": float(refinement.info.get("solve_s", float("nan"))),
     }
 
 
@@ -192,6 +215,55 @@ def summarise(rows: list[dict], names: list[str]) -> dict:
             "runtime_p90_s": float(np.percentile(col("runtime_s"), 90)),
         }
     return out
+
+
+CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")  # IPOPT's optimal, acceptable
+
+
+def solver_summary(rows: list[dict], names: list[str]) -> dict:
+    """Per refiner that reports a solver status (the scenes it did not skip): the share that
+    converged (optimal or acceptable), the statuses, iterations and the solve / refine times."""
+    out = {}
+    for name in names:
+        r = [row for row in rows if row["refiner"] == name and row["status"]
+             and row["status"] != "skipped"]
+        if not r or not np.isfinite([row["solve_s"] for row in r]).all():
+            continue
+        def col(k, r=r):
+            return np.array([row[k] for row in r], np.float64)
+
+        statuses: dict[str, int] = {}
+        for row in r:
+            statuses[row["status"]] = statuses.get(row["status"], 0) + 1
+        out[name] = {
+            "solved": len(r), "skipped": sum(row["refiner"] == name and row["status"] == "skipped"
+                                             for row in rows),
+            "converged_rate": float(np.mean([row["status"] in CONVERGED for row in r])),
+            "statuses": statuses,
+            "iterations_median": float(np.median(col("iterations"))),
+            "solve_median_s": float(np.median(col("solve_s"))),
+            "solve_p90_s": float(np.percentile(col("solve_s"), 90)),
+            "refine_median_s": float(np.median(col("runtime_s"))),
+            "refine_p90_s": float(np.percentile(col("runtime_s"), 90)),
+        }
+    return out
+
+
+def format_solver_table(solvers: dict) -> str:
+    """Markdown table of :func:`solver_summary` (empty if no refiner reports a status)."""
+    if not solvers:
+        return ""
+    head = ("| refiner | solved (skipped) | optimal or acceptable | statuses | iterations "
+            "(median) | solve median / p90 [ms] | refine median / p90 [ms] |")
+    lines = [head, "|" + "---|" * 7]
+    for name, s in solvers.items():
+        statuses = ", ".join(f"{k} {v}" for k, v in sorted(s["statuses"].items()))
+        lines.append(
+            f"| {name} | {s['solved']} ({s['skipped']}) | {100 * s['converged_rate']:.0f} % "
+            f"| {statuses} | {s['iterations_median']:.0f} "
+            f"| {1e3 * s['solve_median_s']:.1f} / {1e3 * s['solve_p90_s']:.1f} "
+            f"| {1e3 * s['refine_median_s']:.1f} / {1e3 * s['refine_p90_s']:.1f} |")
+    return "\n".join(lines)
 
 
 def format_table(summary: dict) -> str:
@@ -220,7 +292,8 @@ def write_outputs(out: Path, rows: list[dict], summary: dict, meta: dict, figure
         w.writeheader()
         w.writerows(rows)
     with open(out / "consistency.json", "w") as f:
-        json.dump({**meta, "summary": summary, "table": format_table(summary)}, f, indent=2)
+        json.dump({**meta, "summary": summary, "table": format_table(summary),
+                   "solvers": meta.get("solvers", {})}, f, indent=2)
     if figure is not None:
         figure.savefig(out / "consistency.png", dpi=110)
 
@@ -285,7 +358,9 @@ def write_markdown(path: Path, section: str, doc: dict) -> None:
         f"Scenes: {doc['scenes']} from {doc['source']}; proposal: {doc['proposal']} "
         f"(seed {doc['seed']}); MCTS budget: {doc['mcts_simulations']} simulations; "
         f"wall time {doc['wall_s']:.0f} s",
-        "", doc["table"], ""])
+        "", doc["table"], ""]
+        + ([("Solver statistics over the scenes a refiner did not skip (its proposal's "
+             "objective > 0):"), "", doc["solver_table"], ""] if doc.get("solver_table") else []))
     start, end = f"<!-- consistency:{section} -->", f"<!-- /consistency:{section} -->"
     text = path.read_text() if path.exists() else ""
     block = f"{start}\n{body}\n{end}"
@@ -341,18 +416,21 @@ def run(args) -> dict:
                 spread = max(spread, row["dl2_m"])
         examples.append((scene, trajs, spread))
     summary = summarise(rows, names)
+    solvers = solver_summary(rows, names)
     meta = {
         "command": "python examples/consistency.py " + " ".join(sys.argv[1:]),
         "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
         "source": source, "scenes": len(scenes), "seed": args.seed, "proposal": proposal_kind,
         "machine": _machine(), "refiners": names, "mcts_simulations": args.simulations,
         "drivable_tolerance_m": DRIVABLE_TOL_M, "esdf_resolution_m": ESDF_RESOLUTION_M,
-        "objectives": list(objs.names),
+        "objectives": list(objs.names), "solvers": solvers,
+        "casadi_config": make_casadi_config(args),
     }
     meta["wall_s"] = time.perf_counter() - t_start
     figure = draw_figure(examples, args.figure_scenes)
     write_outputs(Path(args.out), rows, summary, meta, figure)
-    doc = {**meta, "summary": summary, "table": format_table(summary), "rows": rows}
+    doc = {**meta, "summary": summary, "table": format_table(summary),
+           "solver_table": format_solver_table(solvers), "rows": rows}
     if args.markdown:
         write_markdown(Path(args.markdown), args.section, doc)
     return doc
@@ -366,6 +444,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nTrajectory consistency: {doc['scenes']} scenes from {doc['source']}, "
           f"proposal = {doc['proposal']}, seed {doc['seed']}")
     print(format_table(doc["summary"]))
+    if doc["solver_table"]:
+        print("\nsolver statistics (scenes not skipped):\n" + doc["solver_table"])
     print(f"\nwrote {args.out}/consistency.{{csv,json,png}} in {time.perf_counter() - t0:.1f} s")
     return 0
 
