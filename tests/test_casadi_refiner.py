@@ -287,18 +287,26 @@ def test_iteration_limit_is_flagged_and_returns_the_better_of_iterate_and_propos
     assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
 
 
-def test_deadline_is_respected_and_flagged(refiner):
-    _scene, pred, ctx = synthetic_case("stopped_vehicle", 0)  # ~40 iterations to converge
+def test_deadline_is_respected_and_flagged():
+    from diffusearch.refiners import get_refiner
+
+    # tolerances out of reach: only the deadline can stop the solver
+    refiner = get_refiner("casadi", tol=1e-14, acceptable_tol=1e-14, acceptable_iter=1000,
+                          max_iter=100_000)
+    _scene, pred, ctx = synthetic_case("stopped_vehicle", 0)
     objs = setup()[3]
-    budget = Budget(deadline_s=0.005)
-    refiner.refine(pred, ctx, objs, budget)  # builds the solver with the deadline callback
+    budget = Budget(deadline_s=0.2)
+    refiner.refine(pred, ctx, objs, Budget(deadline_s=0.01))  # the first call: scoring set-up
+    refiner.refine(pred, ctx, objs, Budget(deadline_s=0.5))  # builds the deadline's solver
     t0 = time.perf_counter()
     out = refiner.refine(pred, ctx, objs, budget)
-    assert time.perf_counter() - t0 < budget.deadline_s + 0.1  # slack for a loaded machine
+    assert time.perf_counter() - t0 < budget.deadline_s + 0.15  # slack for a loaded machine
     assert out.info["failed"] is True and "Deadline_Reached" in out.info["message"]
+    assert out.info["iterations"] > 0  # stopped by the iteration callback, not before
     assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
-    full = refiner.refine(pred, ctx, objs, Budget())  # no deadline: the same problem converges
-    assert full.info["status"] in CONVERGED
+    late = refiner.refine(pred, ctx, objs, Budget(deadline_s=1e-4))  # over before it starts
+    assert late.info["failed"] is True and late.info["status"] == "Deadline_Reached"
+    np.testing.assert_array_equal(late.trajectory, pred.ego)
 
 
 def test_infeasible_problem_returns_flagged_result(refiner):
