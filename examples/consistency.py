@@ -217,7 +217,8 @@ def summarise(rows: list[dict], names: list[str]) -> dict:
     return out
 
 
-CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")  # IPOPT's optimal, acceptable
+# converged: IPOPT's optimal and acceptable ends, fatrop's success (unified return status)
+CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "SOLVER_RET_SUCCESS")
 
 
 def solver_summary(rows: list[dict], names: list[str]) -> dict:
