@@ -20,9 +20,9 @@ def _lane(lid, x0, x1, limit, **kw):
     return Lane(id=lid, centerline=(left + right) / 2, left=left, right=right, speed_limit_mps=limit, **kw)
 
 
-def crossing(connector: bool = True) -> Map:
+def crossing(connector: bool = True, before_limit: float | None = 10.0) -> Map:
     """A (-60..0, 10 m/s) -> C (0..40, own limit 5 m/s, in an intersection) -> B (40..120, 20 m/s)."""
-    lanes = [_lane(1, -60, 0, 10.0, successors=(2,)),
+    lanes = [_lane(1, -60, 0, before_limit, successors=(2,)),
              _lane(2, 0, 40, 5.0, successors=(3,), predecessors=(1,), in_intersection=connector),
              _lane(3, 40, 120, 20.0, predecessors=(2,))]
     m = Map(lanes={ln.id: ln for ln in lanes}, drivable_area=None)
@@ -36,6 +36,26 @@ def test_connector_speed_limit_is_the_max_of_its_neighbours():
     plain = crossing(connector=False)  # a plain lane uses its own 5 m/s limit
     got = run_metrics(make_rollout(ego, map_=plain))["speed_limit_compliance"]
     assert got == pytest.approx(max(0.0, 1 - 13.0 * 15 / (2.23 * 14)))
+
+
+def test_connector_speed_limit_needs_every_neighbour_to_have_one():
+    """The devkit's ``if all(speed_limits)``: a neighbour without a limit -> no overspeed there."""
+    ego = ego_line(5.0, 1.75, 30.0, 12)  # 30 m/s inside the connector: above every limit
+    assert run_metrics(make_rollout(ego, map_=crossing()))["speed_limit_compliance"] < 1.0
+    m = crossing(before_limit=None)
+    assert run_metrics(make_rollout(ego, map_=m))["speed_limit_compliance"] == 1.0
+
+
+def test_overspeed_uses_the_speed_magnitude():
+    """A reversing ego at -18 m/s on the 5 m/s lane is 13 m/s over the limit, as at +18 m/s."""
+    plain = crossing(connector=False)
+    fwd = ego_line(5.0, 1.75, 18.0, 15)
+    back = fwd[::-1].copy()  # the same poses driven backwards: heading 0, speed -18 m/s
+    back[:, 3] = -18.0
+    assert back[-1, 0] < back[0, 0] and np.all(back[:, 3] < 0)
+    a = run_metrics(make_rollout(fwd, map_=plain))["speed_limit_compliance"]
+    b = run_metrics(make_rollout(back, map_=plain))["speed_limit_compliance"]
+    assert b == pytest.approx(a) and a < 1.0
 
 
 def test_ttc_counts_crossing_traffic_only_inside_an_intersection():

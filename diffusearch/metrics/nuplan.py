@@ -86,7 +86,13 @@ class _Episode:
 
     @property
     def speed(self) -> np.ndarray:
+        """[T] signed speed (negative: reversing)."""
         return self.ego[:, 3]
+
+    @property
+    def speed_abs(self) -> np.ndarray:
+        """[T] |speed|: what the devkit's TTC projection, overspeed and collision energy use."""
+        return np.abs(self.ego[:, 3])
 
 
 def _prepare(r: Rollout) -> _Episode:
@@ -130,7 +136,7 @@ def no_ego_at_fault_collisions(ep: _Episode) -> tuple[float, dict]:
     cat = col.category_of(ep.a_type[n_i])
     counts = np.bincount(cat[fault], minlength=3)
     score = float(np.prod(np.maximum(0.0, 1.0 - counts / (col.CATEGORY_K + 1))))
-    dv = col.delta_v(ep.speed[t_i], ep.boxes[t_i, 2], ep.a_speed[n_i, t_i], ep.a_boxes[n_i, t_i, 2])
+    dv = col.delta_v(ep.speed_abs[t_i], ep.boxes[t_i, 2], ep.a_speed[n_i, t_i], ep.a_boxes[n_i, t_i, 2])
     order = np.argsort(t_i, kind="stable")
     records = [{"track_id": int(ep.a_ids[n_i[k]]), "step": int(t_i[k]),
                 "type": col.CollisionType(int(ctype[k])).name, "at_fault": bool(fault[k]),
@@ -280,9 +286,9 @@ def time_to_collision_within_bound(ep: _Episode, first_collision: np.ndarray,
     theta = col.relative_angle(ep.rear[None], ep.ego[None, :, 2], ep.a_boxes[..., :2])
     lateral = (~ep.in_lane | ep.in_intersection)[None]
     cand = alive & ((theta < col.AHEAD_RAD) | (lateral & (theta <= col.BEHIND_RAD)))
-    cand &= (ep.speed > TTC_STOPPED_MPS)[None]
+    cand &= (ep.speed_abs > TTC_STOPPED_MPS)[None]
     heading = ep.ego[:, 2]
-    de = (ep.speed * TTC_STEP_S)[:, None] * np.stack([np.cos(heading), np.sin(heading)], -1)
+    de = (ep.speed_abs * TTC_STEP_S)[:, None] * np.stack([np.cos(heading), np.sin(heading)], -1)
     ah = ep.a_boxes[..., 2]
     do = (ep.a_speed * TTC_STEP_S)[..., None] * np.stack([np.cos(ah), np.sin(ah)], -1)
     n_i, t_i = np.nonzero(cand)
@@ -307,7 +313,8 @@ def time_to_collision_within_bound(ep: _Episode, first_collision: np.ndarray,
 
 # ----------------------------------------------------------------------------- 2.7 speed limit
 def _route_speed_limits(ep: _Episode) -> np.ndarray:
-    """[T] limit [m/s] of the centre route (NaN: none); connectors use their neighbours' max."""
+    """[T] limit [m/s] of the centre route (NaN: none); on connectors the max of their
+    predecessors' and successors' limits, NaN if any of them has none (nuPlan devkit)."""
     idx = ep.index
     lim = idx.speed_limit
     nb = (idx.succ + idx.succ.T).tocsr()
@@ -319,11 +326,13 @@ def _route_speed_limits(ep: _Episode) -> np.ndarray:
             out[t] = lim[r[0]]
             continue
         neigh = np.unique(np.concatenate([nb.indices[nb.indptr[i]:nb.indptr[i + 1]] for i in r]))
-        vals = lim[neigh] if neigh.size else np.zeros(0)
-        vals = vals[np.isfinite(vals)]
-        if vals.size == 0:  # deviation: no neighbour limit -> the connector's own
-            vals = lim[r][np.isfinite(lim[r])]
-        out[t] = vals.max() if vals.size else np.nan
+        if neigh.size == 0:  # deviation: a connector without neighbours -> its own limit
+            own = lim[r][np.isfinite(lim[r])]
+            out[t] = own.max() if own.size else np.nan
+            continue
+        vals = lim[neigh]
+        # the devkit counts no overspeed unless every neighbour has a (non-zero) limit
+        out[t] = vals.max() if np.all(np.isfinite(vals) & (vals > 0)) else np.nan
     return out
 
 
@@ -331,7 +340,7 @@ def speed_limit_compliance(ep: _Episode) -> tuple[float, dict]:
     """1 - sum(overspeed * dt) / (2.23 m/s * duration), clipped at 0; 1 without violation."""
     lim = _route_speed_limits(ep)
     ok = np.isfinite(lim) & (lim > 0)
-    over = np.where(ok, np.maximum(0.0, ep.speed - np.where(ok, lim, 0.0)), 0.0)
+    over = np.where(ok, np.maximum(0.0, ep.speed_abs - np.where(ok, lim, 0.0)), 0.0)
     if not (over > 0).any():
         return 1.0, {"max_overspeed_mps": 0.0}
     duration = (len(over) - 1) * ep.dt_s
