@@ -31,6 +31,7 @@ from diffusearch.model.guidance import GuidanceConfig
 from diffusearch.proposals import (complete_prediction, constant_velocity_prediction,
                                    expert_prediction, with_constant_velocity_agents)
 from diffusearch.refiners.base import Refiner, emergency_brake, get_refiner, refiner_class
+from diffusearch.refiners.none import NoneRefiner
 from diffusearch.tracker import track
 from diffusearch.types import HORIZON_STEPS, Budget, Plan, Prediction, Scene, check_scene_type
 
@@ -48,6 +49,10 @@ def _objective_set(objs):
     return ObjectiveSet.from_names(list(objs))
 
 
+EMERGENCY_RESERVE_S = 0.005  # [s] of a deadline kept for the emergency-brake check
+MIN_REFINE_S = 0.002  # [s] less than this left of a deadline: no refinement
+
+
 class Planner:
     """``plan(scene) -> Plan``: proposal, context, refinement, emergency brake.
 
@@ -57,7 +62,8 @@ class Planner:
         guidance: apply the objective guidance while sampling the diffusion proposal.
         proposal: "model" (the shipped ``DiffusionModel``), "constant_velocity", "expert"
             (recorded future; tests only) or a callable ``scene -> Prediction``.
-        budget: refiner budget (simulations and/or deadline).
+        budget: simulations of the refiner and/or a deadline for the whole ``plan()``: the
+            refiner gets what the proposal and the context left of it (see ``_refine_budget``).
         refiner_config: options of the refiner's ``Config`` (dict).
         guidance_objectives: guidance objective set (None = same as ``objectives``).
         seed: diffusion noise seed and the refiner's ``seed`` option (if it has one).
@@ -145,8 +151,11 @@ class Planner:
         if self.route_proposal:
             prediction = self._best_prior(scene, prediction, ctx)
         clock.lap("context")
-        # 3. Refine: search around the proposal with the SAME objectives as a reward
-        ref = self.refiner.refine(prediction, ctx, self.objectives, self.budget)
+        # 3. Refine: search around the proposal with the SAME objectives as a reward, in what
+        #    is left of the deadline (which covers the whole cycle)
+        budget = self._refine_budget(clock.total())
+        refiner = self.refiner if budget is not None else NoneRefiner()
+        ref = refiner.refine(prediction, ctx, self.objectives, budget or self.budget)
         clock.lap("refine")
         # 4. Emergency brake if the plan still collides with the predicted agents soon
         traj, braked = ref.trajectory, bool(ref.info.get("emergency_brake", False))
@@ -163,6 +172,21 @@ class Planner:
                 "breakdown": {k: float(np.asarray(v).reshape(-1)[0]) for k, v in parts.items()},
                 "refinement": ref.info, "proposal_source": prediction.source}
         return Plan(initial=prediction.ego, refined=traj, prediction=prediction, info=info)
+
+    def _refine_budget(self, elapsed_s: float) -> Budget | None:
+        """The refiner's budget after ``elapsed_s`` of the cycle; None: no time is left.
+
+        ``Budget.deadline_s`` bounds the whole ``plan()``: the proposal and the context are not
+        interruptible, so the refiner gets the rest minus :data:`EMERGENCY_RESERVE_S` for the
+        brake check; with less than :data:`MIN_REFINE_S` left the proposal is the plan.
+        """
+        b = self.budget
+        if b.deadline_s is None:
+            return b
+        left = b.deadline_s - elapsed_s - EMERGENCY_RESERVE_S
+        if left < MIN_REFINE_S:
+            return None
+        return Budget(simulations=b.simulations, deadline_s=left)
 
     def _best_prior(self, scene: Scene, prediction: Prediction, ctx) -> Prediction:
         """The diffusion proposal, or the route-following one if it scores strictly better.

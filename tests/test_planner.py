@@ -132,6 +132,35 @@ def test_emergency_brake_when_the_plan_collides(free_road):
     assert plan.refined[-1, 3] < plan.initial[-1, 3]
 
 
+def test_emergency_brake_only_when_braking_postpones_the_collision():
+    """A faster car closing in from behind: braking would bring the collision earlier."""
+    from diffusearch import objectives as obj
+    from diffusearch.proposals import constant_velocity_prediction
+    from diffusearch.refiners import emergency_brake, first_collision
+    from diffusearch.synthetic import make_scenario
+
+    scene = make_scenario("free_road", 0)
+    pred = constant_velocity_prediction(scene)
+    ctx = obj.planning_context(scene, pred, esdf_resolution_m=1.0)
+    s0 = np.asarray(scene.ego_state, np.float64)
+    t = ctx.dt_s * np.arange(1, pred.ego.shape[0] + 1)
+    heading = np.array([np.cos(s0[2]), np.sin(s0[2])])
+
+    def agent_at(offset_m, speed_mps):  # [1, T, 5] box on the ego's line, constant speed
+        xy = s0[:2] + (offset_m + speed_mps * t)[:, None] * heading
+        box = np.concatenate([xy, np.full((len(t), 1), s0[2]), np.tile([4.5, 1.9], (len(t), 1))], 1)
+        return dataclasses.replace(ctx, agent_boxes=box[None], agent_valid=np.ones((1, len(t)), bool))
+
+    actions = np.zeros((pred.ego.shape[0], 2))
+    follower = agent_at(-12.0, s0[3] + 8.0)  # catches up within 1.5 s
+    assert first_collision(pred.ego, follower, 30) >= 0
+    traj, _, braked = emergency_brake(pred.ego, actions, follower)
+    assert not braked and traj is pred.ego
+    leader = agent_at(12.0, max(s0[3] - 8.0, 0.0))  # the ego catches up with a slower car
+    traj, _, braked = emergency_brake(pred.ego, actions, leader)
+    assert braked and traj[-1, 3] < pred.ego[-1, 3]
+
+
 def test_model_proposal(free_road):
     planner = Planner.from_pretrained(esdf_resolution_m=1.0, budget=Budget(simulations=32))
     plan = planner.plan(free_road)
@@ -156,3 +185,24 @@ def test_plan_runs_on_one_torch_thread_and_restores_the_callers(free_road):
     assert seen == [1] and torch.get_num_threads() == 2
     _planner(proposal=proposal, num_threads=None).plan(free_road)
     assert seen == [1, 2]
+
+
+def test_deadline_covers_the_whole_cycle(free_road):
+    """A proposal that uses up the deadline leaves no refinement: the proposal is the plan."""
+    import time
+
+    from diffusearch.planner import EMERGENCY_RESERVE_S
+    from diffusearch.proposals import constant_velocity_prediction
+
+    def slow(sc):
+        time.sleep(0.05)
+        return constant_velocity_prediction(sc)
+
+    planner = _planner(proposal=slow, budget=Budget(simulations=None, deadline_s=0.04))
+    plan = planner.plan(free_road)
+    assert "simulations" not in plan.info["refinement"]  # the MCTS did not run
+    np.testing.assert_allclose(plan.refined[:, :2], plan.initial[:, :2], atol=1e-9)
+    left = planner._refine_budget(0.01)
+    assert left.deadline_s == pytest.approx(0.03 - EMERGENCY_RESERVE_S) and left.simulations is None
+    unbounded = _planner(budget=Budget(simulations=8))
+    assert unbounded._refine_budget(10.0) is unbounded.budget  # no deadline: the budget as given

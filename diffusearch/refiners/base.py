@@ -20,6 +20,8 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from diffusearch.dynamics import rollout
+from diffusearch.geometry import fcl_first_collision
 from diffusearch.types import Budget, PlanningContext, Prediction, Refinement, VehicleParams
 
 if TYPE_CHECKING:  # only the type of the objective set is needed here
@@ -115,8 +117,6 @@ def first_collision(trajectory: np.ndarray, context: PlanningContext, horizon_st
         context: provides ``vehicle``, ``agent_boxes`` [M, T, 5] and ``agent_valid`` [M, T].
         horizon_steps: how many steps to check.
     """
-    from diffusearch.geometry import fcl_first_collision
-
     h = min(horizon_steps, trajectory.shape[0], context.agent_boxes.shape[1])
     if context.agent_boxes.shape[0] == 0 or h <= 0:
         return -1
@@ -134,7 +134,14 @@ def ego_boxes(trajectory: np.ndarray, vehicle: VehicleParams) -> np.ndarray:
 def emergency_brake(trajectory: np.ndarray, actions: np.ndarray, context: PlanningContext,
                     horizon_steps: int = 30, decel_mps2: float = 6.0
                     ) -> tuple[np.ndarray, np.ndarray, bool]:
-    """Brake if the plan collides with the predicted agents within ``horizon_steps``.
+    """Brake if the plan collides with the predicted agents within ``horizon_steps`` and
+    braking postpones or avoids that collision.
+
+    Braking cannot help against an agent that closes in from behind or alongside (a faster
+    car overtaking, a non-yielding follower, a car merging into the ego's side): it brings
+    that collision earlier or leaves it where it is, and costs comfort and progress. So the
+    braked plan replaces the plan only when its first predicted collision within the
+    horizon comes later than the plan's, or never.
 
     Args:
         trajectory: [T, 4] plan (centre states, steps 1..T).
@@ -143,13 +150,16 @@ def emergency_brake(trajectory: np.ndarray, actions: np.ndarray, context: Planni
         horizon_steps: checked horizon (default 30 = 3 s).
         decel_mps2: braking deceleration (positive) [m/s^2], capped by ``vehicle.max_decel_mps2``.
     Returns:
-        (trajectory [T, 4], actions [T, 2], braked). Unchanged when there is no collision.
+        (trajectory [T, 4], actions [T, 2], braked). Unchanged when there is no collision or
+        braking does not postpone it.
     """
-    from diffusearch.dynamics import rollout
-
-    if first_collision(trajectory, context, horizon_steps) < 0:
+    first = first_collision(trajectory, context, horizon_steps)
+    if first < 0:
         return trajectory, actions, False
     acts = brake_actions(actions, min(decel_mps2, context.vehicle.max_decel_mps2))
     traj = rollout(np.asarray(context.ego_state0, np.float64)[None], acts[None], context.vehicle,
                    context.dt_s)[0]
+    first_braked = first_collision(traj, context, horizon_steps)
+    if 0 <= first_braked <= first:
+        return trajectory, actions, False
     return traj, acts, True

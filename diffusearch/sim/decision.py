@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -301,6 +302,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace, benchmark) -> int:
     started = _dt.datetime.now(_dt.timezone.utc)
+    load = os.getloadavg()[0]
     scenes, short = decision_scenes(args.data, args.per_dataset, args.hard, args.seed,
                                     args.duration, args.split)
     if not scenes:
@@ -323,7 +325,8 @@ def _run(args: argparse.Namespace, benchmark) -> int:
     head = (f"Command: `diffusearch decide --split {args.split} --per-dataset {args.per_dataset} "
             f"--hard {args.hard}{limit} --workers {args.workers} --out {args.out}`  \n"
             f"Date: {started:%Y-%m-%d %H:%M} UTC (start)  \n"
-            f"Machine: {benchmark.machine_line()}  \n"
+            f"Machine: {benchmark.machine_line()}; load average {load:.1f} at the start; "
+            f"commit {benchmark.code_version()}  \n"
             f"{len(scenes)} scenes (" + (f"the first {len(scenes)} of {total}: " if len(scenes) < total
                                         else "") +
             f"{args.per_dataset} val per dataset, seeded hash order, + "
