@@ -15,13 +15,15 @@ New terms: decorate a torch cost ``fn(ego [B,T,4], tctx, params) -> [B]`` with
 (see examples/custom_objective.py). Terms register when their module is imported.
 """
 
+from diffusearch.objectives import xp
 from diffusearch.objectives.registry import (PAPER_OBJECTIVES, Backend, BackendMissingError,
                                              ObjectiveHandle, ObjectiveParams, ObjectiveSet,
                                              ObjectiveSpec, get, names, objective, register,
                                              unregister)
 from diffusearch.objectives.context import (DEFAULT_SPEED_LIMIT_MPS, TorchContext,
                                             planning_context, torch_context)
-from diffusearch.objectives.casadi_context import CasadiContext, casadi_context
+from diffusearch.objectives.casadi_context import (CasadiContext, SymContext, casadi_context,
+                                                   sym_inputs)
 from diffusearch.objectives.compile import (breakdown, casadi_breakdown, casadi_cost,
                                             guidance_loss, mcts_reward, torch_threads)
 
@@ -35,8 +37,7 @@ __all__ = [
     "PAPER_OBJECTIVES", "Backend", "BackendMissingError", "ObjectiveHandle", "ObjectiveParams",
     "ObjectiveSet", "ObjectiveSpec", "get", "names", "objective", "register", "unregister",
     "DEFAULT_SPEED_LIMIT_MPS", "TorchContext", "planning_context", "torch_context",
-    "CasadiContext", "casadi_context", "breakdown", "casadi_breakdown", "casadi_cost",
-    "guidance_loss", "mcts_reward", "torch_threads", "CollisionParams", "DrivableParams",
-    "ProgressParams",
-    "ComfortParams",
+    "CasadiContext", "SymContext", "casadi_context", "sym_inputs", "xp", "breakdown",
+    "casadi_breakdown", "casadi_cost", "guidance_loss", "mcts_reward", "torch_threads",
+    "CollisionParams", "DrivableParams", "ProgressParams", "ComfortParams",
 ]

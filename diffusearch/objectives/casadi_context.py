@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from diffusearch.objectives._ops import FAR_M
+from diffusearch.objectives.xp import Sym
 from diffusearch.types import PlanningContext
 
 
@@ -125,6 +126,49 @@ class CasadiContext:
         """Fill every parameter of ``opti`` from ``ctx`` (call before each solve)."""
         for name, v in self.values(ctx).items():
             opti.set_value(getattr(self, name), v)
+
+
+@dataclass(frozen=True)
+class SymContext:
+    """What an xp term reads on CasADi: the :class:`~diffusearch.objectives.TorchContext` fields
+    of the same names and shapes, as :class:`~diffusearch.objectives.xp.Sym`, ego-local frame.
+
+    Attributes:
+        ego_state0: [4] (x = y = 0); ego_size: [2]; agent_boxes: [M, T, 5];
+        agent_valid: [M, T] 0/1; speed_limit_mps: []; route_centerline: [P, 2] (P =
+        ``route_points``); dt_s: float.
+    """
+
+    ego_state0: Sym
+    ego_size: Sym
+    agent_boxes: Sym
+    agent_valid: Sym
+    speed_limit_mps: Sym
+    route_centerline: Sym
+    dt_s: float
+
+
+def sym_inputs(ego, cctx: CasadiContext) -> tuple[Sym, SymContext]:
+    """An xp term's CasADi inputs: ego ``[T, 4]`` MX (map frame) -> ego Sym ``[1, T, 4]`` and
+    the :class:`SymContext`, both shifted so that the ego's current position is the origin."""
+    import casadi as ca
+
+    x0 = cctx.x0
+    t, m = cctx.horizon, cctx.max_agents
+    shift = ca.horzcat(x0[0], x0[1], 0, 0)
+    ego_local = Sym.of(ego - ca.repmat(shift, ego.shape[0], 1), (1,) + tuple(ego.shape))
+    fields = (cctx.agent_x - x0[0], cctx.agent_y - x0[1], cctx.agent_h, cctx.agent_len,
+              cctx.agent_wid)  # each [T, M]
+    stacked = ca.vertcat(*[ca.vec(f) for f in fields])  # element (t, m, k) at k T M + m T + t
+    mi, ti, ki = np.meshgrid(np.arange(m), np.arange(t), np.arange(5), indexing="ij")
+    boxes = Sym(stacked, (5 * t * m,))._take(ki * t * m + mi * t + ti)
+    route = cctx.route_centerline - ca.repmat(ca.horzcat(x0[0], x0[1]), cctx.route_points, 1)
+    ctx = SymContext(
+        ego_state0=Sym(ca.vertcat(0, 0, x0[2], x0[3]), (4,)), ego_size=Sym(cctx.ego_size, (2,)),
+        agent_boxes=boxes, agent_valid=Sym.of(cctx.agent_valid.T, (m, t)),
+        speed_limit_mps=Sym(cctx.speed_limit_mps, ()), route_centerline=Sym.of(route),
+        dt_s=cctx.dt_s)
+    return ego_local, ctx
 
 
 def casadi_context(opti, ctx_like: PlanningContext, *, max_agents: int | None = None,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from diffusearch.objectives import xp
 from diffusearch.objectives.registry import ObjectiveParams, objective
 
 
@@ -32,40 +33,23 @@ class ComfortParams(ObjectiveParams):
             raise ValueError("ComfortParams: thresholds must be >= 0")
 
 
-def jerk_lon_lat(ego, tctx):
-    """Longitudinal and lateral jerk ``[B, T-2]`` each [m/s^3] (torch)."""
-    import torch
-
-    b = ego.shape[0]
-    s0 = tctx.ego_state0.to(ego.dtype)
-    xy = torch.cat([s0[:2].expand(b, 1, 2), ego[..., :2]], 1)  # [B, T+1, 2]
-    head = torch.cat([s0[2:3].expand(b, 1), ego[..., 2]], 1)  # [B, T+1]
-    j = (xy[:, 3:] - 3 * xy[:, 2:-1] + 3 * xy[:, 1:-2] - xy[:, :-3]) / tctx.dt_s**3
+def jerk_lon_lat(ego, ctx):
+    """Longitudinal and lateral jerk ``[B, T-2]`` each [m/s^3]."""
+    xy = xp.with_current(ego[..., :2], ctx.ego_state0[:2])  # [B, T+1, 2]
+    head = xp.with_current(ego[..., 2], ctx.ego_state0[2])  # [B, T+1]
+    j = (xy[:, 3:] - 3 * xy[:, 2:-1] + 3 * xy[:, 1:-2] - xy[:, :-3]) / ctx.dt_s**3
     h = head[:, 2:-1]
-    c, s = torch.cos(h), torch.sin(h)
+    c, s = xp.cos(h), xp.sin(h)
     return j[..., 0] * c + j[..., 1] * s, -j[..., 0] * s + j[..., 1] * c
 
 
-@objective("comfort", weight=0.1, params=ComfortParams)
-def comfort(ego, tctx, p: ComfortParams):
-    """Jerk beyond the thresholds (eq:guidance_comfort) -> [B] >= 0, in (m/s^3)^2."""
-    jl, jt = jerk_lon_lat(ego, tctx)
-    e_lon = (jl.abs() - p.j_lon_max_mps3).clamp_min(0.0)
-    e_lat = (jt.abs() - p.j_lat_max_mps3).clamp_min(0.0)
-    return 0.5 * (e_lon.square() + e_lat.square()).mean(-1)
+@objective("comfort", weight=0.1, params=ComfortParams, xp=True)
+def comfort(ego, ctx, p: ComfortParams):
+    """Jerk beyond the thresholds (eq:guidance_comfort) -> [B] >= 0, in (m/s^3)^2.
 
-
-@comfort.casadi
-def _comfort_casadi(ego, cctx, p: ComfortParams):
-    """Exact twin (max(|x| - c, 0)^2 is C1 for c > 0)."""
-    import casadi as ca
-
-    xy = ca.vertcat(ca.horzcat(cctx.x0[0], cctx.x0[1]), ego[:, 0:2])
-    head = ca.vertcat(cctx.x0[2], ego[:, 2])
-    j = (xy[3:, :] - 3 * xy[2:-1, :] + 3 * xy[1:-2, :] - xy[:-3, :]) / cctx.dt_s**3
-    h = head[2:-1]
-    jl = j[:, 0] * ca.cos(h) + j[:, 1] * ca.sin(h)
-    jt = -j[:, 0] * ca.sin(h) + j[:, 1] * ca.cos(h)
-    e = (ca.fmax(ca.fabs(jl) - p.j_lon_max_mps3, 0) ** 2
-         + ca.fmax(ca.fabs(jt) - p.j_lat_max_mps3, 0) ** 2)
-    return 0.5 * ca.sum1(e) / (cctx.horizon - 2)
+    One function for every backend (xp); its CasADi form is exact (max(|x| - c, 0)^2 is C1
+    for c > 0)."""
+    jl, jt = jerk_lon_lat(ego, ctx)
+    e_lon = xp.relu(xp.abs(jl) - p.j_lon_max_mps3)
+    e_lat = xp.relu(xp.abs(jt) - p.j_lat_max_mps3)
+    return 0.5 * xp.mean(xp.square(e_lon) + xp.square(e_lat), -1)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from diffusearch.objectives import xp
 from diffusearch.objectives.registry import ObjectiveParams, objective
 
 _EPS_M2 = 1e-12  # inside sqrt: finite gradient at standstill
@@ -41,50 +42,25 @@ class ProgressParams(ObjectiveParams):
 
 
 def band(limit, p: ProgressParams):
-    """(v_low, v_high) [m/s] for a speed limit (float, tensor or MX)."""
+    """(v_low, v_high) [m/s] for a speed limit (float, tensor, xp.Sym or CasADi MX)."""
     hi = p.v_high_frac * limit if p.v_high_mps is None else p.v_high_mps + 0.0 * limit
-    hi = _minimum(hi, limit)
+    hi = xp.minimum(hi, limit)
     lo = p.v_low_frac * limit if p.v_low_mps is None else p.v_low_mps + 0.0 * limit
-    return _minimum(lo, hi), hi
+    return xp.minimum(lo, hi), hi
 
 
-def _minimum(a, b):
-    mod = type(a).__module__ + type(b).__module__
-    if "casadi" in mod:
-        import casadi as ca
-
-        return ca.fmin(a, b)
-    if "torch" in mod:
-        import torch
-
-        return torch.minimum(torch.as_tensor(a), torch.as_tensor(b))
-    return min(a, b)
-
-
-def mean_speed(ego, tctx):
+def mean_speed(ego, ctx):
     """Mean speed over the horizon ``[B]`` [m/s] from the positions (current state first)."""
-    import torch
-
-    xy = torch.cat([tctx.ego_state0[:2].to(ego.dtype).expand(ego.shape[0], 1, 2), ego[..., :2]], 1)
-    d = xy.diff(dim=1)
-    return (d.square().sum(-1) + _EPS_M2).sqrt().sum(-1) / (ego.shape[1] * tctx.dt_s)
+    xy = xp.with_current(ego[..., :2], ctx.ego_state0[:2])  # [B, T + 1, 2]
+    d = xy[:, 1:] - xy[:, :-1]
+    return xp.sum(xp.sqrt(xp.sum(xp.square(d), -1) + _EPS_M2), -1) / (ego.shape[1] * ctx.dt_s)
 
 
-@objective("progress", weight=0.1, params=ProgressParams)
-def progress(ego, tctx, p: ProgressParams):
-    """Mean speed outside the band (eq:guidance_progress) -> [B] >= 0, in (m/s)^2."""
-    lo, hi = band(tctx.speed_limit_mps.to(ego.dtype), p)
-    v = mean_speed(ego, tctx)
-    return ((v - 0.5 * (lo + hi)).abs() - 0.5 * (hi - lo)).clamp_min(0.0).square()
+@objective("progress", weight=0.1, params=ProgressParams, xp=True)
+def progress(ego, ctx, p: ProgressParams):
+    """Mean speed outside the band (eq:guidance_progress) -> [B] >= 0, in (m/s)^2.
 
-
-@progress.casadi
-def _progress_casadi(ego, cctx, p: ProgressParams):
-    """Exact twin (max(x, 0)^2 is C1)."""
-    import casadi as ca
-
-    xy = ca.vertcat(ca.horzcat(cctx.x0[0], cctx.x0[1]), ego[:, 0:2])
-    d = xy[1:, :] - xy[:-1, :]
-    v = ca.sum1(ca.sqrt(ca.sum2(d * d) + _EPS_M2)) / (cctx.horizon * cctx.dt_s)
-    lo, hi = band(cctx.speed_limit_mps, p)
-    return ca.fmax(ca.fabs(v - 0.5 * (lo + hi)) - 0.5 * (hi - lo), 0.0) ** 2
+    One function for every backend (xp); its CasADi form is exact (max(x, 0)^2 is C1)."""
+    lo, hi = band(ctx.speed_limit_mps, p)
+    v = mean_speed(ego, ctx)
+    return xp.square(xp.relu(xp.abs(v - 0.5 * (lo + hi)) - 0.5 * (hi - lo)))

@@ -1,19 +1,19 @@
-"""The objective registry: each driving objective is defined once per backend and collected here.
+"""The objective registry: each driving objective is defined once and collected here.
 
-A term is a torch cost function decorated with :func:`objective`; its CasADi twin (and optionally
-a numpy twin) attaches to the returned :class:`ObjectiveHandle`::
+A term written with the array namespace :mod:`diffusearch.objectives.xp` is ONE function that
+serves every backend (torch guidance and MCTS reward, the CasADi cost)::
 
     @dataclass(frozen=True)
     class MarginParams(ObjectiveParams):
         margin_m: float = 0.5
 
-    @objective("lane_margin", weight=1.0, params=MarginParams)
-    def lane_margin(ego, tctx, p):          # ego [B, T, 4] torch, tctx TorchContext -> [B] >= 0
-        ...
+    @objective("lane_margin", weight=1.0, params=MarginParams, xp=True)
+    def lane_margin(ego, ctx, p):   # ego [B, T, 4], ctx fields: docs/OBJECTIVES.md -> [B] >= 0
+        ...                         # xp.* functions, arithmetic and indexing only
 
-    @lane_margin.casadi
-    def _lane_margin_casadi(ego, cctx, p):  # ego [T, 4] MX, cctx CasadiContext -> MX scalar >= 0
-        ...
+A torch-only term (``xp=False``, the default) may attach a hand-written CasADi form with
+``@lane_margin.casadi``; an xp term may replace its compiled CasADi form the same way (the
+exception: terms that need a smooth approximation inside the NLP, e.g. collision).
 
 Weights and parameters travel in an :class:`ObjectiveSet`, the ONE object that guidance, MCTS
 reward and CasADi cost are compiled from (:mod:`diffusearch.objectives.compile`).
@@ -28,6 +28,9 @@ import math
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, Callable, Generic, Mapping, Sequence, TypeVar
+
+from diffusearch.objectives.casadi_context import sym_inputs
+from diffusearch.objectives.xp import Sym
 
 # the paper's four terms (section 3.1); ObjectiveSet.default() uses exactly these
 PAPER_OBJECTIVES: tuple[str, ...] = ("collision", "drivable", "progress", "comfort")
@@ -86,6 +89,12 @@ class ObjectiveSpec(Generic[P]):
     impls: dict  # {Backend: callable}
     doc: str = ""
     casadi_rtol: float = 1e-6  # documented |casadi - torch| <= rtol * torch bound (contract suite)
+    xp: bool = False  # the torch function is written with objectives.xp (one form for all)
+
+    @property
+    def casadi_compiled(self) -> bool:
+        """Whether the CasADi form is the xp function itself (no hand-written override)."""
+        return getattr(self.impls.get(Backend.CASADI), "xp_compiled", False)
 
     def impl(self, backend: Backend, stage: str = "") -> Callable[..., Any]:
         """The implementation for ``backend`` or :class:`BackendMissingError` naming both."""
@@ -138,13 +147,15 @@ class ObjectiveHandle(Generic[P]):
 
     def _attach(self, backend: Backend, fn: Callable[..., Any]) -> Callable[..., Any]:
         _check_signature(fn, f"@{self.spec.name}.{backend.value}")
-        if backend in self.spec.impls:
+        old = self.spec.impls.get(backend)
+        if old is not None and not getattr(old, "xp_compiled", False):
             raise ValueError(f"objective {self.spec.name!r} already has a {backend.value} backend")
         self.spec.impls[backend] = fn
         return fn
 
     def casadi(self, fn: Callable[..., Any]) -> Callable[..., Any]:
-        """Decorator: attach the CasADi twin ``(ego [T,4] MX, cctx, params) -> MX scalar >= 0``."""
+        """Decorator: attach a hand-written CasADi form ``(ego [T,4] MX, cctx: CasadiContext,
+        params) -> MX scalar >= 0`` (replaces the compiled form of an xp term)."""
         return self._attach(Backend.CASADI, fn)
 
     def numpy(self, fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -161,16 +172,19 @@ class ObjectiveHandle(Generic[P]):
 
 
 def objective(name: str, *, weight: float, params: type = ObjectiveParams,
-              casadi_rtol: float = 1e-6) -> Callable[[Callable[..., Any]], ObjectiveHandle]:
-    """Register a torch cost ``fn(ego [B,T,4], tctx, params) -> [B] >= 0`` under ``name``.
+              casadi_rtol: float = 1e-6, xp: bool = False
+              ) -> Callable[[Callable[..., Any]], ObjectiveHandle]:
+    """Register a cost ``fn(ego [B,T,4], ctx, params) -> [B] >= 0`` under ``name``.
 
     Args:
         name: unique objective name (ValueError if already registered).
         weight: default weight in ``sum_k w_k * O_k`` (finite, >= 0).
         params: an :class:`ObjectiveParams` frozen-dataclass subclass; its defaults are the
             term's default parameters.
-        casadi_rtol: documented relative error of the CasADi twin against the torch term (the
-            contract suite checks it on its test trajectories; 1e-6 = an exact twin).
+        casadi_rtol: documented relative error of the CasADi form against the torch term (the
+            contract suite checks it on its test trajectories; 1e-6 = an exact form).
+        xp: ``fn`` computes only with :mod:`diffusearch.objectives.xp`: it is also compiled into
+            the term's CasADi form (B = 1, same layout and frame); no ``.casadi`` twin needed.
     Raises:
         TypeError: wrong signature (raised at decoration time, naming the function) or bad params.
         ValueError: duplicate name or invalid weight.
@@ -186,13 +200,38 @@ def objective(name: str, *, weight: float, params: type = ObjectiveParams,
 
     def deco(fn: Callable[..., Any]) -> ObjectiveHandle:
         _check_signature(fn, f"@objective({name!r})")
+        impls = {Backend.TORCH: fn}
+        if xp:
+            impls[Backend.CASADI] = _compiled_casadi(name, fn)
         spec = ObjectiveSpec(name=name, default_weight=float(weight), params_type=params,
-                             impls={Backend.TORCH: fn}, doc=inspect.getdoc(fn) or "",
-                             casadi_rtol=float(casadi_rtol))
+                             impls=impls, doc=inspect.getdoc(fn) or "",
+                             casadi_rtol=float(casadi_rtol), xp=bool(xp))
         register(spec)
         return ObjectiveHandle(spec)
 
     return deco
+
+
+def _compiled_casadi(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+    """The CasADi form of an xp term: ``fn`` on :class:`~diffusearch.objectives.xp.Sym` inputs."""
+
+    def casadi_form(ego, cctx, p):
+        try:
+            out = fn(*sym_inputs(ego, cctx), p)
+        except (AttributeError, TypeError) as e:
+            raise TypeError(f"objective {name!r} (xp=True) failed on CasADi inputs: {e}; use "
+                            f"only xp functions, arithmetic and indexing (docs/OBJECTIVES.md)"
+                            ) from e
+        if not isinstance(out, Sym) or out.shape != (1,):
+            got = out.shape if isinstance(out, Sym) else type(out).__name__
+            raise TypeError(f"objective {name!r} (xp=True): on CasADi inputs it must return "
+                            f"xp arrays of shape [B] = (1,), got {got}; use only xp functions, "
+                            f"arithmetic and indexing")
+        return out.mx
+
+    casadi_form.xp_compiled = True
+    casadi_form.__qualname__ = f"{getattr(fn, '__qualname__', name)}.casadi_form"
+    return casadi_form
 
 
 def register(spec: ObjectiveSpec) -> None:
