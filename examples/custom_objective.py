@@ -4,7 +4,8 @@
 
     O = mean_tau max(d_tau - margin, 0)^2,   d_tau = distance of the ego centre to the polyline
 
-It is written once for torch (guidance + MCTS reward) and once for CasADi (the NLP refiner).
+It is ONE function written with the array namespace ``objectives.xp``: the same code is the torch
+term of the guidance loss and the MCTS reward and, compiled, the CasADi cost of the NLP refiner.
 Importing this module registers it; then it is just a name in an ObjectiveSet::
 
     python examples/custom_objective.py
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diffusearch.objectives import ObjectiveParams, ObjectiveSet, objective
+from diffusearch.objectives import ObjectiveParams, ObjectiveSet, objective, xp
 
 
 @dataclass(frozen=True)
@@ -26,45 +27,17 @@ class LaneMarginParams(ObjectiveParams):
     margin_m: float = 0.5
 
 
-def _dist_to_polyline_sq(px, py, line):
-    """Squared distance of points ``px, py`` [B, T] to a polyline ``line`` [P, 2] (torch)."""
-    s, e = line[:-1], line[1:]  # [P-1, 2]
-    d = e - s
-    rel_x, rel_y = px[..., None] - s[:, 0], py[..., None] - s[:, 1]  # [B, T, P-1]
-    t = ((rel_x * d[:, 0] + rel_y * d[:, 1]) / (d * d).sum(-1).clamp_min(1e-12)).clamp(0.0, 1.0)
-    qx, qy = rel_x - t * d[:, 0], rel_y - t * d[:, 1]
-    return (qx * qx + qy * qy).amin(-1)
-
-
-@objective("lane_margin", weight=1.0, params=LaneMarginParams)
-def lane_margin(ego, tctx, p: LaneMarginParams):
+@objective("lane_margin", weight=1.0, params=LaneMarginParams, xp=True)
+def lane_margin(ego, ctx, p: LaneMarginParams):
     """Lateral offset from the route centre line beyond ``margin_m`` -> [B] >= 0, in m^2."""
-    line = tctx.route_centerline.to(ego.dtype)
-    d = (_dist_to_polyline_sq(ego[..., 0], ego[..., 1], line) + 1e-12).sqrt()
-    return (d - p.margin_m).clamp_min(0.0).square().mean(-1)
-
-
-@lane_margin.casadi
-def _lane_margin_casadi(ego, cctx, p: LaneMarginParams):
-    """Same formula on the NLP's symbols (route resampled to ``cctx.route_points`` points)."""
-    import casadi as ca
-
-    line = cctx.route_centerline  # [P, 2] MX parameter
-    n_seg = cctx.route_points - 1
-    ones = ca.DM.ones(1, n_seg)
-    sx, sy = line[:-1, 0].T, line[1:, 0].T - line[:-1, 0].T  # [1, P-1]
-    s_y, dy = line[:-1, 1].T, line[1:, 1].T - line[:-1, 1].T
-    rx = ca.mtimes(ego[:, 0], ones) - ca.repmat(sx, cctx.horizon, 1)  # [T, P-1]
-    ry = ca.mtimes(ego[:, 1], ones) - ca.repmat(s_y, cctx.horizon, 1)
-    dxx, dyy = ca.repmat(sy, cctx.horizon, 1), ca.repmat(dy, cctx.horizon, 1)
-    t = ca.fmin(ca.fmax((rx * dxx + ry * dyy) / ca.fmax(dxx * dxx + dyy * dyy, 1e-12), 0.0), 1.0)
-    qx, qy = rx - t * dxx, ry - t * dyy
-    d2 = qx * qx + qy * qy
-    m = d2[:, 0]
-    for k in range(1, n_seg):
-        m = ca.fmin(m, d2[:, k])
-    d = ca.sqrt(m + 1e-12)
-    return ca.sum1(ca.fmax(d - p.margin_m, 0.0) ** 2) / cctx.horizon
+    start = ctx.route_centerline[:-1]  # [P-1, 2] polyline segments
+    seg = ctx.route_centerline[1:] - start
+    rx, ry = ego[..., 0:1] - start[:, 0], ego[..., 1:2] - start[:, 1]  # [B, T, P-1]
+    along = (rx * seg[:, 0] + ry * seg[:, 1]) / xp.clip(xp.sum(seg * seg, -1), 1e-12)
+    t = xp.clip(along, 0.0, 1.0)  # closest point of each segment
+    qx, qy = rx - t * seg[:, 0], ry - t * seg[:, 1]
+    d = xp.sqrt(xp.amin(qx * qx + qy * qy, -1) + 1e-12)  # [B, T]
+    return xp.mean(xp.square(xp.relu(d - p.margin_m)), -1)
 
 
 def main() -> int:
@@ -119,13 +92,17 @@ def main() -> int:
     refined = np.asarray(sol.value(traj))
 
     parts = ob.breakdown(objs, ctx, np.stack([ego_cv, offset, refined]))
+    in_nlp = ob.casadi_breakdown(objs.only("lane_margin"), ctx, offset)["lane_margin"]
     print(f"scene {scene.name}: objectives {list(objs.names)}")
     print(f"  guidance loss   centre / offset: {loss[0].item():.4f} / {loss[1].item():.4f}; "
           f"|grad| on offset {x.grad[1].norm().item():.3f}")
     print(f"  MCTS reward     centre / offset: {reward[0]:.4f} / {reward[1]:.4f}")
     print("  lane_margin     centre / offset / CasADi-refined offset: "
           + " / ".join(f"{v:.4f}" for v in parts["lane_margin"]))
-    ok = parts["lane_margin"][2] < 0.1 * parts["lane_margin"][1] and reward[0] > reward[1]
+    print(f"  lane_margin     offset, torch / its CasADi form: {parts['lane_margin'][1]:.6f} / "
+          f"{in_nlp:.6f}")
+    ok = (parts["lane_margin"][2] < 0.1 * parts["lane_margin"][1] and reward[0] > reward[1]
+          and abs(in_nlp - parts["lane_margin"][1]) <= 1e-4 * parts["lane_margin"][1])
     print("OK" if ok else "UNEXPECTED")
     return 0 if ok else 1
 
