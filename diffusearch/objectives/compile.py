@@ -5,11 +5,13 @@
 * :func:`mcts_reward` -- the fast batched evaluator of the search: ``-sum_k w_k O_k`` ``[B]``
   numpy, under ``torch.no_grad`` and (for large workloads) ``torch.compile``. **This is the
   only place where cost becomes reward.**
-* :func:`casadi_cost` -- the smooth symbolic twin inside the refiner's NLP;
+* :func:`casadi_cost` -- the symbolic cost inside the refiner's NLP (xp terms compiled from the
+  same function, collision and drivable area as smooth hand-written forms);
 * :func:`breakdown` -- unweighted cost per term for logs.
 
 Every term is the same registered function in every torch stage, so guidance and reward cannot
-drift apart; the CasADi twins are covered by the contract suite (tests/contracts).
+drift apart; the CasADi forms are checked against them by the contract suite
+(:mod:`diffusearch.objectives.testing`).
 """
 
 from __future__ import annotations
@@ -240,7 +242,7 @@ def casadi_cost(objs: ObjectiveSet, ego_sym, cctx):
     """Weighted symbolic cost ``sum_k w_k O_k`` (MX scalar) of ``ego_sym`` ``[T, 4]`` (map frame).
 
     Raises :class:`~diffusearch.objectives.registry.BackendMissingError` naming the objective
-    when a term has no CasADi twin.
+    when a term has no CasADi form.
     """
     objs.require(Backend.CASADI, "casadi_cost")
     objs.validate()
@@ -256,7 +258,7 @@ def casadi_cost(objs: ObjectiveSet, ego_sym, cctx):
 
 def casadi_breakdown(objs: ObjectiveSet, ctx: PlanningContext, ego: np.ndarray, **cctx_kw
                      ) -> dict[str, float]:
-    """Numeric value of each term's CasADi twin at ``ego`` ``[T, 4]`` (unweighted; tests, logs)."""
+    """Numeric value of each term's CasADi form at ``ego`` ``[T, 4]`` (unweighted; tests, logs)."""
     import casadi as ca
 
     from diffusearch.objectives.casadi_context import casadi_context
