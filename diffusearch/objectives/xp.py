@@ -29,6 +29,7 @@ import numpy as np
 __all__ = ["Sym", "abs", "sqrt", "exp", "log", "cos", "sin", "tanh", "square", "relu", "clip",
            "minimum", "maximum", "sum", "mean", "amin", "amax", "with_current"]
 
+
 def _is_casadi(a) -> bool:
     return type(a).__module__.startswith("casadi")
 
@@ -331,5 +332,6 @@ def with_current(a, current):
         return Sym(ca.vertcat(first.mx, a.mx), (first.size + a.size,))._take(idx)
     import torch
 
-    first = current.to(a.dtype).expand(a.shape[0], 1, *a.shape[2:])
-    return torch.cat([first, a], 1)
+    if current.dtype != a.dtype:  # .to() costs microseconds even when it returns self
+        current = current.to(a.dtype)
+    return torch.cat([current.expand(a.shape[0], 1, *a.shape[2:]), a], 1)
