@@ -143,7 +143,7 @@ class Planner:
         clock = _Clock()
         self.check_scene(scene)
         # 1. Proposal: guided joint diffusion (or a scripted one); unpredicted agents by CV
-        prediction = complete_prediction(scene, self.propose(scene))
+        prediction = complete_prediction(scene, self.propose(scene, self._proposal_deadline(clock)))
         clock.lap("proposal")
         # 2. Context: agent boxes, ESDF, route and speed limit shared by all objectives
         world = with_constant_velocity_agents(scene, prediction) if self.cv_agents else prediction
@@ -173,12 +173,19 @@ class Planner:
                 "refinement": ref.info, "proposal_source": prediction.source}
         return Plan(initial=prediction.ego, refined=traj, prediction=prediction, info=info)
 
+    def _proposal_deadline(self, clock: "_Clock") -> float | None:
+        """When the model's solver must stop: at the cycle's deadline less the reserve for
+        the refiner's minimum and the brake check (None without a deadline)."""
+        d = self.budget.deadline_s
+        return None if d is None else clock.t0 + d - EMERGENCY_RESERVE_S - MIN_REFINE_S
+
     def _refine_budget(self, elapsed_s: float) -> Budget | None:
         """The refiner's budget after ``elapsed_s`` of the cycle; None: no time is left.
 
-        ``Budget.deadline_s`` bounds the whole ``plan()``: the proposal and the context are not
-        interruptible, so the refiner gets the rest minus :data:`EMERGENCY_RESERVE_S` for the
-        brake check; with less than :data:`MIN_REFINE_S` left the proposal is the plan.
+        ``Budget.deadline_s`` bounds the whole ``plan()``: the model's solver stops at the
+        deadline (anytime, :meth:`_proposal_deadline`), the context is not interruptible, and
+        the refiner gets the rest minus :data:`EMERGENCY_RESERVE_S` for the brake check; with
+        less than :data:`MIN_REFINE_S` left the proposal is the plan.
         """
         b = self.budget
         if b.deadline_s is None:
@@ -227,8 +234,11 @@ class Planner:
                 raise ValueError(f"Scene({scene.name}): ego outside the map: {d:.1f} m from the "
                                  f"drivable area (max_offroad_m={self.max_offroad_m})")
 
-    def propose(self, scene: Scene) -> Prediction:
-        """Stage 1: the joint prediction from the configured proposal source (validated)."""
+    def propose(self, scene: Scene, deadline: float | None = None) -> Prediction:
+        """Stage 1: the joint prediction from the configured proposal source (validated).
+
+        ``deadline`` (``time.perf_counter()`` time) stops the model's solver early; scripted
+        and callable sources ignore it."""
         if callable(self.proposal):
             pred = self.proposal(scene)
         elif self.proposal == "model":
@@ -237,7 +247,7 @@ class Planner:
             pred = self.model.propose(scene, objectives=self.guidance_objectives,
                                       guidance=self.guidance, seed=self.seed,
                                       steps=self.sampling_steps,
-                                      guidance_config=self.guidance_config)
+                                      guidance_config=self.guidance_config, deadline=deadline)
         else:
             pred = _SCRIPTED[self.proposal](scene, HORIZON_STEPS)
         ego = np.asarray(pred.ego)

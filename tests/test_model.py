@@ -53,6 +53,25 @@ def test_sampler_pins_the_current_state():
     assert np.isfinite(pred.ego).all()
 
 
+def test_sampler_deadline_returns_the_latest_clean_estimate():
+    """A deadline already passed: one denoiser call, its x0 (present pinned) is the sample."""
+    calls = []
+    target = torch.linspace(0, 1, 9).reshape(1, 1, 9, 1).expand(1, 2, 9, 4).clone()
+
+    def x0_fn(x, t):
+        calls.append(float(t[0]))
+        return target + 0.1 * x
+
+    current = torch.zeros(1, 2, 4)
+    sched = VPSchedule()
+    cfg = SamplerConfig(steps=5, smooth_degree=0)
+    gen = torch.Generator().manual_seed(0)
+    out = sample(x0_fn, current, sched, cfg, gen, horizon=9, deadline=0.0)
+    assert len(calls) == 1 and torch.all(out[:, :, 0] == 0)
+    full = sample(x0_fn, current, sched, cfg, torch.Generator().manual_seed(0), horizon=9)
+    assert len(calls) == 1 + 5 and not torch.allclose(out, full)
+
+
 def _attention_reference(mod, q_in, kv_in, mask):
     """Multi-head attention with the module's own q / kv / o projections and a bool key mask."""
     b, n, d = q_in.shape

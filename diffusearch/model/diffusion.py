@@ -137,9 +137,11 @@ class DiffusionModel:
 
     # ------------------------------------------------------------------ sampling
     def sample_tensors(self, batch: dict, seed: int = 0, steps: int | None = None,
-                       cost=None, guidance: GuidanceConfig | None = None) -> torch.Tensor:
+                       cost=None, guidance: GuidanceConfig | None = None,
+                       deadline: float | None = None) -> torch.Tensor:
         """Joint samples in the ego frame, ``[B, K, T1, 4]`` (x, y, cos, sin), for a batch dict
-        of :func:`~diffusearch.scene.features.as_torch` tensors; ``cost`` enables guidance."""
+        of :func:`~diffusearch.scene.features.as_torch` tensors; ``cost`` enables guidance;
+        ``deadline`` (``time.perf_counter()`` time) stops the solver early (see ``sample``)."""
         net = self.net
         gen = torch.Generator().manual_seed(int(seed))
         cfg = self.sampler if steps is None else replace(self.sampler, steps=int(steps))
@@ -169,12 +171,14 @@ class DiffusionModel:
                         return x0
                     return guide_x0(x0, denorm, origin, size, cost, gcfg, net.target_std, smooth)
 
-            xn = sample(x0_fn, current, self.schedule, cfg, gen, guide, ft.HORIZON_STEPS + 1)
+            xn = sample(x0_fn, current, self.schedule, cfg, gen, guide, ft.HORIZON_STEPS + 1,
+                        deadline=deadline)
             return net.denormalize_target(xn, batch)
 
     def propose(self, scene: Scene, objectives=None, guidance: bool = True, seed: int = 0,
                 steps: int = 10, context=None,
-                guidance_config: GuidanceConfig | None = None) -> Prediction:
+                guidance_config: GuidanceConfig | None = None,
+                deadline: float | None = None) -> Prediction:
         """Joint proposal for ``scene``: ego plan + up to 10 neighbours, map frame, 80 steps.
 
         Args:
@@ -186,6 +190,8 @@ class DiffusionModel:
             context: a prebuilt ``PlanningContext`` (else built with
                 ``objectives.planning_context`` from a constant-velocity stand-in).
             guidance_config: guidance settings for this call (default: the model's own).
+            deadline: ``time.perf_counter()`` time after which no further solver step starts
+                (the latest clean estimate is returned); None: all ``steps``.
         """
         # 1. features in the ego frame
         st = ft.featurize(scene, with_target=False)
@@ -195,7 +201,8 @@ class DiffusionModel:
         cost = None
         if guidance and gcfg.weight > 0:
             cost = self._cost_fn(scene, st, objectives, context)
-        local = self.sample_tensors(batch, seed=seed, steps=steps, cost=cost, guidance=gcfg)
+        local = self.sample_tensors(batch, seed=seed, steps=steps, cost=cost, guidance=gcfg,
+                                    deadline=deadline)
         # 4. back to the map frame
         return _to_prediction(local, batch["origin"], st, scene)
 

@@ -6,6 +6,8 @@ The loop knows the denoiser only as a function ``(x_t, t) -> x0``, the scheduler
 
 from __future__ import annotations
 
+import time
+
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Callable, Literal
@@ -57,7 +59,7 @@ def smoothing_projection(horizon: int, degree: int) -> torch.Tensor:
 
 def sample(x0_fn: X0Fn, current: torch.Tensor, schedule: VPSchedule, cfg: SamplerConfig,
            generator: torch.Generator | None = None, guide: GuideFn | None = None,
-           horizon: int = 81) -> torch.Tensor:
+           horizon: int = 81, deadline: float | None = None) -> torch.Tensor:
     """Draw joint trajectories.
 
     Args:
@@ -68,6 +70,9 @@ def sample(x0_fn: X0Fn, current: torch.Tensor, schedule: VPSchedule, cfg: Sample
         generator: torch RNG for the initial noise (seeded by the caller).
         guide: optional ``(x0, t) -> x0`` applied to every x0 prediction.
         horizon: T1, steps including the current one.
+        deadline: ``time.perf_counter()`` time after which no further solver step starts
+            (anytime): the latest (guided) x0 prediction is returned instead of the final
+            sample. None (default): all ``cfg.steps`` steps.
     Returns:
         [B, K, T1, 4] final clean sample (step 0 equals ``current``).
     """
@@ -84,6 +89,8 @@ def sample(x0_fn: X0Fn, current: torch.Tensor, schedule: VPSchedule, cfg: Sample
             x0 = proj @ x0  # [T1, T1] @ [B, K, T1, C]
         if guide is not None:
             x0 = guide(x0, t)
+        if deadline is not None and time.perf_counter() >= deadline:
+            return x0  # anytime: the clean estimate of this step (its present is pinned)
         x, state = step(schedule, x, x0, t, s, state, cfg.solver)
         x[:, :, 0] = current  # pin the present (it is observed, not generated)
     return x

@@ -300,6 +300,16 @@ def run(args: argparse.Namespace) -> int:
         return _run(args, benchmark)
 
 
+def _code_version(out: Path, fresh: bool, code_version) -> str:
+    """The commit the run's simulations started from: written to ``<out>/code_version`` by a
+    fresh run, read back by a resumed or report-only one (later resumes may run newer code)."""
+    path = out / "code_version"
+    if (fresh and not (out / "results.jsonl").exists()) or not path.exists():
+        out.mkdir(parents=True, exist_ok=True)
+        path.write_text(code_version() + "\n")
+    return path.read_text().strip()
+
+
 def _run(args: argparse.Namespace, benchmark) -> int:
     started = _dt.datetime.now(_dt.timezone.utc)
     load = os.getloadavg()[0]
@@ -310,6 +320,7 @@ def _run(args: argparse.Namespace, benchmark) -> int:
     total = len(scenes)
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
     out = Path(args.out)
+    version = _code_version(out, not (args.resume or args.report_only), benchmark.code_version)
     planners, modes, rows, stats = benchmark.run_on_scenes(
         scenes, args.planners, args.agents, out, workers=args.workers,
         ray_address=args.ray_address, resume=args.resume or args.report_only,
@@ -326,7 +337,7 @@ def _run(args: argparse.Namespace, benchmark) -> int:
             f"--hard {args.hard}{limit} --workers {args.workers} --out {args.out}`  \n"
             f"Date: {started:%Y-%m-%d %H:%M} UTC (start)  \n"
             f"Machine: {benchmark.machine_line()}; load average {load:.1f} at the start; "
-            f"commit {benchmark.code_version()}  \n"
+            f"commit {version} (at the run's first start)  \n"
             f"{len(scenes)} scenes (" + (f"the first {len(scenes)} of {total}: " if len(scenes) < total
                                         else "") +
             f"{args.per_dataset} val per dataset, seeded hash order, + "
