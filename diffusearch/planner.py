@@ -24,14 +24,19 @@ import time
 from typing import Callable
 
 import numpy as np
+import shapely
 
+from diffusearch import objectives as obj
 from diffusearch.baselines.idm_planner import idm_rollout, reference_path, target_speed
 from diffusearch.baselines.pdm_closed import actuators_from_history
+from diffusearch.model import DiffusionModel
 from diffusearch.model.guidance import GuidanceConfig
+from diffusearch.objectives import ObjectiveSet
 from diffusearch.proposals import (complete_prediction, constant_velocity_prediction,
                                    expert_prediction, with_constant_velocity_agents)
-from diffusearch.refiners.base import Refiner, emergency_brake, get_refiner, refiner_class
+from diffusearch.refiners.base import Refiner, emergency_brake
 from diffusearch.refiners.none import NoneRefiner
+from diffusearch.refiners.registry import get_refiner, refiner_class
 from diffusearch.tracker import track
 from diffusearch.types import HORIZON_STEPS, Budget, Plan, Prediction, Scene, check_scene_type
 
@@ -40,8 +45,6 @@ _SCRIPTED = {"constant_velocity": constant_velocity_prediction, "expert": expert
 
 
 def _objective_set(objs):
-    from diffusearch.objectives import ObjectiveSet
-
     if objs is None:
         return ObjectiveSet.default()
     if isinstance(objs, ObjectiveSet):
@@ -51,6 +54,7 @@ def _objective_set(objs):
 
 EMERGENCY_RESERVE_S = 0.005  # [s] of a deadline kept for the emergency-brake check
 MIN_REFINE_S = 0.002  # [s] less than this left of a deadline: no refinement
+PROPOSAL_SHARE = 0.6  # of a deadline, after which the diffusion solver stops (anytime)
 
 
 class Planner:
@@ -118,7 +122,7 @@ class Planner:
     @classmethod
     def from_pretrained(cls, path=None, **kw) -> "Planner":
         """Planner with the shipped (or ``path``) diffusion checkpoint; ``kw`` as ``__init__``."""
-        return cls(proposal="model", model=_diffusion_model_class().from_pretrained(path), **kw)
+        return cls(proposal="model", model=DiffusionModel.from_pretrained(path), **kw)
 
     @staticmethod
     def _make_refiner(refiner, cfg: dict, seed: int) -> Refiner:
@@ -132,14 +136,10 @@ class Planner:
     # ------------------------------------------------------------------ the planning cycle
     def plan(self, scene: Scene) -> Plan:
         """One planning cycle (see the module docstring for errors on bad input)."""
-        from diffusearch import objectives as obj
-
         with obj.torch_threads(self.num_threads):
             return self._plan(scene)
 
     def _plan(self, scene: Scene) -> Plan:
-        from diffusearch import objectives as obj
-
         clock = _Clock()
         self.check_scene(scene)
         # 1. Proposal: guided joint diffusion (or a scripted one); unpredicted agents by CV
@@ -174,10 +174,11 @@ class Planner:
         return Plan(initial=prediction.ego, refined=traj, prediction=prediction, info=info)
 
     def _proposal_deadline(self, clock: "_Clock") -> float | None:
-        """When the model's solver must stop: at the cycle's deadline less the reserve for
-        the refiner's minimum and the brake check (None without a deadline)."""
+        """When the model's solver must stop: after :data:`PROPOSAL_SHARE` of the cycle's
+        deadline, so the context, the refiner and the brake check get the rest (None without
+        a deadline)."""
         d = self.budget.deadline_s
-        return None if d is None else clock.t0 + d - EMERGENCY_RESERVE_S - MIN_REFINE_S
+        return None if d is None else clock.t0 + PROPOSAL_SHARE * d
 
     def _refine_budget(self, elapsed_s: float) -> Budget | None:
         """The refiner's budget after ``elapsed_s`` of the cycle; None: no time is left.
@@ -202,8 +203,6 @@ class Planner:
         state by the LQR tracker (as PDM-Closed scores its proposals), so it starts where the
         ego is instead of jumping onto the centre line.
         """
-        from diffusearch import objectives as obj
-
         steps = prediction.ego.shape[0]
         path = reference_path(scene, cache=self._paths)
         v = target_speed(scene, path, float(path.project(scene.ego_state[:2])[0]))
@@ -218,8 +217,6 @@ class Planner:
 
     def check_scene(self, scene: Scene) -> None:
         """Raise ValueError for a malformed scene, a non-finite ego state or an off-map ego."""
-        import shapely
-
         check_scene_type(scene, "Planner.plan")
         scene.validate()
         xy = np.asarray(scene.ego_state[:2], np.float64)
@@ -243,7 +240,7 @@ class Planner:
             pred = self.proposal(scene)
         elif self.proposal == "model":
             if self.model is None:
-                self.model = _diffusion_model_class().from_pretrained()
+                self.model = DiffusionModel.from_pretrained()
             pred = self.model.propose(scene, objectives=self.guidance_objectives,
                                       guidance=self.guidance, seed=self.seed,
                                       steps=self.sampling_steps,
@@ -270,12 +267,3 @@ class _Clock:
 
     def total(self) -> float:
         return time.perf_counter() - self.t0
-
-
-def _diffusion_model_class():
-    try:
-        from diffusearch.model import DiffusionModel
-    except ImportError as e:
-        raise RuntimeError("Planner(proposal='model') needs diffusearch.model.DiffusionModel "
-                           f"(not importable: {e}); use proposal='constant_velocity'") from e
-    return DiffusionModel
