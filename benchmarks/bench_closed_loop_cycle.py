@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from diffusearch import map_index
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
 from _machine import cpu_and_memory  # noqa: E402
@@ -119,7 +121,7 @@ def _reference_esdf(area, centre, size_m: float, res: float) -> np.ndarray:
 
 
 def esdf_rows(n_syn: int, n_real: int, size_m: float = 120.0, res: float = 0.25) -> list[dict]:
-    """ESDF build times: reference vs ``geometry.esdf_grid`` vs ``Map.esdf`` after one snap step
+    """ESDF build times: reference vs ``geometry.esdf_grid`` vs ``map_index.esdf`` after one snap step
     (a fresh map each; the values must agree)."""
     import dataclasses
 
@@ -127,16 +129,16 @@ def esdf_rows(n_syn: int, n_real: int, size_m: float = 120.0, res: float = 0.25)
 
     rows = []
     for kind, s in _scenes(n_syn, n_real, 1.0):
-        m = dataclasses.replace(s.map, _cache={})
+        m = dataclasses.replace(s.map)
         c = np.round(s.ego_state[:2] / (size_m / 4)) * (size_m / 4)
         t0 = time.perf_counter()
         ref = _reference_esdf(m.drivable_area, c, size_m, res)
         t1 = time.perf_counter()
         new = esdf_grid(m.drivable_area, c, size_m, res)
         t2 = time.perf_counter()
-        m.esdf(c, size_m, res)
+        map_index.esdf(m, c, size_m, res)
         t3 = time.perf_counter()
-        m.esdf(c + np.array([size_m / 4, 0.0]), size_m, res)
+        map_index.esdf(m, c + np.array([size_m / 4, 0.0]), size_m, res)
         t4 = time.perf_counter()
         rows.append(dict(scene=s.name, data=kind, ref_ms=1e3 * (t1 - t0), new_ms=1e3 * (t2 - t1),
                          map_ms=1e3 * (t3 - t2), step_ms=1e3 * (t4 - t3),

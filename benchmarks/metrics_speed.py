@@ -17,7 +17,8 @@ import time
 
 import numpy as np
 
-from diffusearch.metrics import evaluate, score_candidates
+from diffusearch.metrics import evaluate
+from diffusearch.scoring import score_candidates
 from diffusearch.metrics.map_predicates import lane_index
 from diffusearch.synthetic import suite
 from diffusearch.types import Rollout

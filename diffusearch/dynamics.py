@@ -12,7 +12,9 @@ Actions are ``[..., 2]``: (acceleration [m/s^2], steering angle [rad]).
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
+import torch
 
 from diffusearch.types import DT_S, VehicleParams
 
@@ -21,12 +23,8 @@ def _lib(x):
     """Math namespace (cos, sin, tan, clip, relu-like max) for numpy, torch or CasADi values."""
     mod = type(x).__module__
     if mod.startswith("torch"):
-        import torch
-
         return torch.cos, torch.sin, torch.tan, lambda v: torch.clamp(v, min=0.0)
     if mod.startswith("casadi"):
-        import casadi as ca
-
         return ca.cos, ca.sin, ca.tan, lambda v: ca.fmax(v, 0.0)
     return np.cos, np.sin, np.tan, lambda v: np.maximum(v, 0.0)
 
@@ -64,8 +62,6 @@ def rollout(state0, actions, vehicle: VehicleParams = VehicleParams(), dt_s: flo
     """
     is_torch = hasattr(actions, "clone")
     if is_torch:
-        import torch
-
         a = torch.clamp(actions[..., 0], -vehicle.max_decel_mps2, vehicle.max_accel_mps2)
         d = torch.clamp(actions[..., 1], -vehicle.max_steer_rad, vehicle.max_steer_rad)
     else:

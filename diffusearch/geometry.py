@@ -3,12 +3,17 @@ python-fcl adapters for exact checks, and the ESDF of a drivable area.
 
 Boxes are ``[..., 5]`` arrays (x, y, heading, length, width) of the box centre.
 Corner order is FL, RL, RR, FR (as nuPlan). This module is the only one that imports
-python-fcl; shapely is imported lazily.
+python-fcl.
 """
 
 from __future__ import annotations
 
+import fcl
 import numpy as np
+import shapely
+import torch
+
+from diffusearch.types import EsdfGrid
 
 _CORNER_SIGNS = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])  # FL RL RR FR
 
@@ -26,8 +31,6 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
 
 def box_corners_torch(boxes):
     """torch twin of :func:`box_corners` (differentiable)."""
-    import torch
-
     signs = torch.tensor(_CORNER_SIGNS.tolist(), dtype=boxes.dtype, device=boxes.device)
     c, s = torch.cos(boxes[..., 2:3]), torch.sin(boxes[..., 2:3])
     lx = signs[:, 0] * boxes[..., 3:4]
@@ -74,8 +77,6 @@ def box_signed_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def box_signed_distance_torch(a, b):
     """torch twin of :func:`box_signed_distance` (differentiable almost everywhere)."""
-    import torch
-
     a, b = torch.broadcast_tensors(a, b)
     ca, cb = box_corners_torch(a), box_corners_torch(b)
     axes = torch.cat([ca[..., 1:3, :] - ca[..., 0:2, :], cb[..., 1:3, :] - cb[..., 0:2, :]], -2)
@@ -98,8 +99,6 @@ def box_signed_distance_torch(a, b):
 
 # ----------------------------------------------------------------------------- python-fcl
 def _fcl_object(box: np.ndarray):
-    import fcl
-
     x, y, h, length, width = (float(v) for v in box)
     rot = np.array([[np.cos(h), -np.sin(h), 0.0], [np.sin(h), np.cos(h), 0.0], [0.0, 0.0, 1.0]])
     return fcl.CollisionObject(fcl.Box(length, width, 1.0), fcl.Transform(rot, np.array([x, y, 0.0])))
@@ -107,8 +106,6 @@ def _fcl_object(box: np.ndarray):
 
 def fcl_distance(a: np.ndarray, b: np.ndarray) -> float:
     """Exact distance between two boxes ``[5]`` with python-fcl (<= 0 when they overlap)."""
-    import fcl
-
     oa, ob = _fcl_object(a), _fcl_object(b)
     if fcl_collide(a, b):
         return 0.0
@@ -118,8 +115,6 @@ def fcl_distance(a: np.ndarray, b: np.ndarray) -> float:
 
 def fcl_collide(a: np.ndarray, b: np.ndarray) -> bool:
     """Exact overlap test of two boxes ``[5]`` with python-fcl."""
-    import fcl
-
     req, res = fcl.CollisionRequest(), fcl.CollisionResult()
     return bool(fcl.collide(_fcl_object(a), _fcl_object(b), req, res))
 
@@ -134,8 +129,6 @@ def fcl_first_collision(ego: np.ndarray, agents: np.ndarray, valid: np.ndarray |
     Returns:
         The first colliding step index, or -1 if there is none.
     """
-    import fcl
-
     ego = np.asarray(ego, np.float64)
     agents = np.asarray(agents, np.float64)
     n, t = agents.shape[:2]
@@ -161,8 +154,6 @@ def esdf_grid(drivable_area, center_xy: np.ndarray, size_m: float, resolution_m:
 
     Returns an :class:`~diffusearch.types.EsdfGrid` of ``ceil(size/res) + 1`` points a side.
     """
-    from diffusearch.types import EsdfGrid
-
     n = int(np.ceil(size_m / resolution_m)) + 1
     origin = np.asarray(center_xy, np.float64) - 0.5 * (n - 1) * resolution_m
     values = signed_distance_grid(drivable_area, origin, (n, n), resolution_m)
@@ -174,8 +165,6 @@ _ESDF_BLOCK = 16  # grid points per block side in signed_distance_grid
 
 def _boundary_segments(area) -> np.ndarray:
     """Segments ``[S, 2, 2]`` of the boundary of a shapely area (every ring, every part)."""
-    import shapely
-
     parts = shapely.get_parts(area.boundary)
     xy, idx = shapely.get_coordinates(parts, return_index=True)
     same = idx[1:] == idx[:-1]  # consecutive vertices of the same line
@@ -206,8 +195,6 @@ def signed_distance_grid(drivable_area, origin_xy: np.ndarray, shape: tuple[int,
     centre (triangle inequality), so segments whose bounding box misses that square are
     skipped. ~10-50x faster than one shapely distance per point on a long boundary.
     """
-    import shapely
-
     h, w = int(shape[0]), int(shape[1])
     o = np.asarray(origin_xy, np.float64)
     res = float(resolution_m)

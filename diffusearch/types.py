@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
+import shapely
 
 DT_S: float = 0.1  # the package's time base: 10 Hz
 HISTORY_STEPS: int = 20  # 2 s of history before the current step
@@ -261,8 +262,6 @@ class Lane:
 
     def polygon(self):
         """shapely Polygon of the lane area (left boundary then reversed right)."""
-        import shapely
-
         ring = np.concatenate([self.left, self.right[::-1]], axis=0)
         poly = shapely.Polygon(ring)
         return poly if poly.is_valid else shapely.make_valid(poly).buffer(0)
@@ -307,84 +306,13 @@ class Map:
     """Lane graph and drivable area.
 
     ``drivable_area`` is one shapely geometry (the union of all lane polygons unless the
-    source provides more). ESDF grids are computed on demand by :meth:`esdf` and cached.
+    source provides more). Derived data (ESDF grids, lane polygons and queries) lives in
+    :mod:`diffusearch.map_index`.
     """
 
     lanes: dict[int, Lane]
     drivable_area: Any  # shapely (Multi)Polygon
     name: str = ""
-    _cache: dict = field(default_factory=dict, compare=False, repr=False)
-
-    def esdf(self, center_xy: np.ndarray, size_m: float = 120.0,
-             resolution_m: float = 0.25) -> EsdfGrid:
-        """Signed-distance grid of ``drivable_area`` on a square of side ``size_m`` around
-        ``center_xy`` (cached per snapped centre, size and resolution)."""
-        from diffusearch.geometry import esdf_grid
-
-        c = np.round(np.asarray(center_xy, dtype=np.float64) / (size_m / 4)) * (size_m / 4)
-        key = ("esdf", float(c[0]), float(c[1]), float(size_m), float(resolution_m))
-        if key not in self._cache:
-            grid = self._esdf_from_tiles(c, float(size_m), float(resolution_m))
-            self._cache[key] = (grid if grid is not None
-                                else esdf_grid(self.drivable_area, c, size_m, resolution_m))
-        return self._cache[key]
-
-    def _esdf_from_tiles(self, c: np.ndarray, size_m: float, resolution_m: float):
-        """The snapped grid around ``c`` assembled from 4 x 4 cached tiles of side ``size/4``
-        (a moving ego's next grid shares 12 of them), or None when ``size/4`` is not a whole
-        number of cells. Tiles are exact grids of their own (``geometry.signed_distance_grid``)
-        sharing border rows, so the result equals ``esdf_grid`` at ``c``."""
-        from diffusearch.geometry import signed_distance_grid
-
-        step = size_m / 4
-        m = int(round(step / resolution_m))
-        if m < 1 or abs(m * resolution_m - step) > 1e-9 * step or \
-                int(np.ceil(size_m / resolution_m)) != 4 * m:
-            return None
-        n = 4 * m + 1
-        t0 = np.round(c / step).astype(np.int64) - 2  # tile index of the grid's origin (x, y)
-        values = np.empty((n, n), np.float32)
-        for a in range(4):  # rows (y)
-            for b in range(4):  # columns (x)
-                ix, iy = int(t0[0]) + b, int(t0[1]) + a
-                key = ("esdf_tile", ix, iy, step, resolution_m)
-                if key not in self._cache:
-                    self._cache[key] = signed_distance_grid(
-                        self.drivable_area, np.array([ix * step, iy * step]), (m + 1, m + 1),
-                        resolution_m)
-                values[a * m:(a + 1) * m + 1, b * m:(b + 1) * m + 1] = self._cache[key]
-        origin = c - 0.5 * (n - 1) * resolution_m
-        return EsdfGrid(origin_xy=origin, resolution_m=resolution_m, values=values)
-
-    def lane_polygons(self) -> dict[int, Any]:
-        """Cached {lane id: shapely Polygon}."""
-        if "polys" not in self._cache:
-            self._cache["polys"] = {i: ln.polygon() for i, ln in self.lanes.items()}
-        return self._cache["polys"]
-
-    def lane_tree(self):
-        """Cached (shapely STRtree of the lane polygons, lane id of each tree item)."""
-        import shapely
-
-        if "tree" not in self._cache:
-            ids = list(self.lane_polygons())
-            self._cache["tree"] = (shapely.STRtree([self.lane_polygons()[i] for i in ids]), ids)
-        return self._cache["tree"]
-
-    def lanes_at(self, xy: np.ndarray) -> list[int]:
-        """Ids of the lanes whose polygon contains the point ``xy`` [2]."""
-        import shapely
-
-        tree, ids = self.lane_tree()
-        hits = tree.query(shapely.Point(float(xy[0]), float(xy[1])), predicate="intersects")
-        return [ids[int(k)] for k in hits]
-
-    def nearest_lane(self, xy: np.ndarray) -> int:
-        """Id of the lane whose polygon is nearest to the point ``xy`` [2]."""
-        import shapely
-
-        tree, ids = self.lane_tree()
-        return ids[int(tree.query_nearest(shapely.Point(float(xy[0]), float(xy[1])))[0])]
 
     def validate(self) -> None:
         for i, ln in self.lanes.items():

@@ -7,7 +7,9 @@ import matplotlib
 matplotlib.use("Agg")
 
 import numpy as np  # noqa: E402
+import shapely  # noqa: E402
 
+from diffusearch import map_index  # noqa: E402
 from diffusearch.geometry import box_corners  # noqa: E402
 from diffusearch.types import AgentType, Scene  # noqa: E402
 
@@ -42,8 +44,6 @@ def plot_scene(ax, scene: Scene, t: int | None = None,
     Returns:
         The Axes.
     """
-    import shapely
-
     if frame not in ("map", "ego"):
         raise ValueError(f"plot_scene: frame must be 'map' or 'ego', got {frame!r}")
     t = scene.current if t is None else int(t)
@@ -78,7 +78,7 @@ def plot_scene(ax, scene: Scene, t: int | None = None,
         ax.plot([ctr[0], front[0]], [ctr[1], front[1]], color="white", lw=0.8, zorder=zorder + 0.1)
 
     fill_geom(scene.map.drivable_area, color="#e6e6e6", zorder=0)
-    polys = scene.map.lane_polygons()
+    polys = map_index.lane_polygons(scene.map)
     for lid in scene.route:  # the ego's route, lightly shaded
         fill_geom(polys[lid], color="#d9e4f7", zorder=0.5)
     for lane in scene.map.lanes.values():

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import shapely
 
+from diffusearch import map_index
 from diffusearch.synthetic.maps import curve_road, intersection, on_ramp, straight_road
 
 MAPS = {"straight": lambda: straight_road(3), "curve": lambda: curve_road(2, 60.0, 1.4),
@@ -22,7 +23,7 @@ def _exact(area, xy):
 @pytest.mark.parametrize("res", [0.5, 0.25])
 def test_lookup_error_within_resolution_bound(name, res, rng):
     m = MAPS[name]().map
-    grid = m.esdf(np.array(CENTERS[name]), size_m=40.0, resolution_m=res)
+    grid = map_index.esdf(m, np.array(CENTERS[name]), size_m=40.0, resolution_m=res)
     x0, x1, y0, y1 = grid.extent
     xy = np.c_[rng.uniform(x0, x1, 4000), rng.uniform(y0, y1, 4000)]
     err = np.abs(grid.lookup(xy) - _exact(m.drivable_area, xy))
@@ -38,8 +39,9 @@ def test_lookup_error_within_resolution_bound(name, res, rng):
 
 def test_grid_nodes_are_exact_and_grid_is_cached():
     m = straight_road(2).map
-    g = m.esdf(np.array([50.0, 2.0]), size_m=20.0, resolution_m=0.5)
-    assert m.esdf(np.array([50.1, 2.1]), size_m=20.0, resolution_m=0.5) is g  # snapped + cached
+    g = map_index.esdf(m, np.array([50.0, 2.0]), size_m=20.0, resolution_m=0.5)
+    again = map_index.esdf(m, np.array([50.1, 2.1]), size_m=20.0, resolution_m=0.5)
+    assert again is g  # snapped + cached
     h, w = g.values.shape
     jj, ii = np.meshgrid(np.arange(w), np.arange(h))
     nodes = np.c_[g.origin_xy[0] + jj.ravel() * g.resolution_m, g.origin_xy[1] + ii.ravel() * g.resolution_m]
@@ -50,14 +52,14 @@ def test_grid_nodes_are_exact_and_grid_is_cached():
 
 @pytest.mark.parametrize("size,res", [(40.0, 0.5), (30.0, 0.4)])  # tiled / direct (7.5/0.4)
 def test_grid_is_exact_after_the_ego_moves(size, res):
-    """Map.esdf reuses cached tiles for a shifted centre; every node stays the exact distance."""
+    """map_index.esdf reuses cached tiles for a shifted centre; every node stays exact."""
     m = curve_road(2, 60.0, 1.4).map
     for cx in (150.0, 150.0 + size / 4, 150.0 + size / 2):  # snapped centres one step apart
-        g = m.esdf(np.array([cx, 25.0]), size_m=size, resolution_m=res)
+        g = map_index.esdf(m, np.array([cx, 25.0]), size_m=size, resolution_m=res)
         h, w = g.values.shape
         assert h == w == int(np.ceil(size / res)) + 1
         jj, ii = np.meshgrid(np.arange(w), np.arange(h))
         nodes = np.c_[g.origin_xy[0] + jj.ravel() * res, g.origin_xy[1] + ii.ravel() * res]
         np.testing.assert_allclose(g.values.ravel(), _exact(m.drivable_area, nodes), atol=1e-5)
-    tiles = [k for k in m._cache if k[0] == "esdf_tile"]
+    tiles = [k for k in map_index.derived(m) if k[0] == "esdf_tile"]
     assert len(tiles) == (4 * 6 if size / 4 / res == round(size / 4 / res) else 0)

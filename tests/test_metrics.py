@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import shapely
 
+from diffusearch import map_index
 from diffusearch.metrics import (METRIC_NAMES, aggregate, evaluate, in_lane, lane_index, route_objs,
                                  run_metrics, scenario_score, to_markdown)
 from diffusearch.metrics import map_predicates as mp
@@ -41,7 +42,7 @@ def straight_road() -> Map:
         _lane(3, 0, 150, 2 * W, forward=False, predecessors=(13,)),
     ]
     m = Map(lanes={ln.id: ln for ln in lanes}, drivable_area=None, name="straight")
-    da = shapely.union_all(list(m.lane_polygons().values()))
+    da = shapely.union_all(list(map_index.lane_polygons(m).values()))
     return Map(lanes=m.lanes, drivable_area=da, name="straight")
 
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import shapely
 
+from diffusearch import map_index
 from diffusearch.metrics import evaluate, run_metrics
 from diffusearch.metrics import map_predicates as mp
 from diffusearch.types import Lane, Map
@@ -26,7 +27,8 @@ def crossing(connector: bool = True, before_limit: float | None = 10.0) -> Map:
              _lane(2, 0, 40, 5.0, successors=(3,), predecessors=(1,), in_intersection=connector),
              _lane(3, 40, 120, 20.0, predecessors=(2,))]
     m = Map(lanes={ln.id: ln for ln in lanes}, drivable_area=None)
-    return Map(lanes=m.lanes, drivable_area=shapely.union_all(list(m.lane_polygons().values())))
+    polys = map_index.lane_polygons(m).values()
+    return Map(lanes=m.lanes, drivable_area=shapely.union_all(list(polys)))
 
 
 def test_connector_speed_limit_is_the_max_of_its_neighbours():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from diffusearch.metrics import VARIANTS, score_candidates
+from diffusearch.scoring import VARIANTS, score_candidates
 from diffusearch.types import AgentType, Scene, Tracks
 from test_metrics import LIMIT, ego_line, straight_road, tracks
 

@@ -239,7 +239,6 @@ def _solution_states(res: SolveResult):
 
 def test_shared_recording_diffusion_mcts(data_dir, tmp_path):
     """The hybrid planner (diffusion proposal + MCTS) for 1.6 s of a highD window."""
-    pytest.importorskip("torch")
     src = Path(data_dir) / "highD" / "DEU_LocationALower30-1_300_T-75.cr.xml.gz"
     res = solve(src, planner="diffusion_mcts", out=tmp_path / "o", render=False)
     assert res.problems[0].goal_reached and res.valid, res.summary

@@ -6,6 +6,7 @@ import functools
 import numpy as np
 import pytest
 
+from diffusearch import map_index
 from diffusearch.geometry import fcl_first_collision
 from diffusearch.synthetic import (CV_COLLIDES, CV_SAFE, DENSITIES, NUM_STEPS, SCENARIO_KINDS,
                                    checks, make_scenario, suite)
@@ -149,7 +150,7 @@ def test_maps_are_consistent():
     for lay in (straight_road(3), curve_road(2, 100.0, -1.2), on_ramp(), intersection()):
         m = lay.map
         m.validate()
-        union = shapely.union_all(list(m.lane_polygons().values()))
+        union = shapely.union_all(list(map_index.lane_polygons(m).values()))
         assert abs(union.area - m.drivable_area.area) < 1e-6 * union.area
         for ln in m.lanes.values():
             assert ln.speed_limit_mps and ln.speed_limit_mps > 0

@@ -63,10 +63,10 @@ def test_map_validate_names_the_lane():
     lanes = dict(m.lanes)
     lanes[lid] = dataclasses.replace(lanes[lid], successors=(777777,))
     with pytest.raises(ValueError, match=f"lane {lid}: links to unknown lane 777777"):
-        dataclasses.replace(m, lanes=lanes, _cache={}).validate()
+        dataclasses.replace(m, lanes=lanes).validate()
     lanes[lid] = dataclasses.replace(m.lanes[lid], centerline=np.zeros((1, 2)))
     with pytest.raises(ValueError, match=rf"lane {lid}\.centerline"):
-        dataclasses.replace(m, lanes=lanes, _cache={}).validate()
+        dataclasses.replace(m, lanes=lanes).validate()
 
 
 def test_vehicle_params_validate():

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from diffusearch import map_index
+from diffusearch.idm import idm_accel
 from diffusearch.types import DT_S, HORIZON_STEPS, Plan, Scene
 
 PATH_STEP_M = 0.5
@@ -67,7 +69,7 @@ def _lane_chain(scene: Scene, max_len_m: float = 400.0) -> list[int]:
     """Route lanes from the ego's lane on; else the lane under the ego + straightest successors."""
     lanes = scene.map.lanes
     x, y, h = scene.ego_state[:3]
-    here = scene.map.lanes_at(np.array([x, y]))
+    here = map_index.lanes_at(scene.map, np.array([x, y]))
     route = [lid for lid in scene.route if lid in lanes]
     if route:
         start = next((k for k, lid in enumerate(route) if lid in here), None)
@@ -214,8 +216,6 @@ def idm_rollout(scene: Scene, path: RefPath, v_target: np.ndarray, offset_m: np.
     Returns:
         [K, steps, 4] centre states at steps 1..steps.
     """
-    from diffusearch.idm import idm_accel
-
     v_target = np.asarray(v_target, float)
     offset_m = np.broadcast_to(np.asarray(offset_m, float), v_target.shape)
     veh, ego = scene.vehicle, scene.ego_state

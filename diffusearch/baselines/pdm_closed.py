@@ -6,7 +6,7 @@
 3. Forward simulation: the first ``score_steps`` (4 s) of every proposal tracked at once by
    the LQR tracker + bicycle (:func:`diffusearch.tracker.track`).
 4. Forecast: constant-velocity agents (the present box moved at its velocity).
-5. Scoring: :func:`diffusearch.metrics.pdm_scorer.score_candidates` (variant "pdm").
+5. Scoring: :func:`diffusearch.scoring.score_candidates` (variant "pdm").
 6. The best proposal is returned over the full 8 s; if every proposal scores 0 (an at-fault
    collision or leaving the road is predicted for all), an emergency brake along the path.
 """
@@ -16,6 +16,8 @@ from __future__ import annotations
 import numpy as np
 
 from diffusearch.baselines.idm_planner import idm_rollout, reference_path, target_speed
+from diffusearch.scoring import score_candidates
+from diffusearch.tracker import track
 from diffusearch.types import HORIZON_STEPS, Plan, Scene
 
 
@@ -67,9 +69,6 @@ class PDMClosedPlanner:
         self._paths: dict = {}
 
     def plan(self, scene: Scene) -> Plan:
-        from diffusearch.metrics.pdm_scorer import score_candidates
-        from diffusearch.tracker import track
-
         # 1. reference path and desired speed
         path = reference_path(scene, cache=self._paths)
         s_e, _ = path.project(scene.ego_state[:2])

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from diffusearch.data.commonroad import read_bytes
 from diffusearch.types import DT_S
 
 VEHICLE_MODELS = ("KS", "PM")
@@ -30,6 +31,7 @@ COST_FUNCTIONS = ("JB1", "SA1", "WX1", "SM1", "SM2", "SM3", "MW1", "TR1", "TR2")
 
 def vehicle_parameters(vehicle_type: str):
     """commonroad vehicle parameters (``vehiclemodels``) of a CommonRoad vehicle type."""
+    # lazy: drivability checker, only for CommonRoad checks
     from commonroad_dc.feasibility.vehicle_dynamics import VehicleParameterMapping
 
     return VehicleParameterMapping[vehicle_type].value
@@ -57,6 +59,7 @@ def solution_states(samples: np.ndarray, steps: np.ndarray, vehicle_model: str,
                     initial) -> list:
     """commonroad-io states of the solution trajectory; the first one is the planning problem's
     initial state as given (the checker compares them with a 0.1 tolerance)."""
+    # lazy: commonroad-io takes ~0.7 s to import; only CommonRoad I/O needs it
     from commonroad.scenario.state import KSState, PMState
 
     out = []
@@ -147,12 +150,12 @@ def _run_check(fn, *args) -> tuple[bool, str]:
 
 def check_solution(scenario_file: Path, solution_file: Path) -> CheckReport:
     """Run commonroad-drivability-checker's solution checker on the written files."""
+    # lazy: commonroad-io takes ~0.7 s to import; only CommonRoad I/O needs it
     from commonroad.common.file_reader import CommonRoadFileReader
     from commonroad.common.solution import CommonRoadSolutionReader
     from commonroad.common.util import FileFormat
+    # lazy: drivability checker, only for CommonRoad checks
     from commonroad_dc.feasibility import solution_checker as sc
-
-    from diffusearch.data.commonroad import read_bytes
 
     scenario, pps = CommonRoadFileReader(io.BytesIO(read_bytes(Path(scenario_file))),
                                          file_format=FileFormat.XML).open()

@@ -51,6 +51,7 @@ from diffusearch.sim.simulator import (
     _seed_all,
     observe,
 )
+from diffusearch.tracker import track
 from diffusearch.types import DT_S, AgentType, Lane, Map, Rollout, Scene, Tracks
 
 GOAL_SPEED_MARGIN = 0.95  # planners aim at this fraction of the goal's largest velocity
@@ -201,7 +202,9 @@ class KSPlant:
     velocity, yaw)."""
 
     def __init__(self, vehicle_type: str, state: np.ndarray, steer0: float, rear_offset_m: float):
+        # lazy: commonroad-io takes ~0.7 s to import; only CommonRoad I/O needs it
         from commonroad.common.solution import VehicleType
+        # lazy: drivability checker, only for CommonRoad checks
         from commonroad_dc.feasibility.vehicle_dynamics import VehicleDynamics
 
         self.dyn = VehicleDynamics.KS(VehicleType[vehicle_type])
@@ -250,8 +253,6 @@ def run(scene: Scene, prob: Problem, planner, planner_name: str, vehicle_type: s
 
 
 def _run(scene, prob, planner, planner_name, vehicle_type, seed, horizon) -> LoopResult:
-    from diffusearch.tracker import track
-
     scene.validate()
     steps = prob.steps
     c, veh = scene.current, scene.vehicle

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import shapely
 
+from diffusearch import map_index
 from diffusearch.commonroad_io.reader import ScenarioInput, SolveInputError, goal_geometries
 from diffusearch.data.route import extend_ahead
 from diffusearch.dynamics import wrap_angle
@@ -90,6 +91,7 @@ class Problem:
     def reached(self, k: int, state: np.ndarray) -> bool:
         """commonroad-io's goal test of the centre ``state`` [4] at file time step ``k``
         (the orientation as written in the solution: unwrapped from the initial one)."""
+        # lazy: commonroad-io takes ~0.7 s to import; only CommonRoad I/O needs it
         from commonroad.scenario.state import KSState
 
         st = KSState(time_step=int(k), position=np.asarray(state[:2], float),
@@ -162,8 +164,9 @@ def _time_limit(cr: ScenarioInput, pp, t0: float, dt: float, cap_s: float) -> tu
 def _start_lanes(road: Map, xy: np.ndarray, heading: float) -> list[int]:
     """Lanelets under the ego whose direction is within 90 deg of its heading (else the
     nearest lanelet)."""
-    here = [i for i in road.lanes_at(xy) if road.lanes[i].heading_error(xy, heading) < np.pi / 2]
-    return here or [road.nearest_lane(xy)]
+    here = [i for i in map_index.lanes_at(road, xy)
+            if road.lanes[i].heading_error(xy, heading) < np.pi / 2]
+    return here or [map_index.nearest_lane(road, xy)]
 
 
 def _goal_lanes(road: Map, goal, geoms) -> list[int]:
@@ -173,7 +176,7 @@ def _goal_lanes(road: Map, goal, geoms) -> list[int]:
     out = {int(i) for ids in listed.values() for i in ids if int(i) in road.lanes}
     if out:
         return sorted(out)
-    tree, ids = road.lane_tree()
+    tree, ids = map_index.lane_tree(road)
     for g in geoms:
         if g is None:
             continue

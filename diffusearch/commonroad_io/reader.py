@@ -141,6 +141,7 @@ def read_scenario(path: str | Path) -> ScenarioInput:
         SolveInputError: unreadable, not CommonRoad XML, an unsupported version, no planning
             problem, a goal or an initial state off the map, a shape it cannot use.
     """
+    # lazy: commonroad-io takes ~0.7 s to import; only CommonRoad I/O needs it
     from commonroad.common.file_reader import CommonRoadFileReader
     from commonroad.common.util import FileFormat
 

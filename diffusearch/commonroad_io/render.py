@@ -6,9 +6,11 @@ import io
 from pathlib import Path
 
 import numpy as np
+import shapely
 
 from diffusearch.commonroad_io.problem import Problem
 from diffusearch.geometry import box_corners
+from diffusearch.sim.simulator import rollout_scene
 from diffusearch.types import Rollout
 
 GOAL_FACE, GOAL_EDGE = "#ffbf00", "#b8860b"
@@ -25,14 +27,12 @@ def draw_frame(rollout: Rollout, prob: Problem, t: int, radius_m: float = 40.0, 
             the ego of radius ``radius_m``.
         ghosts_every_s: also draw the ego's box every so many seconds of the drive so far.
     """
-    import matplotlib
+    import matplotlib  # lazy: matplotlib and PIL load only when a frame is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import shapely
     from PIL import Image
 
-    from diffusearch.sim.simulator import rollout_scene
     from diffusearch.viz import plot_scene
 
     scene = rollout_scene(rollout, t)

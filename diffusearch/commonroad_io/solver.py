@@ -45,8 +45,10 @@ from diffusearch.commonroad_io.problem import (
     why_not_reached,
 )
 from diffusearch.commonroad_io.reader import ScenarioInput, SolveInputError, read_scenario
+from diffusearch.commonroad_io.render import render_drive
 from diffusearch.metrics import BREAKDOWN, evaluate
-from diffusearch.types import DT_S, Tracks, VehicleParams
+from diffusearch.sim.planners import PlannerUnavailable, make_planner
+from diffusearch.types import DT_S, HISTORY_STEPS, Tracks, VehicleParams
 
 DEFAULT_PLANNER = "pdm_closed"
 GIF_MAX_FRAMES = 60
@@ -175,8 +177,6 @@ def solve(path: str | Path, planner: str = DEFAULT_PLANNER, out: str | Path | No
         SolveInputError: bad input (nothing written); ValueError: bad options;
         PlannerUnavailable: the planner cannot be built here.
     """
-    from diffusearch.sim.planners import make_planner
-
     t_all = time.perf_counter()
     vehicle_model, cost_function = vehicle_model.upper(), cost_function.upper()
     _check_options(vehicle_model, vehicle_type, cost_function)
@@ -216,6 +216,7 @@ def _check_options(vehicle_model: str, vehicle_type: str, cost_function: str) ->
                          f"{export.VEHICLE_MODELS}")
     if vehicle_type not in export.VEHICLE_TYPES:
         raise ValueError(f"vehicle_type {vehicle_type!r}: expected one of {export.VEHICLE_TYPES}")
+    # lazy: commonroad-io takes ~0.7 s to import; only CommonRoad I/O needs it
     from commonroad.common.solution import SupportedCostFunctions
 
     ok = [c.name for c in SupportedCostFunctions[vehicle_model].value]
@@ -226,8 +227,6 @@ def _check_options(vehicle_model: str, vehicle_type: str, cost_function: str) ->
 def _egos_as_agents(runs, prob: Problem) -> Tracks | None:
     """The egos of the problems solved so far as replayed agents on ``prob``'s time axis
     (column HISTORY_STEPS = its start), so that later egos plan around earlier ones."""
-    from diffusearch.types import HISTORY_STEPS
-
     if not runs:
         return None
     cols = HISTORY_STEPS + prob.steps + 81
@@ -254,6 +253,7 @@ def _egos_as_agents(runs, prob: Problem) -> Tracks | None:
 def _write_and_check(cr: ScenarioInput, runs, tmp: Path, out_dir: Path, planner: str,
                      vehicle_model: str, vehicle_type: str, cost_function: str, render: bool,
                      every: int | None, check: bool, t_all: float) -> SolveResult:
+    # lazy: commonroad-io takes ~0.7 s to import; only CommonRoad I/O needs it
     from commonroad.common.solution import (
         CommonRoadSolutionWriter,
         CostFunction,
@@ -334,8 +334,6 @@ def _problem_result(prob: Problem, res: loop.LoopResult, report, render_dir: Pat
     first = rep.details.get("first_collision_step")
     paths: tuple[str, ...] = ()
     if render_dir is not None:
-        from diffusearch.commonroad_io.render import render_drive
-
         n = ro.ego.shape[0]
         step = every if every is not None else max(2, -(-n // GIF_MAX_FRAMES))
         paths = tuple(p.name for p in render_drive(ro, prob, render_dir / f"pp{prob.id}.gif",
@@ -443,8 +441,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from diffusearch.sim.planners import PlannerUnavailable
-
     try:
         res = solve(args.scenario, planner=args.planner, out=args.out,
                     vehicle_model=args.vehicle_model, vehicle_type=args.vehicle_type,

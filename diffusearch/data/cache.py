@@ -18,7 +18,9 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import shapely
 
+from diffusearch.data.commonroad import dataset_of
 from diffusearch.data.packed import PackedTracks
 from diffusearch.data.stitch import PackedRecording
 from diffusearch.types import Lane, Map
@@ -51,8 +53,6 @@ def file_hash(path: Path) -> str:
 def file_entry(path: Path, data_dir: Path | None = None) -> str:
     """What the cache key holds of one file: ``<path relative to data_dir>|<dataset named by
     the path>|<sha1 of the content>`` (the full path where it is not under ``data_dir``)."""
-    from diffusearch.data.commonroad import dataset_of
-
     path = Path(path)
     rel = path.as_posix()
     if data_dir is not None:
@@ -88,8 +88,6 @@ def _map_arrays(m: Map) -> tuple[dict, list]:
 
 
 def _map_from(arrays, meta: list, area_wkb: bytes, name: str) -> Map:
-    import shapely
-
     ends = np.cumsum(arrays["n_pts"])
     lanes = {}
     for m, e, n in zip(meta, ends, arrays["n_pts"]):
@@ -106,8 +104,6 @@ def _map_from(arrays, meta: list, area_wkb: bytes, name: str) -> Map:
 
 def save(key: str, rec: PackedRecording | None, failures: list[dict], root: Path | None = None) -> None:
     """Write one cache entry atomically (rec None: every file of the group failed)."""
-    import shapely
-
     root = root or cache_root()
     root.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=root, prefix=".tmp-"))

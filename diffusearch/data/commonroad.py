@@ -7,6 +7,7 @@ The time-base repair and the 10 Hz resampling live in :mod:`diffusearch.data.tim
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import io
 import re
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import shapely
 
 from diffusearch.data.errors import ScenarioFormatError
 from diffusearch.types import AgentType, Lane, Map
@@ -128,6 +130,7 @@ def read_bytes(path: Path) -> bytes:
 
 def read_window(path: str | Path) -> RawWindow:
     """Parse one CommonRoad 2020a file. Raises ScenarioFormatError naming file and reason."""
+    # lazy: commonroad-io takes ~0.7 s to import; only CommonRoad I/O needs it
     from commonroad.common.file_reader import CommonRoadFileReader
     from commonroad.common.util import FileFormat
 
@@ -231,8 +234,6 @@ def convert_map(network, dataset: str, name: str = "") -> Map:
     neighbours; speed limit from MAX_SPEED signs (value in m/s) else the dataset default;
     ``in_intersection`` for lanelets listed as successors of an intersection incoming.
     """
-    import shapely
-
     limits = {}
     for sign in network.traffic_signs:
         for el in sign.traffic_sign_elements:
@@ -268,8 +269,6 @@ def convert_map(network, dataset: str, name: str = "") -> Map:
 
 
 def _drop_dangling(ln: Lane, ids: set) -> Lane:
-    import dataclasses
-
     succ = tuple(j for j in ln.successors if j in ids)
     pred = tuple(j for j in ln.predecessors if j in ids)
     adj_l = ln.adjacent_left if ln.adjacent_left in ids else None

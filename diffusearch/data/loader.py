@@ -10,6 +10,7 @@ Files that fail (:class:`ScenarioFormatError`) are skipped and reported in
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from collections import defaultdict
@@ -20,7 +21,7 @@ from pathlib import Path
 from diffusearch.data import cache as _cache
 from diffusearch.data.commonroad import parse_name, read_window
 from diffusearch.data.errors import ScenarioFormatError
-from diffusearch.data.paths import default_data_dir
+from diffusearch.data.paths import PROJECT_ROOT, default_data_dir
 from diffusearch.data.stitch import PackedRecording, single_window, stitch
 from diffusearch.types import Recording
 
@@ -142,8 +143,6 @@ def load_recordings(data_dir=None, datasets=None, cache: bool = True,
     t_start = time.perf_counter()
     data_dir = default_data_dir(data_dir)
     if data_dir is None:
-        from diffusearch.data.paths import PROJECT_ROOT
-
         raise FileNotFoundError("no data folder: pass data_dir or set DIFFUSEARCH_DATA (the "
                                 f"default {PROJECT_ROOT.parent / 'shared' / 'data' / 'commonroad'} "
                                 "does not exist)")
@@ -181,7 +180,5 @@ def load_recordings(data_dir=None, datasets=None, cache: bool = True,
 
 def _with_paths(rec: PackedRecording, by_name: dict[str, str]) -> PackedRecording:
     """Point source_files at this scan's paths (a cache entry may come from another folder)."""
-    import dataclasses
-
     src = tuple(by_name.get(Path(s).name, s) for s in rec.source_files)
     return dataclasses.replace(rec, source_files=src)

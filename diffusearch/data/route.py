@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import shapely
 
+from diffusearch import map_index
 from diffusearch.dynamics import wrap_angle
 from diffusearch.types import Map
 
@@ -12,14 +14,13 @@ _SUBSAMPLE = 5  # match every 5th state (0.5 s)
 
 def _index(m: Map):
     """Cached (STRtree of lane polygons, lane ids [L], centre lines as shapely LineStrings [L])."""
-    import shapely
-
-    if "data_route_index" not in m._cache:
+    cache = map_index.derived(m)
+    if "data_route_index" not in cache:
         ids = list(m.lanes)
-        polys = [m.lane_polygons()[i] for i in ids]
+        polys = [map_index.lane_polygons(m)[i] for i in ids]
         lines = [shapely.LineString(m.lanes[i].centerline) for i in ids]
-        m._cache["data_route_index"] = (shapely.STRtree(polys), np.array(ids), np.asarray(lines))
-    return m._cache["data_route_index"]
+        cache["data_route_index"] = (shapely.STRtree(polys), np.array(ids), np.asarray(lines))
+    return cache["data_route_index"]
 
 
 def match_lanes(m: Map, states: np.ndarray, valid: np.ndarray) -> list[int]:
@@ -31,8 +32,6 @@ def match_lanes(m: Map, states: np.ndarray, valid: np.ndarray) -> list[int]:
     of the heading are candidates; the sequence is decoded by :func:`_viterbi` (heading error
     + a cost for leaving the lane that is low along the lane graph, high for jumps).
     """
-    import shapely
-
     idx = np.nonzero(valid)[0][::_SUBSAMPLE]
     if idx.size == 0 or not m.lanes:
         return []

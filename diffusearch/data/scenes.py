@@ -12,11 +12,15 @@ extended ahead along successors. (The files' planning-problem vehicle is never t
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
+from diffusearch.data.loader import load_recordings
+from diffusearch.data.paths import default_data_dir
 from diffusearch.data.route import match_route
+from diffusearch.data.splits import split_of
 from diffusearch.data.stitch import PackedRecording
 from diffusearch.data.packed import PackedTracks
 from diffusearch.types import HISTORY_STEPS, HORIZON_STEPS, VEHICLE_TYPES, Recording, Scene, VehicleParams
@@ -126,10 +130,6 @@ def _pack(recording: Recording) -> PackedRecording:
 
 def _warn_skipped(failures, n_files: int, data_dir, show: int = 20) -> None:
     """One warning naming the files the scan skipped and why."""
-    import warnings
-
-    from diffusearch.data.paths import default_data_dir
-
     lines = [f"{f.path}: {f.reason}" for f in failures[:show]]
     if len(failures) > show:
         lines.append(f"... and {len(failures) - show} more (see load_recordings().failures)")
@@ -161,9 +161,6 @@ def load_scenes(split: str | None = "val", datasets=None, data_dir=None,
     Warns:
         UserWarning naming every skipped (unusable) file and the reason.
     """
-    from diffusearch.data.loader import load_recordings
-    from diffusearch.data.splits import split_of
-
     if split not in (None, "train", "val"):
         raise ValueError(f"split must be 'train', 'val' or None, got {split!r}")
     res = load_recordings(data_dir=data_dir, datasets=datasets, cache=cache, progress=progress)

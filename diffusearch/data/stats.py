@@ -16,6 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from diffusearch.data._datamd import NOTES as static
+from diffusearch.data.loader import load_recordings
+from diffusearch.data.roundtrip import roundtrip_errors, summarize
+from diffusearch.data.scenes import load_scenes, scene_specs
+from diffusearch.data.splits import split_of
 from diffusearch.types import VEHICLE_TYPES, AgentType
 
 BENCH_START, BENCH_END = "<!-- bench_loader:start -->", "<!-- bench_loader:end -->"
@@ -36,9 +41,6 @@ def _vehicle_rows(tr) -> np.ndarray:
 
 def recording_stats(rec) -> dict:
     """Numbers of one :class:`PackedRecording` (cheap: no scenes are built)."""
-    from diffusearch.data.scenes import scene_specs
-    from diffusearch.data.splits import split_of
-
     tr = rec.tracks
     per_sample_row = tr.row_of_sample()
     veh = _vehicle_rows(tr)
@@ -58,9 +60,6 @@ def recording_stats(rec) -> dict:
 
 def roundtrip_by_dataset(data_dir, n: int, cache: bool) -> dict[str, dict]:
     """Motion round-trip summary per dataset on ``n`` ego scenes drawn with seed 0."""
-    from diffusearch.data.roundtrip import roundtrip_errors, summarize
-    from diffusearch.data.scenes import load_scenes
-
     out = {}
     for ds in ("highD", "SinD", "exiD"):
         scenes = load_scenes(split=None, datasets=[ds], data_dir=data_dir, max_scenes=n,
@@ -159,15 +158,12 @@ def _keep_bench(old: str) -> str:
 
 
 def run(args) -> int:
-    from diffusearch.data.loader import load_recordings
-
     load = load_recordings(args.data, cache=not args.no_cache, progress=False)
     stats = [recording_stats(r) for r in load.packed]
     rt = roundtrip_by_dataset(args.data, args.roundtrip_scenes, not args.no_cache)
     out = Path(args.out)
     old = out.read_text() if out.exists() else ""
     text = render(stats, rt, load, "python -m diffusearch.data.stats")
-    from diffusearch.data._datamd import NOTES as static
 
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text + "\n" + static + "\n## Loader timing\n\n" + _keep_bench(old) + "\n")

@@ -1,4 +1,4 @@
-"""nuPlan closed-loop metrics (CLS) and the PDM / PLUTO candidate scorer.
+"""nuPlan closed-loop metrics (CLS) of a simulated rollout.
 
     Rollout --run_metrics--> {metric: value, "score"} --aggregate--> table by split / planner
 
@@ -18,11 +18,10 @@ from diffusearch.metrics.nuplan import (
     run_metrics,
     scenario_score,
 )
-from diffusearch.metrics.pdm_scorer import VARIANTS, ScoreResult, score_candidates
 
 __all__ = [
-    "BREAKDOWN", "METRIC_NAMES", "MULTIPLIERS", "WEIGHTS", "VARIANTS",
-    "MetricsConfig", "MetricsReport", "ScoreResult",
+    "BREAKDOWN", "METRIC_NAMES", "MULTIPLIERS", "WEIGHTS",
+    "MetricsConfig", "MetricsReport",
     "aggregate", "ego_in_lane", "evaluate", "in_lane", "lane_index", "metric_details", "route_objs",
-    "run_metrics", "scenario_score", "score_candidates", "to_csv_rows", "to_markdown",
+    "run_metrics", "scenario_score", "to_csv_rows", "to_markdown",
 ]

@@ -1,7 +1,7 @@
 """Box collisions and nuPlan collision types, vectorised over (ego, track) pairs.
 
 Shared by the CLS metrics (:mod:`diffusearch.metrics.nuplan`) and the PDM / PLUTO scorer
-(:mod:`diffusearch.metrics.pdm_scorer`). Spec NUPLAN_METRICS.md sections 0 and 2.1.
+(:mod:`diffusearch.scoring.pdm`). Spec NUPLAN_METRICS.md sections 0 and 2.1.
 """
 
 from __future__ import annotations

@@ -23,6 +23,8 @@ import numpy as np
 import scipy.sparse as sp
 import shapely
 
+from diffusearch import map_index
+from diffusearch.geometry import box_corners
 from diffusearch.types import Map
 
 _EMPTY = np.zeros(0, np.int64)
@@ -88,15 +90,16 @@ def _roadblocks(m: Map, ids: np.ndarray, pos: dict) -> np.ndarray:
 
 
 def lane_index(m: Map) -> LaneIndex:
-    """The :class:`LaneIndex` of ``m`` (cached in ``m._cache``)."""
+    """The :class:`LaneIndex` of ``m`` (cached in ``map_index.derived(m)``)."""
     key = "metrics_lane_index"
-    if key in m._cache:
-        return m._cache[key]
+    cache = map_index.derived(m)
+    if key in cache:
+        return cache[key]
     if not m.lanes:
         raise ValueError(f"Map({m.name}).lanes: empty, the nuPlan metrics need a lane graph")
     ids = np.array(sorted(m.lanes), np.int64)
     pos = {int(i): k for k, i in enumerate(ids)}
-    polys_d = m.lane_polygons()
+    polys_d = map_index.lane_polygons(m)
     polygons = np.array([polys_d[int(i)] for i in ids], dtype=object)
     centerlines = np.array([shapely.LineString(np.asarray(m.lanes[int(i)].centerline, np.float64))
                             for i in ids], dtype=object)
@@ -130,7 +133,7 @@ def lane_index(m: Map) -> LaneIndex:
     idx = LaneIndex(ids=ids, pos=pos, polygons=polygons, centerlines=centerlines,
                     is_connector=is_conn, speed_limit=limit, succ=succ, roadblock=rb,
                     roadblock_polygons=rb_polys, bounds=shapely.bounds(polygons), drivable=drivable)
-    m._cache[key] = idx
+    cache[key] = idx
     return idx
 
 
@@ -357,7 +360,5 @@ def in_drivable_area(index: LaneIndex, xy: np.ndarray) -> np.ndarray:
 
 def ego_in_lane(m: Map, boxes: np.ndarray) -> np.ndarray:
     """Convenience: :func:`in_lane` of a box sequence ``[T, 5]`` (centre boxes) -> ``[T]`` bool."""
-    from diffusearch.geometry import box_corners
-
     index = lane_index(m)
     return in_lane(index, corners_route(index, box_corners(np.asarray(boxes, np.float64))))

@@ -7,27 +7,23 @@ the synthetic suite (``diffusearch.synthetic.suite``); features are computed onc
 
 from __future__ import annotations
 
-import logging
 from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from diffusearch.data import load_scenes
+from diffusearch.model.denoiser import cv_offset
 from diffusearch.scene import features as ft
-
-log = logging.getLogger(__name__)
+from diffusearch.synthetic import suite
 
 
 def real_scenes(split: str, max_scenes: int | None = None, seed: int = 0,
                 datasets=None, progress: bool = False, stride_s: float = 5.0) -> list:
-    """Real scenes of ``split`` (start every ``stride_s`` along an ego track; [] without the
-    loader). Only the 8 s the features need are cut after the present."""
-    try:
-        from diffusearch.data import load_scenes
-    except ImportError:
-        log.warning("diffusearch.data.load_scenes not available: no real scenes")
-        return []
+    """Real scenes of ``split`` (start every ``stride_s`` along an ego track). Only the 8 s the
+    features need are cut after the present."""
     return list(load_scenes(split=split, datasets=datasets, max_scenes=max_scenes, seed=seed,
                             stride_s=stride_s, max_future_steps=ft.HORIZON_STEPS))
 
@@ -36,18 +32,11 @@ def synthetic_scenes(n: int, seed: int = 0) -> list:
     """``n`` synthetic scenes from ``diffusearch.synthetic.suite`` ([] if not available)."""
     if n <= 0:
         return []
-    try:
-        from diffusearch.synthetic import suite
-    except ImportError:
-        log.warning("diffusearch.synthetic.suite not available: no synthetic scenes")
-        return []
     return list(suite(n, seed=seed))
 
 
 def featurize_all(scenes: list, progress: bool = False) -> dict:
     """Features of all scenes, stacked: {field: [N, ...] array} plus ``dataset`` [N] (str)."""
-    from tqdm import tqdm
-
     it = tqdm(scenes, desc="features", disable=not progress, mininterval=5)
     items, names, sets = [], [], []
     for sc in it:
@@ -75,8 +64,6 @@ def load_cache(path: str | Path) -> dict:
 def compute_stats(arr: dict) -> dict:
     """Per-channel mean/std of the targets' constant-velocity residuals (steps 1..T), agent
     history and lane features (masked)."""
-    from diffusearch.model.denoiser import cv_offset
-
     tm = arr["target_mask"][:, :, 1:]
     cur = torch.from_numpy(arr["agents"][:, : arr["target"].shape[1], -1].astype(np.float32))
     res = arr["target"] - cv_offset(cur).numpy()  # residual to constant velocity

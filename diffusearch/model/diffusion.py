@@ -9,12 +9,16 @@ with the current states pinned, guided by the objectives' gradient inside a time
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
 
+from diffusearch import objectives as ob
 from diffusearch.model.denoiser import JointModel, ModelConfig
 from diffusearch.model.guidance import GuidanceConfig, guide_x0, local_to_map_states
 from diffusearch.model.sampler import SamplerConfig, sample, smoothing_projection
@@ -43,8 +47,6 @@ class DiffusionModel:
     def save(self, directory: str | Path) -> Path:
         """Write ``diffusion_model.safetensors`` (weights + normalisation buffers) and
         ``config.json`` into ``directory``; returns the weights path."""
-        from safetensors.torch import save_file
-
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().contiguous().clone() for k, v in self.net.state_dict().items()}
@@ -65,11 +67,6 @@ class DiffusionModel:
         (FileNotFoundError for a missing file, ValueError for an unreadable, truncated or
         inconsistent one, a bad config value, or a weight tensor with NaN / inf).
         """
-        import math
-
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
         where = "DiffusionModel.from_pretrained"
         p = Path(path) if path is not None else WEIGHTS_DIR
         d, wf = (p.parent, p) if p.suffix == ".safetensors" else (p, p / WEIGHTS_FILE)
@@ -207,8 +204,6 @@ class DiffusionModel:
         return _to_prediction(local, batch["origin"], st, scene)
 
     def _cost_fn(self, scene: Scene, st: ft.SceneTensors, objectives, context):
-        from diffusearch import objectives as ob
-
         objs = objectives if objectives is not None else ob.ObjectiveSet.default()
         if context is None:
             context = ob.planning_context(scene, _cv_stand_in(scene, st))

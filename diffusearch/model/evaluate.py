@@ -15,8 +15,11 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import shapely
 import torch
 
+from diffusearch import map_index, objectives as ob
+from diffusearch.geometry import box_corners, box_signed_distance
 from diffusearch.model import data as md
 from diffusearch.model.diffusion import DiffusionModel, _to_prediction
 from diffusearch.scene import features as ft
@@ -59,7 +62,7 @@ def _lane_path(scene: Scene) -> np.ndarray | None:
     """
     lanes = scene.map.lanes
     s0 = scene.ego_state
-    here = scene.map.lanes_at(s0[:2])
+    here = map_index.lanes_at(scene.map, s0[:2])
     if not here:
         return None
     on_route = set(scene.route)
@@ -112,15 +115,11 @@ def _ade_fde(pred_xy: np.ndarray, gt_xy: np.ndarray, mask: np.ndarray):
 
 def footprint_inside(scene: Scene, ego: np.ndarray, tol_m: float = 0.3) -> bool:
     """All 80 predicted ego boxes inside the drivable area (grown by ``tol_m``)."""
-    import shapely
-
-    from diffusearch.geometry import box_corners
-
     v = scene.vehicle
     boxes = np.concatenate([ego[:, :3], np.broadcast_to([v.length_m, v.width_m],
                                                          (len(ego), 2))], -1)
     polys = shapely.polygons(box_corners(boxes))
-    cache = scene.map._cache
+    cache = map_index.derived(scene.map)
     key = ("eval.area", tol_m)
     if key not in cache:
         area = scene.map.drivable_area.buffer(tol_m)
@@ -131,8 +130,6 @@ def footprint_inside(scene: Scene, ego: np.ndarray, tol_m: float = 0.3) -> bool:
 
 def ego_overlap(scene: Scene, ego: np.ndarray, agent_boxes: np.ndarray) -> bool:
     """Predicted ego box overlaps any given agent box ``[M, T, 5]`` at the same step."""
-    from diffusearch.geometry import box_signed_distance
-
     if len(agent_boxes) == 0:
         return False
     v = scene.vehicle
@@ -143,8 +140,6 @@ def ego_overlap(scene: Scene, ego: np.ndarray, agent_boxes: np.ndarray) -> bool:
 
 def _guided_pair(model: DiffusionModel, scene: Scene, seed: int) -> dict:
     """Objective values and ego errors of one scene, guidance off vs on (same seed)."""
-    from diffusearch import objectives as ob
-
     objs = ob.ObjectiveSet.default()
     off = model.propose(scene, guidance=False, seed=seed)
     ctx = ob.planning_context(scene, off)  # agents: the model's own estimate

@@ -18,10 +18,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from diffusearch.model import data as md
 from diffusearch.model.denoiser import JointModel, ModelConfig
-from diffusearch.model.diffusion import DiffusionModel
+from diffusearch.model.diffusion import WEIGHTS_DIR, DiffusionModel
+from diffusearch.model.guidance import GuidanceConfig
+from diffusearch.model.sampler import SamplerConfig
 from diffusearch.model.scheduler import VPSchedule
 
 
@@ -179,11 +182,7 @@ def ship(run_dir: Path, dest: Path | None = None, temperature: float = 1.0,
     """Copy ``run_dir/<checkpoint>`` into the package weights folder and write MODEL_CARD.md
     from the checkpoint's recorded info and lineage (no figure is typed by hand); ``notes``
     (markdown) is appended as the card's "Notes" section."""
-    from diffusearch.model.diffusion import WEIGHTS_DIR
-
     dest = dest or WEIGHTS_DIR
-    from diffusearch.model.guidance import GuidanceConfig
-    from diffusearch.model.sampler import SamplerConfig
 
     model = DiffusionModel.from_pretrained(run_dir / checkpoint)
     stages = lineage(model.info)  # read before dest (maybe a parent) is overwritten
@@ -248,8 +247,6 @@ def ship(run_dir: Path, dest: Path | None = None, temperature: float = 1.0,
 
 
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     if args.ship_only:
         dest = ship(args.out, temperature=args.ship_temperature, checkpoint=args.ship_checkpoint,
                     notes=args.card_notes)

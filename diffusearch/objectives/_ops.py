@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import math
+
+import casadi as ca
 import numpy as np
+import torch
 
 # footprint sample points in box units (along heading, to the left): 4 corners + 4 edge midpoints
 FOOTPRINT_UNITS = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5],
@@ -16,8 +20,6 @@ PSI_LINEAR_FROM = 10.0  # Psi' continues linearly (C1) beyond this argument: fin
 def psi1_torch(x):
     """Psi(x) - 1 = e^x - x - 1 for x >= 0 (= 0 and flat at 0, precise near 0), continued
     linearly with slope e^10 - 1 beyond x = 10 so that far-off trajectories stay finite."""
-    import math
-
     xm = PSI_LINEAR_FROM
     xc = x.clamp_max(xm)
     return (xc.expm1() - xc) + (math.expm1(xm)) * (x - xm).clamp_min(0.0)
@@ -25,10 +27,6 @@ def psi1_torch(x):
 
 def psi1_casadi(x):
     """CasADi twin of :func:`psi1_torch`."""
-    import math
-
-    import casadi as ca
-
     xm = PSI_LINEAR_FROM
     xc = ca.fmin(x, xm)
     return ca.expm1(xc) - xc + math.expm1(xm) * ca.fmax(x - xm, 0.0)
@@ -36,16 +34,12 @@ def psi1_casadi(x):
 
 def with_current(ego, state0):
     """Prepend the current state: ego [B, T, S], state0 [S] -> [B, T + 1, S] (torch)."""
-    import torch
-
     s0 = state0.to(ego.dtype).expand(ego.shape[0], 1, ego.shape[-1])
     return torch.cat([s0, ego], dim=1)
 
 
 def footprint_points_torch(ego, size):
     """Ego footprint points: ego [B, T, 4], size [2] (length, width) -> [B, T, 8, 2]."""
-    import torch
-
     u = torch.as_tensor(FOOTPRINT_UNITS, dtype=ego.dtype, device=ego.device) * size.to(ego.dtype)
     c, s = torch.cos(ego[..., 2:3]), torch.sin(ego[..., 2:3])  # [B, T, 1]
     x = ego[..., 0:1] + u[:, 0] * c - u[:, 1] * s
@@ -56,8 +50,6 @@ def footprint_points_torch(ego, size):
 def esdf_corners(values):
     """[H, W] grid -> [H * W, 4] (v[i,j], v[i,j+1], v[i+1,j], v[i+1,j+1]) for one-gather lookups
     (last row/column repeated; the lookup never reads past them)."""
-    import torch
-
     v = torch.cat([values, values[-1:]], 0)
     v = torch.cat([v, v[:, -1:]], 1)
     return torch.stack([v[:-1, :-1], v[:-1, 1:], v[1:, :-1], v[1:, 1:]], -1).reshape(-1, 4)
@@ -87,8 +79,6 @@ def esdf_lookup_torch(quad, shape, origin, inv_res, xy):
 
 def smooth_max_casadi(terms, k: float):
     """log-sum-exp smooth maximum of a list of same-shape MX (>= max, <= max + ln(n)/k)."""
-    import casadi as ca
-
     m = terms[0]
     for t in terms[1:]:
         m = ca.fmax(m, t)

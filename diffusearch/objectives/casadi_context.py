@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import casadi as ca
 import numpy as np
 
 from diffusearch.objectives._ops import FAR_M
@@ -151,8 +152,6 @@ class SymContext:
 def sym_inputs(ego, cctx: CasadiContext) -> tuple[Sym, SymContext]:
     """An xp term's CasADi inputs: ego ``[T, 4]`` MX (map frame) -> ego Sym ``[1, T, 4]`` and
     the :class:`SymContext`, both shifted so that the ego's current position is the origin."""
-    import casadi as ca
-
     x0 = cctx.x0
     t, m = cctx.horizon, cctx.max_agents
     shift = ca.horzcat(x0[0], x0[1], 0, 0)
@@ -212,8 +211,6 @@ def cubic_bspline(coef, shape: tuple[int, int], qx, qy):
     """
     h, w = shape
     if type(qx).__module__.startswith("casadi"):
-        import casadi as ca
-
         fmin, fmax, floor = ca.fmin, ca.fmax, ca.floor
     else:
         fmin, fmax, floor = np.minimum, np.maximum, np.floor

@@ -23,6 +23,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import casadi as ca
+import torch
+
+from diffusearch.geometry import box_signed_distance_torch
 from diffusearch.objectives._ops import FAR_M, psi1_casadi, psi1_torch
 from diffusearch.objectives.registry import ObjectiveParams, objective
 
@@ -47,8 +51,6 @@ class CollisionParams(ObjectiveParams):
 
 def _boxes(ego, tctx):
     """Ego boxes ``[B, T, 5]``, agents ``[B|1, M, T, 5]`` (invalid parked far) and validity."""
-    import torch
-
     b, t = ego.shape[0], ego.shape[1]
     size = tctx.ego_size.to(ego.dtype).expand(b, t, 2)
     ego_boxes = torch.cat([ego[..., :3], size], dim=-1)
@@ -66,8 +68,6 @@ def _boxes(ego, tctx):
 
 def signed_distances(ego, tctx):
     """Dense ego-vs-agent signed distance ``[B, M, T]`` [m] and validity ``[B|1, M, T]``."""
-    from diffusearch.geometry import box_signed_distance_torch
-
     ego_boxes, agents, valid = _boxes(ego, tctx)
     return box_signed_distance_torch(ego_boxes[:, None], agents), valid
 
@@ -80,8 +80,6 @@ def box_signed_distance_fast(a, b):
     operations: the OBB separating-axis test in closed form, and for separated boxes the minimum
     of the 8 corner-to-box distances (two disjoint convex polygons are closest at a vertex).
     """
-    import torch
-
     ca, sa = torch.cos(a[..., 2]), torch.sin(a[..., 2])
     cb, sb = torch.cos(b[..., 2]), torch.sin(b[..., 2])
     hla, hwa, hlb, hwb = 0.5 * a[..., 3], 0.5 * a[..., 4], 0.5 * b[..., 3], 0.5 * b[..., 4]
@@ -121,8 +119,6 @@ def near_pairs(ego, tctx, radius_m: float):
     distance - half-diagonals), so the exact distance runs only on the rest (differentiable).
     Returns (bi, mi, ti, d), index tensors [N] and distances [N].
     """
-    import torch
-
     ego_boxes, agents, valid = _boxes(ego, tctx)
     with torch.no_grad():  # the candidate mask needs no gradient
         reach = (radius_m + 0.5 * torch.hypot(agents[..., 3], agents[..., 4])
@@ -172,8 +168,6 @@ def casadi_signed_distances(ego, cctx, k: float):
     ``delta = rho - min(L / 6, W / 2)``, ``rho = sqrt((L / 6)^2 + (W / 2)^2)``; overlapping boxes
     always give ``D_casadi < 0``.
     """
-    import casadi as ca
-
     t, m = cctx.horizon, cctx.max_agents
     ones_m = ca.DM.ones(1, m)
     eo, er = disc_cover(cctx.ego_size[0], cctx.ego_size[1])
@@ -201,8 +195,6 @@ def casadi_signed_distances(ego, cctx, k: float):
 @collision.casadi
 def _collision_casadi(ego, cctx, p: CollisionParams):
     """Smooth twin: disc distances, sigmoid soft counts (same normalisation as the torch term)."""
-    import casadi as ca
-
     d = casadi_signed_distances(ego, cctx, p.casadi_sharpness_per_m)  # [T, M]
     valid = cctx.agent_valid
     phi = psi1_casadi(p.gain * ca.fmax(1.0 - d / p.radius_m, 0.0))
@@ -214,6 +206,4 @@ def _collision_casadi(ego, cctx, p: CollisionParams):
 
 
 def _sigmoid(x):
-    import casadi as ca
-
     return 0.5 * (1.0 + ca.tanh(0.5 * x))

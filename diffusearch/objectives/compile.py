@@ -17,13 +17,17 @@ drift apart; the CasADi forms are checked against them by the contract suite
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import threading
 from typing import Callable
 
+import casadi as ca
 import numpy as np
+import torch
 
+from diffusearch.objectives.casadi_context import casadi_context
 from diffusearch.objectives.context import TorchContext, torch_context
 from diffusearch.objectives.registry import Backend, ObjectiveSet
 from diffusearch.types import PlanningContext
@@ -48,8 +52,6 @@ def torch_threads(n: int | None = 1):
     made a closed-loop planning step take seconds instead of ~0.1 s (docs/MCTS.md,
     "Closed-loop cycle"). Switching costs < 1 us.
     """
-    import torch
-
     old = torch.get_num_threads()
     if n is None or n == old:
         yield
@@ -62,8 +64,6 @@ def torch_threads(n: int | None = 1):
 
 
 def _check_input(objs: ObjectiveSet, ego, stage: str):
-    import torch
-
     ego = torch.as_tensor(ego)
     if ego.dim() != 3 or ego.shape[-1] != 4:
         raise ValueError(f"{stage} {list(objs.names)}: ego must be [B, T, 4], "
@@ -79,8 +79,6 @@ def _check_input(objs: ObjectiveSet, ego, stage: str):
 
 def _to_local(ego, tctx: TorchContext):
     """Map frame -> the TorchContext's local frame, in float64 before the cast (precision)."""
-    import torch
-
     dtype = tctx.ego_state0.dtype
     off = torch.zeros(4, dtype=ego.dtype if ego.is_floating_point() else torch.float64,
                       device=ego.device)
@@ -90,14 +88,10 @@ def _to_local(ego, tctx: TorchContext):
 
 def _terms(items: tuple, ego, tctx: TorchContext):
     """Stacked unweighted costs ``[K, B]`` of (name, fn, params) items."""
-    import torch
-
     return torch.stack([fn(ego, tctx, p) for _, fn, p in items])
 
 
 def _check_terms(objs: ObjectiveSet, costs, b: int, stage: str) -> None:
-    import torch
-
     if costs.shape != (len(objs), b):
         raise ValueError(f"{stage}: objective costs have shape {tuple(costs.shape)}, expected "
                          f"{(len(objs), b)} (each term must return [B])")
@@ -114,8 +108,6 @@ def _items(objs: ObjectiveSet, stage: str) -> tuple:
 
 
 def _weights(objs: ObjectiveSet, like):
-    import torch
-
     return torch.tensor([objs.weights[n] for n in objs.names], dtype=like.dtype, device=like.device)
 
 
@@ -145,8 +137,6 @@ def guidance_loss(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, *,
 def breakdown(objs: ObjectiveSet, ctx: PlanningContext | TorchContext,
               ego) -> dict[str, np.ndarray]:
     """Unweighted cost per term ``{name: [B] float64}`` of ``ego`` ``[B, T, 4]`` (map frame)."""
-    import torch
-
     items = _items(objs, "breakdown")
     tctx = ctx if isinstance(ctx, TorchContext) else torch_context(ctx)
     with torch.inference_mode():
@@ -179,12 +169,8 @@ def _compile_wanted(key: tuple, batch: int, compile: bool | None) -> bool:
 def _compiled_terms(key: tuple, items: tuple):
     """The torch.compile'd ``_terms`` for this set (None if compiling failed: stay eager)."""
     if key not in _COMPILED:
-        import functools
-
-        import torch
-
         try:
-            import torch._dynamo
+            import torch._dynamo  # lazy: ~2.5 s to import, only once compiling starts
 
             torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 64)
             _COMPILED[key] = torch.compile(functools.partial(_terms, items), dynamic=True)
@@ -206,8 +192,6 @@ def mcts_reward(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, *,
     logs a warning and falls back to eager. ``num_threads``: torch threads while scoring
     (:func:`torch_threads`; None leaves the caller's setting).
     """
-    import torch
-
     items = _items(objs, "mcts_reward")
     key = objs.key()
     tctx = ctx if isinstance(ctx, TorchContext) else torch_context(ctx)
@@ -259,10 +243,6 @@ def casadi_cost(objs: ObjectiveSet, ego_sym, cctx):
 def casadi_breakdown(objs: ObjectiveSet, ctx: PlanningContext, ego: np.ndarray, **cctx_kw
                      ) -> dict[str, float]:
     """Numeric value of each term's CasADi form at ``ego`` ``[T, 4]`` (unweighted; tests, logs)."""
-    import casadi as ca
-
-    from diffusearch.objectives.casadi_context import casadi_context
-
     objs.require(Backend.CASADI, "casadi_breakdown")
     opti = ca.Opti()
     cctx = casadi_context(opti, ctx, **cctx_kw)

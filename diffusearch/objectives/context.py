@@ -11,11 +11,15 @@ handed to torch cost functions are shifted the same way by the compiled stages.
 
 from __future__ import annotations
 
+import dataclasses
 import weakref
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
+from diffusearch import map_index
+from diffusearch.objectives._ops import esdf_corners
 from diffusearch.types import DT_S, HORIZON_STEPS, EsdfGrid, PlanningContext, Prediction, Scene
 
 # Fallback when no lane at the ego (or on its route) has a speed limit: 50 km/h, or the ego's
@@ -73,7 +77,7 @@ def planning_context(scene: Scene, prediction: Prediction, *, esdf_size_m: float
     elif esdf_resolution_m is None:
         esdf_resolution_m = 0.25
     centre = _esdf_centre(s0[:2], ego_xy, esdf_size_m)
-    esdf = scene.map.esdf(centre, size_m=esdf_size_m, resolution_m=esdf_resolution_m)
+    esdf = map_index.esdf(scene.map, centre, size_m=esdf_size_m, resolution_m=esdf_resolution_m)
     lane_ids = _ego_lanes(scene)
     return PlanningContext(
         ego_state0=s0, vehicle=scene.vehicle, agent_boxes=boxes, agent_valid=valid, esdf=esdf,
@@ -83,7 +87,7 @@ def planning_context(scene: Scene, prediction: Prediction, *, esdf_size_m: float
 
 def _max_centre_shift(size_m: float) -> float:
     """How far the grid centre may be from a point that must stay 10 m inside the grid:
-    map.esdf snaps the centre to size/4 (up to size/8 per axis)."""
+    map_index.esdf snaps the centre to size/4 (up to size/8 per axis)."""
     return 0.5 * size_m - (size_m / 8) * np.sqrt(2.0) - 10.0
 
 
@@ -102,7 +106,7 @@ def _esdf_centre(p0: np.ndarray, ego_xy: np.ndarray, size_m: float) -> np.ndarra
 def _ego_lanes(scene: Scene) -> list[int]:
     """Lanes at the ego position, route lanes first, then by heading agreement."""
     s0 = scene.ego_state
-    ids = scene.map.lanes_at(s0[:2])
+    ids = map_index.lanes_at(scene.map, s0[:2])
     route = set(scene.route)
     return sorted(ids, key=lambda i: (i not in route,
                                       scene.map.lanes[i].heading_error(s0[:2], s0[2])))
@@ -193,10 +197,6 @@ class TorchContext:
 
     def with_agents(self, agent_boxes, agent_valid=None) -> "TorchContext":
         """Replace the agent boxes (map frame, ``[M,T,5]`` or ``[B,M,T,5]`` torch)."""
-        import dataclasses
-
-        import torch
-
         b = agent_boxes.to(self.ego_state0.dtype)
         off = torch.as_tensor(self.origin_xy, dtype=b.dtype, device=b.device)
         b = torch.cat([b[..., :2] - off, b[..., 2:]], dim=-1)
@@ -217,8 +217,6 @@ def torch_context(ctx: PlanningContext, dtype=None, device=None) -> TorchContext
     While a converted context is alive (e.g. held by a guidance closure), converting the same
     ``ctx`` again returns it (the tensors are never modified in place).
     """
-    import torch
-
     dtype = torch.float32 if dtype is None else dtype
     key = (id(ctx), str(dtype), str(device))
     hit = _TORCH_CONTEXTS.get(key)
@@ -236,14 +234,10 @@ _ESDF_TENSORS_MAX = 8
 def _esdf_tensors(g: EsdfGrid, dtype, device):
     """``(values [H, W], quad [H*W, 4])`` tensors of an ESDF grid, cached per grid object.
 
-    ``Map.esdf`` returns the same grid object for every planning cycle whose snapped centre is
+    ``map_index.esdf`` returns the same grid object for every planning cycle whose snapped centre is
     the same, so consecutive closed-loop steps (and the model's guidance context next to the
     planner's) share one conversion (~3.5 ms for a 481 x 481 grid). Never modified in place.
     """
-    import torch
-
-    from diffusearch.objectives._ops import esdf_corners
-
     key = (id(g), str(dtype), str(device))
     hit = _ESDF_TENSORS.get(key)
     if hit is not None and hit[0]() is g:
@@ -257,7 +251,6 @@ def _esdf_tensors(g: EsdfGrid, dtype, device):
 
 
 def _torch_context(ctx: PlanningContext, dtype, device) -> TorchContext:
-    import torch
     o = np.asarray(ctx.ego_state0[:2], np.float64)
 
     def t(a):

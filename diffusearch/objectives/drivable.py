@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import casadi as ca
+
 from diffusearch.objectives._ops import (FOOTPRINT_UNITS, esdf_lookup_torch, psi1_casadi,
                                          psi1_torch, footprint_points_torch, smooth_max_casadi)
 from diffusearch.objectives.registry import ObjectiveParams, objective
@@ -60,8 +62,6 @@ def drivable(ego, tctx, p: DrivableParams):
 @drivable.casadi
 def _drivable_casadi(ego, cctx, p: DrivableParams):
     """Smooth twin: b-spline ESDF, smooth max over the footprint, soft count C / (C + s)."""
-    import casadi as ca
-
     c, s = ca.cos(ego[:, 2]), ca.sin(ego[:, 2])
     length, width = cctx.ego_size[0], cctx.ego_size[1]
     vals = []

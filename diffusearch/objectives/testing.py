@@ -16,6 +16,7 @@ import functools
 
 import numpy as np
 import shapely
+import torch
 
 from diffusearch.objectives.compile import breakdown, casadi_breakdown, guidance_loss, mcts_reward
 from diffusearch.objectives.context import planning_context
@@ -121,8 +122,6 @@ def cost(name: str, ctx, traj) -> float:
 
 def cost64(name: str, ctx, trajs):
     """Unweighted float64 torch cost ``[B]`` of trajectories ``[B, T, 4]`` (or one ``[T, 4]``)."""
-    import torch
-
     trajs = np.asarray(trajs, np.float64)
     one = trajs.ndim == 2
     x = torch.tensor(trajs[None] if one else trajs, dtype=torch.float64)
@@ -178,8 +177,6 @@ def _batch_consistent(name, cases):
 
 
 def _guidance_matches_reward(name, cases):
-    import torch
-
     objs = _single(name, 2.5)
     ctx, bad = violation(name, cases)
     rng = np.random.default_rng(2)
@@ -191,8 +188,6 @@ def _guidance_matches_reward(name, cases):
 
 
 def _gradient(name, cases):
-    import torch
-
     ctx, bad = violation(name, cases)
     loss = guidance_loss(_single(name), ctx, dtype=torch.float64)
     x = torch.tensor(bad[None], dtype=torch.float64, requires_grad=True)
@@ -207,8 +202,6 @@ def _gradient(name, cases):
 
 
 def _rejects_nonfinite(name, cases):
-    import torch
-
     objs = _single(name)
     ctx = contexts()[0]
     for bad in (np.nan, np.inf):

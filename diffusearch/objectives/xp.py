@@ -24,7 +24,9 @@ from __future__ import annotations
 import math
 import operator
 
+import casadi as ca
 import numpy as np
+import torch
 
 __all__ = ["Sym", "abs", "sqrt", "exp", "log", "cos", "sin", "tanh", "square", "relu", "clip",
            "minimum", "maximum", "sum", "mean", "amin", "amax", "with_current"]
@@ -53,16 +55,12 @@ class Sym:
     @classmethod
     def of(cls, m, shape=None) -> "Sym":
         """A CasADi matrix ``[r, c]`` as an array of ``shape`` (default ``(r, c)``), row-major."""
-        import casadi as ca
-
         flat = ca.vec(m.T) if m.shape[1] > 1 else m
         return cls(flat, m.shape if shape is None else shape)
 
     @classmethod
     def const(cls, a) -> "Sym":
         """A numpy array (or number) as a constant Sym."""
-        import casadi as ca
-
         a = np.asarray(a, np.float64)
         return cls(ca.DM(a.ravel()), a.shape)
 
@@ -90,8 +88,6 @@ class Sym:
         if shape == self.shape:
             return self
         if self.size == 1:
-            import casadi as ca
-
             return Sym(ca.repmat(self.mx, math.prod(shape), 1), shape)
         return self._take(np.broadcast_to(self._index(), shape))
 
@@ -161,12 +157,8 @@ class Sym:
 def _elementwise(name: str, ca_name: str, doc: str):
     def fn(a):
         if isinstance(a, Sym):
-            import casadi as ca
-
             return Sym(getattr(ca, ca_name)(a.mx), a.shape)
         if _is_casadi(a):
-            import casadi as ca
-
             return getattr(ca, ca_name)(a)
         return getattr(a, name)()
 
@@ -196,8 +188,6 @@ def square(a):
 def clip(a, lo=None, hi=None):
     """``min(max(a, lo), hi)`` with number bounds (None: unbounded); torch ``clamp``."""
     if isinstance(a, Sym) or _is_casadi(a):
-        import casadi as ca
-
         m = a.mx if isinstance(a, Sym) else a
         if lo is not None:
             m = ca.fmax(m, lo)
@@ -218,17 +208,12 @@ def relu(a):
 
 def _pairwise(a, b, torch_name: str, ca_name: str):
     if isinstance(a, Sym) or isinstance(b, Sym):
-        import casadi as ca
-
         s = a if isinstance(a, Sym) else b
         return s._binary(b if s is a else a, getattr(ca, ca_name), swap=s is b)
     if _is_casadi(a) or _is_casadi(b):
-        import casadi as ca
-
         return getattr(ca, ca_name)(a, b)
     if isinstance(a, (int, float)) and isinstance(b, (int, float)):
         return (min if torch_name == "minimum" else max)(a, b)
-    import torch
 
     if not isinstance(a, torch.Tensor):  # a number takes the tensor's dtype and device
         a = torch.as_tensor(a, dtype=b.dtype, device=b.device)
@@ -255,8 +240,6 @@ def _groups(a: Sym, axis: int) -> tuple[np.ndarray, tuple]:
 
 
 def _sum_sym(a: Sym, axis: int) -> Sym:
-    import casadi as ca
-
     groups, shape = _groups(a, axis)
     rows = np.repeat(np.arange(groups.shape[0]), groups.shape[1])
     sel = ca.DM(ca.Sparsity.triplet(groups.shape[0], a.size, rows.tolist(),
@@ -266,8 +249,6 @@ def _sum_sym(a: Sym, axis: int) -> Sym:
 
 def _tree_sym(a: Sym, axis: int, fn) -> Sym:
     """Reduce along ``axis`` with a binary ``fn`` in a balanced tree (log2(k) levels)."""
-    import casadi as ca
-
     groups, shape = _groups(a, axis)
     mx = a.mx
     while groups.shape[1] > 1:
@@ -300,8 +281,6 @@ def mean(a, axis: int):
 def amin(a, axis: int):
     """Minimum over ``axis``."""
     if isinstance(a, Sym):
-        import casadi as ca
-
         return _tree_sym(a, axis, ca.fmin)
     return a.amin(axis)
 
@@ -309,8 +288,6 @@ def amin(a, axis: int):
 def amax(a, axis: int):
     """Maximum over ``axis``."""
     if isinstance(a, Sym):
-        import casadi as ca
-
         return _tree_sym(a, axis, ca.fmax)
     return a.amax(axis)
 
@@ -322,15 +299,12 @@ def with_current(a, current):
     E.g. ``with_current(ego[..., :2], ctx.ego_state0[:2])``: positions from the present on.
     """
     if isinstance(a, Sym):
-        import casadi as ca
-
         if not isinstance(current, Sym):
             current = Sym.const(current)
         first = current.expand((a.shape[0], 1) + a.shape[2:])
         idx_a = a._index() + first.size
         idx = np.concatenate([first._index(), idx_a], axis=1)
         return Sym(ca.vertcat(first.mx, a.mx), (first.size + a.size,))._take(idx)
-    import torch
 
     if current.dtype != a.dtype:  # .to() costs microseconds even when it returns self
         current = current.to(a.dtype)

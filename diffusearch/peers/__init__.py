@@ -8,13 +8,13 @@
   planner) wrapped as a planner of our closed loop.
 """
 
+import importlib.util
+
 PEERS_EXTRA_HINT = "install the peers extra: pip install -e '.[peers]'"
 
 
 def missing_extra(module: str) -> str | None:
     """One-line reason why a peer cannot run (its package is missing), or None."""
-    import importlib.util
-
     if importlib.util.find_spec(module) is None:
         return f"{module} is not installed ({PEERS_EXTRA_HINT})"
     return None

@@ -16,7 +16,9 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 
+from diffusearch import map_index
 from diffusearch.peers import bridge
 from diffusearch.types import HORIZON_STEPS, Plan, Scene
 
@@ -40,7 +42,7 @@ def _route_reference(scene: Scene, extend_m: float) -> np.ndarray:
     lanes = scene.map.lanes
     route = [lid for lid in scene.route if lid in lanes]
     if not route:
-        cur = scene.map.lanes_at(scene.ego_state[:2])
+        cur = map_index.lanes_at(scene.map, scene.ego_state[:2])
         if not cur:
             raise ValueError(f"Scene({scene.name}): ego has no route and is on no lane")
         route = cur[:1]
@@ -57,8 +59,6 @@ def _route_reference(scene: Scene, extend_m: float) -> np.ndarray:
 
 def _remaining_route_m(scene: Scene) -> float:
     """Arc length from the ego's projection to the end of the mapped route [m] (inf: no route)."""
-    import shapely
-
     lanes = [scene.map.lanes[i] for i in scene.route if i in scene.map.lanes]
     if not lanes:
         return float("inf")
@@ -87,8 +87,9 @@ class ReactivePlannerPeer:
 
     # 1. one planner per map (its construction builds the road-boundary collision object)
     def _ensure_planner(self, scene: Scene):
+        # lazy: drivability checker, only for CommonRoad checks
         from commonroad_dc.boundary.boundary import create_road_boundary_obstacle
-        from commonroad_rp.reactive_planner import ReactivePlanner
+        from commonroad_rp.reactive_planner import ReactivePlanner  # lazy: the peers extra
         from commonroad_rp.utility.config import ReactivePlannerConfiguration
 
         if self._planner is not None and self._map_key is scene.map:
@@ -110,7 +111,7 @@ class ReactivePlannerPeer:
         self._co_cache = {}
 
     def _coordinate_system(self, scene: Scene):
-        from commonroad_clcs.config import CLCSParams
+        from commonroad_clcs.config import CLCSParams  # lazy: the peers extra
         from commonroad_rp.utility.utils_coordinate_system import CoordinateSystem
 
         key = tuple(scene.route)
@@ -121,6 +122,7 @@ class ReactivePlannerPeer:
 
     # 2. collision checker: road boundary + constant-velocity predictions of the agents
     def _collision_checker(self, scene: Scene, steps: int):
+        # lazy: drivability checker, only for CommonRoad checks
         import commonroad_dc.pycrcc as pycrcc
 
         cc = pycrcc.CollisionChecker()
@@ -142,7 +144,7 @@ class ReactivePlannerPeer:
 
     def plan(self, scene: Scene) -> Plan:
         """3. set the initial state, 4. plan, 5. convert (rear axle -> centre, extend to 8 s)."""
-        from commonroad_rp.state import ReactivePlannerState
+        from commonroad_rp.state import ReactivePlannerState  # lazy: the peers extra
 
         t0 = time.perf_counter()
         self._ensure_planner(scene)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from diffusearch import map_index
 from diffusearch.peers import bridge
 from diffusearch.types import Map, Rollout, VehicleParams
 
@@ -42,13 +43,15 @@ class RefereeResult:
 
 def road_polygons(road: Map):
     """pycrcc ShapeGroup of the buffered lane polygons of ``road`` (cached on the map)."""
+    # lazy: drivability checker, only for CommonRoad checks
     from commonroad_dc.boundary.boundary import create_road_polygons
 
-    if "cr_road_polygons" not in road._cache:
+    cache = map_index.derived(road)
+    if "cr_road_polygons" not in cache:
         sc = bridge.road_scenario(road)
-        road._cache["cr_road_polygons"] = create_road_polygons(
+        cache["cr_road_polygons"] = create_road_polygons(
             sc, method="lane_polygons", buffer=True, buf_width=0.05, resample=0, triangulate=False)
-    return road._cache["cr_road_polygons"]
+    return cache["cr_road_polygons"]
 
 
 def _ego_boxes(ego: np.ndarray, vehicle: VehicleParams) -> np.ndarray:
@@ -58,6 +61,7 @@ def _ego_boxes(ego: np.ndarray, vehicle: VehicleParams) -> np.ndarray:
 
 def referee_rollout(rollout: Rollout) -> RefereeResult:
     """Check a rollout's ego against its agents and its road with the drivability checker."""
+    # lazy: drivability checker, only for CommonRoad checks
     from commonroad_dc.collision.trajectory_queries import trajectory_queries as tq
 
     t0 = time.perf_counter()
@@ -79,8 +83,10 @@ def kinematic_feasibility(ego: np.ndarray, state0: np.ndarray, vehicle: VehicleP
     The steering angle per state is estimated as atan(L * yaw_rate / v). Slow (~0.5 s per 80 steps).
     Returns (feasible, number of feasible transitions).
     """
+    # lazy: commonroad-io takes ~0.7 s to import; only CommonRoad I/O needs it
     from commonroad.scenario.state import KSState
     from commonroad.scenario.trajectory import Trajectory
+    # lazy: drivability checker, only for CommonRoad checks
     from commonroad_dc.feasibility.feasibility_checker import trajectory_feasibility
     from commonroad_dc.feasibility.vehicle_dynamics import VehicleDynamics
     from commonroad.common.solution import VehicleType

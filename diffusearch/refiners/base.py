@@ -1,31 +1,20 @@
-"""The refiner protocol, the lazy name registry and the shared emergency brake.
+"""The refiner protocol and the emergency brake that the planner runs after every refiner.
 
 A refiner turns a joint prediction (ego proposal + agents) into a refined ego plan under an
-:class:`~diffusearch.objectives.ObjectiveSet` and a :class:`~diffusearch.types.Budget`::
-
-    refiner = get_refiner("mcts", c_puct=1.5)        # keyword arguments -> MCTSConfig
-    refinement = refiner.refine(prediction, context, objectives, budget)
-
-Registration is by module path, so ``names()`` lists refiners whose modules are not written
-yet (``get_refiner`` then raises ``ModuleNotFoundError`` naming the module). A registered
-class defines a frozen ``Config`` dataclass (its options) and takes ``config`` as its only
-constructor argument; ``get_refiner(name, **kw)`` builds ``cls(cls.Config(**kw))``.
+:class:`~diffusearch.objectives.ObjectiveSet` and a :class:`~diffusearch.types.Budget`; the
+name registry is :mod:`diffusearch.refiners.registry`.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import importlib
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from diffusearch.dynamics import rollout
 from diffusearch.geometry import fcl_first_collision
+from diffusearch.objectives import ObjectiveSet
 from diffusearch.types import Budget, PlanningContext, Prediction, Refinement, VehicleParams
-
-if TYPE_CHECKING:  # only the type of the objective set is needed here
-    from diffusearch.objectives import ObjectiveSet
 
 
 @runtime_checkable
@@ -33,71 +22,13 @@ class Refiner(Protocol):
     """Anything with ``refine(prediction, context, objectives, budget) -> Refinement``."""
 
     def refine(self, prediction: Prediction, context: PlanningContext,
-               objectives: "ObjectiveSet", budget: Budget) -> Refinement:
+               objectives: ObjectiveSet, budget: Budget) -> Refinement:
         """Refine ``prediction.ego`` ([T, 4], map frame, steps 1..T after ``context.ego_state0``).
 
         Returns a :class:`Refinement` with ``trajectory`` [T, 4], ``actions`` [T, 2] and ``info``
         (at least ``reward``, ``breakdown``, ``time_s``, ``failed``, ``message``).
         """
         ...
-
-
-_REGISTRY: dict[str, str] = {
-    "none": "diffusearch.refiners.none:NoneRefiner",
-    "mcts": "diffusearch.refiners.mcts.refiner:MCTSRefiner",
-    "casadi": "diffusearch.refiners.casadi_refiner:CasadiRefiner",
-    "pluto": "diffusearch.refiners.pluto:PlutoRefiner",
-}
-
-
-def register(name: str, target: str | type, *, overwrite: bool = False) -> None:
-    """Register a refiner class (or ``"module:Class"`` path) under ``name``.
-
-    Raises:
-        ValueError: ``name`` is taken and ``overwrite`` is False.
-    """
-    if name in _REGISTRY and not overwrite:
-        raise ValueError(f"refiner {name!r} is already registered ({_REGISTRY[name]})")
-    if not isinstance(target, str):
-        target = f"{target.__module__}:{target.__qualname__}"
-    _REGISTRY[name] = target
-
-
-def names() -> tuple[str, ...]:
-    """Registered refiner names (also those whose module may not exist yet)."""
-    return tuple(_REGISTRY)
-
-
-def refiner_class(name: str) -> type:
-    """Import and return the class registered as ``name``.
-
-    Raises:
-        KeyError: unknown name (the message lists the registered ones).
-        ModuleNotFoundError: the registered module does not exist (yet).
-    """
-    if name not in _REGISTRY:
-        raise KeyError(f"unknown refiner {name!r}; registered: {', '.join(_REGISTRY)}")
-    module, _, attr = _REGISTRY[name].partition(":")
-    return getattr(importlib.import_module(module), attr)
-
-
-def get_refiner(name: str, **config: Any) -> Refiner:
-    """Construct the refiner ``name`` with its ``Config(**config)``.
-
-    Raises:
-        KeyError: unknown refiner name.
-        TypeError: an option that the refiner's ``Config`` does not have (the message lists them).
-    """
-    cls = refiner_class(name)
-    cfg_type = getattr(cls, "Config", None)
-    if cfg_type is None:
-        return cls(**config)
-    known = {f.name for f in dataclasses.fields(cfg_type)}
-    unknown = sorted(set(config) - known)
-    if unknown:
-        raise TypeError(f"refiner {name!r}: unknown option(s) {unknown}; "
-                        f"{cfg_type.__name__} has {sorted(known)}")
-    return cls(cfg_type(**config))
 
 
 # ----------------------------------------------------------------------------- emergency brake

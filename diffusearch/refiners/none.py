@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from diffusearch import objectives as obj
+from diffusearch.dynamics import actions_from_trajectory
 from diffusearch.types import Budget, PlanningContext, Prediction, Refinement
 
 
@@ -32,16 +34,12 @@ class NoneRefiner:
     def refine(self, prediction: Prediction, context: PlanningContext, objectives,
                budget: Budget) -> Refinement:
         """Return the proposal; ``info`` has its reward and breakdown when ``config.score``."""
-        from diffusearch.dynamics import actions_from_trajectory
-
         t0 = time.perf_counter()
         ego = np.asarray(prediction.ego, np.float64)
         actions = actions_from_trajectory(context.ego_state0[None], ego[None], context.vehicle,
                                           context.dt_s)[0]
         info = {"failed": False, "message": "", "emergency_brake": False}
         if self.config.score and objectives is not None:
-            from diffusearch import objectives as obj
-
             info["reward"] = float(obj.mcts_reward(objectives, context)(ego[None])[0])
             info["breakdown"] = {k: float(v[0]) for k, v in
                                  obj.breakdown(objectives, context, ego[None]).items()}

@@ -10,7 +10,7 @@ As PLUTO (``src/post_processing/trajectory_evaluator.py``) post-processes its le
    simulated motion, while the output is the selected candidate plan itself (as in PLUTO and
    PDM-Closed), so a kept proposal is returned unchanged.
 3. Score: the PDM/PLUTO rule-based scorer
-   (:func:`diffusearch.metrics.pdm_scorer.score_candidates`, ``variant="pluto"``: multiplicative
+   (:func:`diffusearch.scoring.score_candidates`, ``variant="pluto"``: multiplicative
    no at-fault collision, drivable area, driving direction; weighted progress 5, TTC 5, speed
    limit 2, comfort 2) + ``closeness_weight`` x exp(-mean L2 to the proposal / ``closeness_m``),
    the stand-in for PLUTO's "+ 0.25 x learned score".
@@ -33,6 +33,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from diffusearch import objectives as obj
+from diffusearch.dynamics import actions_from_trajectory, rollout
+from diffusearch.refiners.base import emergency_brake
+from diffusearch.scoring import score_candidates
+from diffusearch.tracker import track
 from diffusearch.types import AgentType, Budget, PlanningContext, Prediction, Refinement
 
 __all__ = ["PlutoConfig", "PlutoRefiner", "perturb_candidates"]
@@ -121,8 +126,6 @@ class PlutoRefiner:
             traj, actions, info = self._select(proposal, state0, prediction, context, offsets)
             info["reduced_candidates"] = bool(reduced)
         except Exception as exc:  # noqa: BLE001 -- never raise into the planning loop
-            from diffusearch.dynamics import actions_from_trajectory
-
             traj = proposal.copy()
             actions = actions_from_trajectory(state0[None], proposal[None], context.vehicle)[0]
             info = {"failed": True, "message": f"PlutoRefiner: kept the proposal: {exc!r}",
@@ -135,11 +138,6 @@ class PlutoRefiner:
         return Refinement(trajectory=traj, actions=actions, info=info)
 
     def _select(self, proposal, state0, prediction, context, offsets):
-        from diffusearch.dynamics import actions_from_trajectory, rollout
-        from diffusearch.metrics.pdm_scorer import score_candidates
-        from diffusearch.refiners.base import emergency_brake
-        from diffusearch.tracker import track
-
         cfg = self.config
         # 1. candidates: proposal + lateral offsets x speed scalings
         plans, offsets, scales = perturb_candidates(state0, proposal, offsets, cfg.speed_scales,
@@ -250,8 +248,6 @@ def _add_objective_info(info: dict, objectives, context, traj: np.ndarray) -> No
     if objectives is None:
         return
     try:
-        from diffusearch import objectives as obj
-
         tctx = obj.torch_context(context)  # built once for both calls
         reward = obj.mcts_reward(objectives, tctx, compile=False)(traj[None])
         info["reward"] = float(np.asarray(reward).reshape(-1)[0])

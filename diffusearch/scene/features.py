@@ -15,7 +15,10 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
+import shapely
+import torch
 
+from diffusearch import map_index
 from diffusearch.types import HISTORY_STEPS, HORIZON_STEPS, AgentType, Scene
 
 MAX_NEIGHBOURS = 32
@@ -137,7 +140,7 @@ def _map_lanes(scene: Scene) -> dict:
     distance to the ego) and the polylines of its *chain* (the lane with its first predecessors
     and successors joined, ~1 m spacing), so that a lane token describes the road ahead whether
     the map cuts it into 40 m lanelets (exiD, SinD) or keeps 500 m lanes (highD)."""
-    cache = scene.map._cache
+    cache = map_index.derived(scene.map)
     if "features.lanes" in cache:
         return cache["features.lanes"]
     by_id = scene.map.lanes
@@ -202,7 +205,7 @@ def _interp_rows(s_rows: np.ndarray, v_rows: np.ndarray, npts: np.ndarray,
 def _components(scene: Scene) -> dict[int, int]:
     """Connected components of the lane graph (successor, predecessor and adjacency links,
     undirected): ``{lane id: component label}``, cached on the map."""
-    cache = scene.map._cache
+    cache = map_index.derived(scene.map)
     if "features.components" not in cache:
         lanes = scene.map.lanes
         parent = {i: i for i in lanes}
@@ -231,16 +234,15 @@ def ego_road(scene: Scene, x: float, y: float) -> set[int] | None:
     comp = _components(scene)
     if len(set(comp.values())) <= 1:
         return None
-    here = scene.map.lanes_at(np.array([x, y])) or [scene.map.nearest_lane(np.array([x, y]))]
+    xy = np.array([x, y])
+    here = map_index.lanes_at(scene.map, xy) or [map_index.nearest_lane(scene.map, xy)]
     labels = {comp[i] for i in here}
     return {i for i, c in comp.items() if c in labels}
 
 
 def _off_road_agents(scene: Scene, road: set[int], x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """[N] bool: the point lies on some lane and on none of ``road``'s lanes."""
-    import shapely
-
-    tree, ids = scene.map.lane_tree()
+    tree, ids = map_index.lane_tree(scene.map)
     pt_idx, lane_idx = tree.query(shapely.points(np.stack([x, y], -1)), predicate="intersects")
     on_any = np.zeros(len(x), bool)
     on_road = np.zeros(len(x), bool)
@@ -401,8 +403,6 @@ def collate(items: list[SceneTensors]) -> SceneTensors:
 
 def as_torch(st: SceneTensors, device: str = "cpu") -> dict:
     """Dict of torch tensors (float32 / bool / int64) of a (batched) SceneTensors."""
-    import torch
-
     out = {}
     for f in fields(SceneTensors):
         v = getattr(st, f.name)

@@ -30,6 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from diffusearch.geometry import box_signed_distance
+from diffusearch.idm import idm_accel
 from diffusearch.types import VEHICLE_TYPES, Scene
 
 AGENT_MODES = ("log", "idm")
@@ -111,8 +113,6 @@ class IDMAgents:
     mode = "idm"
 
     def __init__(self, scene: Scene, steps: int, seed: int = 0, params: IDMParams = IDMParams()):
-        from diffusearch.idm import idm_accel  # vectorised IDM law
-
         self._idm_accel = idm_accel
         self.p = params
         a, c = scene.agents, scene.current
@@ -122,7 +122,6 @@ class IDMAgents:
         is_vehicle = np.isin(a.agent_type, [int(t) for t in VEHICLE_TYPES])
         start_valid = a.valid[:, c]
         ego_box = np.array([*scene.ego_state[:3], scene.vehicle.length_m, scene.vehicle.width_m])
-        from diffusearch.geometry import box_signed_distance
 
         overlap = np.zeros(n, bool)
         if n:

@@ -33,19 +33,36 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
+import ctypes
 import dataclasses
 import json
 import math
+import multiprocessing as mp
 import os
+import platform
 import signal
 import subprocess
 import sys
 import threading
 import time
 import traceback
+from multiprocessing.connection import wait as wait_any
+from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
 from typing import Iterator
 
+import torch
+from tqdm import tqdm
+
+from diffusearch.metrics import evaluate, scenario_score
+from diffusearch.peers import missing_extra
+from diffusearch.peers.referee import referee_rollout
+from diffusearch.sim import agreement, planners as reg, tables
+from diffusearch.sim.agents import AGENT_MODES
+from diffusearch.sim.planners import make_planner
+from diffusearch.sim.rollout_io import save_rollout
+from diffusearch.sim.scenes import DATASETS, benchmark_scenes, hard_reason
+from diffusearch.sim.simulator import _blas_one_thread, simulate
 from diffusearch.sim.store import ResultStore, job_key
 from diffusearch.types import Scene
 
@@ -89,12 +106,7 @@ def _init_worker(scenes: list[Scene], hard: list[str | None]) -> None:
     global _SCENES, _HARD
     for k, v in _ONE_THREAD.items():
         os.environ.setdefault(k, v)
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:
-        pass
+    torch.set_num_threads(1)
     _SCENES, _HARD = scenes, hard
 
 
@@ -110,16 +122,11 @@ def _finite(x):
 
 def run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
     """Simulate and score one job (BLAS on 1 thread); never raises (errors go into the row)."""
-    from diffusearch.sim.simulator import _blas_one_thread
-
     with _blas_one_thread():
         return _run_job(job, scene, hard, cfg)
 
 
 def _run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
-    from diffusearch.sim.planners import make_planner
-    from diffusearch.sim.simulator import simulate
-
     row = {"key": job.key, "planner": job.planner, "agents": job.agents,
            "scenario": job.scenario, "dataset": scene.dataset, "hard": hard, "seed": job.seed,
            "metrics": {}, "score": None, "error": None, "traceback": None}
@@ -127,8 +134,6 @@ def _run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
     try:
         if job.planner not in _PLANNERS:
             _PLANNERS[job.planner] = make_planner(job.planner)
-        from diffusearch.metrics import evaluate
-
         ro = simulate(scene, _PLANNERS[job.planner], agents=job.agents,
                       duration_s=cfg.duration_s, seed=job.seed,
                       min_duration_s=cfg.min_duration_s, planner_name=job.planner)
@@ -143,15 +148,11 @@ def _run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
         row["metrics"] = {k: _finite(float(v)) for k, v in m.items()}
         row["score"] = _finite(float(m["score"])) if "score" in m else None
         if row["score"] is None:
-            from diffusearch.metrics import scenario_score
-
             row["score"] = _finite(float(scenario_score(m)))
         rt = ro.info["planner_runtime_s"]
         row.update(steps=ro.info["steps"], duration_s=ro.info["duration_s"],
                    planner_ms_mean=1e3 * sum(rt) / len(rt), planner_ms_max=1e3 * max(rt))
         if cfg.rollout_dir:
-            from diffusearch.sim.rollout_io import save_rollout
-
             save_rollout(ro, Path(cfg.rollout_dir) / job.key.replace("|", "__"))
     except Exception as e:  # noqa: BLE001 - recorded, the run goes on
         row["error"] = f"{type(e).__name__}: {e}"
@@ -174,8 +175,6 @@ def _our_facts(rep) -> dict:
 
 def _referee(ro) -> dict:
     """commonroad-drivability-checker verdict of one rollout (JSON-able)."""
-    from diffusearch.peers.referee import referee_rollout
-
     r = referee_rollout(ro)
     return {"first_collision_step": r.first_collision_step,
             "first_offroad_step": r.first_offroad_step, "build_s": r.build_s, "check_s": r.check_s}
@@ -183,8 +182,6 @@ def _referee(ro) -> dict:
 
 def referee_unavailable() -> str | None:
     """One line naming the missing extra, or None when the referee can run."""
-    from diffusearch.peers import missing_extra
-
     return missing_extra("commonroad_dc")
 
 
@@ -193,17 +190,6 @@ def _pool_job(job: Job, cfg: RunConfig) -> dict:
 
 
 # ----------------------------------------------------------------------------- executors
-def _strip_caches(scenes: list[Scene]) -> list[Scene]:
-    """Scenes without the maps' lazy caches (STRtrees, ESDFs) for shipping to workers."""
-    maps = {}
-    out = []
-    for s in scenes:
-        if id(s.map) not in maps:
-            maps[id(s.map)] = dataclasses.replace(s.map, _cache={})
-        out.append(dataclasses.replace(s, map=maps[id(s.map)]))
-    return out
-
-
 def _run_serial(jobs, scenes, hard, cfg) -> Iterator[dict]:
     _init_worker(scenes, hard)
     for j in jobs:
@@ -227,8 +213,6 @@ def _die_with_parent(parent_pid: int) -> None:
     watch = True
     if sys.platform.startswith("linux"):
         try:
-            import ctypes
-
             libc = ctypes.CDLL(None, use_errno=True)
             watch = libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) != 0  # 1 = PR_SET_PDEATHSIG
         except (OSError, AttributeError):
@@ -247,10 +231,6 @@ def _die_with_parent(parent_pid: int) -> None:
 def _registered_rows(needed: set[str]) -> dict[str, bytes]:
     """Planner rows registered in this process (``planners.register``), each factory pickled
     by name for the spawned workers; a note for those that cannot be sent."""
-    from multiprocessing.reduction import ForkingPickler
-
-    from diffusearch.sim import planners as reg
-
     rows = {}
     for name, factory in reg._REGISTRY.items():
         try:
@@ -272,9 +252,6 @@ def _worker_main(conn, parent_pid: int) -> None:
     except (EOFError, OSError):
         return
     _init_worker(scenes, hard)
-    from multiprocessing.reduction import ForkingPickler
-
-    from diffusearch.sim import planners as reg
 
     for name, blob in rows.items():
         if name not in reg._REGISTRY:
@@ -366,16 +343,12 @@ def _run_pool(jobs, scenes, hard, cfg, workers: int,
     whose worker died before starting it is run again; workers that keep dying before they start
     a simulation stop the run (RuntimeError).
     """
-    import multiprocessing as mp
-    from multiprocessing.connection import wait as wait_any
-    from multiprocessing.reduction import ForkingPickler
-
     for k, v in _ONE_THREAD.items():  # read by the workers' numpy / torch at import
         os.environ.setdefault(k, v)
     ctx = mp.get_context("spawn")
     todo = collections.deque(jobs)
     payload = bytes(ForkingPickler.dumps(
-        (_strip_caches(scenes), hard, _registered_rows({j.planner for j in jobs}), cfg)))
+        (scenes, hard, _registered_rows({j.planner for j in jobs}), cfg)))
     pool = [_Worker(ctx, payload) for _ in range(min(workers, len(todo)))]
     failed_starts = 0  # workers in a row that died before starting their job
     clean = False
@@ -439,7 +412,7 @@ def _run_pool(jobs, scenes, hard, cfg, workers: int,
 
 
 def _ray_remote():
-    import ray
+    import ray  # lazy: the ray extra
 
     @ray.remote(num_cpus=1)
     def _ray_job(job: Job, scenes_ref, hard, cfg: RunConfig) -> dict:
@@ -450,7 +423,7 @@ def _ray_remote():
 
 
 def _run_ray(jobs, scenes, hard, cfg, address: str | None, num_cpus: int | None) -> Iterator[dict]:
-    import ray
+    import ray  # lazy: the ray extra
 
     started = False
     if not ray.is_initialized():
@@ -466,7 +439,7 @@ def _run_ray(jobs, scenes, hard, cfg, address: str | None, num_cpus: int | None)
         started = True
     try:
         remote = _ray_remote()
-        scenes_ref = ray.put(_strip_caches(scenes))
+        scenes_ref = ray.put(scenes)
         pending = [remote.remote(j, scenes_ref, hard, cfg) for j in jobs]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
@@ -489,8 +462,6 @@ def run_jobs(jobs: list[Job], scenes: list[Scene], store: ResultStore, cfg: RunC
     Returns:
         {"done": n simulations run now, "errors": n, "wall_s": s, "sims_per_min": rate}.
     """
-    from tqdm import tqdm
-
     if sim_timeout is not None:
         if not (isinstance(sim_timeout, (int, float)) and math.isfinite(sim_timeout)
                 and sim_timeout > 0):
@@ -500,8 +471,6 @@ def run_jobs(jobs: list[Job], scenes: list[Scene], store: ResultStore, cfg: RunC
                              f"workers={workers!r}: a simulation in this process cannot be "
                              "stopped from outside")
     if hard is None:
-        from diffusearch.sim.scenes import hard_reason
-
         hard = [hard_reason(s, cfg.duration_s) for s in scenes]
     have = store.done_keys()
     todo = [j for j in jobs if j.key not in have]
@@ -551,7 +520,7 @@ def out_lock(out):
     out.mkdir(parents=True, exist_ok=True)
     key = str(out.resolve())
     try:
-        import fcntl
+        import fcntl  # POSIX only (None elsewhere: no lock)
     except ImportError:
         fcntl = None
     if key in _HELD or fcntl is None:
@@ -627,8 +596,6 @@ def _names(text: str) -> list[str]:
 
 def _planner_list(text: str) -> str:
     """Comma-separated planner rows, each a known name (built later: a missing extra skips)."""
-    from diffusearch.sim import planners as reg
-
     rows = _names(text)
     if not rows:
         raise argparse.ArgumentTypeError(f"no planner row in {text!r}; known: "
@@ -643,8 +610,6 @@ def _planner_list(text: str) -> str:
 
 def _agent_list(text: str) -> str:
     """Comma-separated agent modes (log, idm)."""
-    from diffusearch.sim.agents import AGENT_MODES
-
     modes = _names(text)
     bad = [m for m in modes if m not in AGENT_MODES]
     if not modes or bad:
@@ -690,8 +655,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def machine_line() -> str:
     """CPUs, CPU model and memory of this machine, for the tables' machine line."""
-    import platform
-
     try:
         model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo")
                      if line.startswith("model name"))
@@ -731,10 +694,6 @@ def run_on_scenes(scenes: list[Scene], planners: str, agents: str, out: Path, *,
     Returns:
         (planner rows run, agent modes, the store rows of these jobs, run statistics).
     """
-    from diffusearch.sim import planners as reg
-    from diffusearch.sim import agreement, tables
-    from diffusearch.sim.scenes import DATASETS, hard_reason
-
     _check(planners, _planner_list, "--planners")
     _check(agents, _agent_list, "--agents")
     _check(str(duration_s), _seconds, "--duration")
@@ -795,8 +754,6 @@ def run_on_scenes(scenes: list[Scene], planners: str, agents: str, out: Path, *,
 
 
 def run(args: argparse.Namespace) -> int:
-    from diffusearch.sim.scenes import benchmark_scenes
-
     if args.max_scenarios is not None:
         _check(str(args.max_scenarios), _int_at_least(1, " (leave it out for no limit)"),
                "--max-scenarios")

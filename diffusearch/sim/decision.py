@@ -28,6 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from diffusearch.metrics.nuplan import MULTIPLIERS, WEIGHTS
+from diffusearch.model.evaluate import write_section
+from diffusearch.sim import benchmark
+from diffusearch.sim.render import render
+from diffusearch.sim.rollout_io import load_rollout
 from diffusearch.sim.scenes import DATASETS, benchmark_scenes
 from diffusearch.sim.tables import MODE_LABEL, markdown
 
@@ -241,9 +245,6 @@ def report(rows, datasets, planners, modes, render_paths: dict | None = None) ->
 
 def render_worst(rows, planners, rollout_dir: Path, out_dir: Path, k: int) -> dict[str, str]:
     """GIF + PNG of the ``k`` worst simulations per row from the saved rollouts -> {key: path}."""
-    from diffusearch.sim.render import render
-    from diffusearch.sim.rollout_io import load_rollout
-
     paths = {}
     for p in planners:
         for i, r in enumerate(worst(rows, p, k)):
@@ -262,24 +263,22 @@ def render_worst(rows, planners, rollout_dir: Path, out_dir: Path, k: int) -> di
 
 # ----------------------------------------------------------------------------- CLI
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from diffusearch.sim import benchmark as b
-
-    p.add_argument("--planners", type=b._planner_list, default=",".join(DECISION_ROWS))
-    p.add_argument("--agents", type=b._agent_list, default="log,idm")
+    p.add_argument("--planners", type=benchmark._planner_list, default=",".join(DECISION_ROWS))
+    p.add_argument("--agents", type=benchmark._agent_list, default="log,idm")
     p.add_argument("--data", default=None, help="CommonRoad data folder (default: shared data)")
     p.add_argument("--split", default="val", help="val (the decision split) | synthetic")
-    p.add_argument("--per-dataset", type=b._int_at_least(1), default=PER_DATASET,
+    p.add_argument("--per-dataset", type=benchmark._int_at_least(1), default=PER_DATASET,
                    help="val scenes per dataset (seeded hash order)")
-    p.add_argument("--max-scenes", type=b._int_at_least(1), default=None,
+    p.add_argument("--max-scenes", type=benchmark._int_at_least(1), default=None,
                    help="only the first N scenes of the split (datasets interleaved)")
-    p.add_argument("--hard", type=b._int_at_least(0), default=HARD_PER_DATASET,
+    p.add_argument("--hard", type=benchmark._int_at_least(0), default=HARD_PER_DATASET,
                    help="extra hard val scenes per dataset (SinD, exiD)")
-    p.add_argument("--workers", type=b._workers, default="2",
+    p.add_argument("--workers", type=benchmark._workers, default="2",
                    help="N local processes (0: in-process) or 'ray'")
     p.add_argument("--ray-address", default=None)
     p.add_argument("--out", default="out/decision", help="one run at a time: <out>/.lock")
     p.add_argument("--resume", action="store_true")
-    p.add_argument("--duration", type=b._seconds, default=15.0)
+    p.add_argument("--duration", type=benchmark._seconds, default=15.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--render-worst", type=int, default=5, help="renders per row (0: none)")
     p.add_argument("--referee", action=argparse.BooleanOptionalAction, default=False)
@@ -291,8 +290,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from diffusearch.sim import benchmark
-
     if args.per_dataset < 1 or args.hard < 0:
         raise SystemExit("--per-dataset must be >= 1 and --hard >= 0")
     benchmark._check(args.workers, benchmark._workers, "--workers")
@@ -352,7 +349,5 @@ def _run(args: argparse.Namespace, benchmark) -> int:
     (out / "decision_scenes.json").write_text(json.dumps([s.name for s in scenes], indent=1))
     print(head + md)
     if args.section:
-        from diffusearch.model.evaluate import write_section
-
         write_section(Path(args.section), "decision", head + md)
     return 0

@@ -32,6 +32,12 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable
 
+from diffusearch.baselines import ExpertPlanner, IDMPlanner, PDMClosedPlanner
+from diffusearch.objectives import ObjectiveSet
+from diffusearch.peers import PEERS_EXTRA_HINT
+from diffusearch.peers.reactive import ReactivePlannerPeer
+from diffusearch.planner import Planner
+
 BASELINES = ("expert", "idm", "pdm_closed", "cv_mcts")
 PEERS = ("reactive_planner",)
 DIFFUSEARCH_ROWS = ("diffusion_only", "diffusion_guidance", "diffusion_mcts", "diffusearch",
@@ -52,44 +58,30 @@ class PlannerUnavailable(RuntimeError):
 
 
 def _expert():
-    from diffusearch.baselines import ExpertPlanner
-
     return ExpertPlanner()
 
 
 def _idm():
-    from diffusearch.baselines import IDMPlanner
-
     return IDMPlanner()
 
 
 def _pdm():
-    from diffusearch.baselines import PDMClosedPlanner
-
     return PDMClosedPlanner()
 
 
 def _cv_mcts():
     """The Planner without the model: constant-velocity proposal refined by MCTS."""
-    try:
-        from diffusearch.planner import Planner
-    except Exception as e:  # noqa: BLE001
-        raise PlannerUnavailable(f"diffusearch.planner.Planner not importable ({type(e).__name__}: {e})")
     return Planner(refiner="mcts", guidance=False, proposal="constant_velocity",
                    max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
 
 
 def _reactive():
     """commonroad-reactive-planner (needs commonroad_rp, commonroad_dc, commonroad_clcs)."""
-    try:
-        from diffusearch.peers.reactive import ReactivePlannerPeer
-
+    try:  # lazy: the peers extra may be absent
         import commonroad_clcs  # noqa: F401 - imported lazily by the peer; fail here, in one line
         import commonroad_dc  # noqa: F401
         import commonroad_rp  # noqa: F401
     except ImportError as e:
-        from diffusearch.peers import PEERS_EXTRA_HINT
-
         raise PlannerUnavailable(f"{e.name or e} is not installed ({PEERS_EXTRA_HINT})") from None
     return ReactivePlannerPeer()
 
@@ -101,11 +93,6 @@ _REGISTRY: dict[str, Callable[[], object]] = {"expert": _expert, "idm": _idm, "p
 def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
                  paper: bool = False):
     """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``."""
-    try:
-        from diffusearch.objectives import ObjectiveSet
-        from diffusearch.planner import Planner
-    except Exception as e:  # noqa: BLE001 - any import failure makes the row unavailable
-        raise PlannerUnavailable(f"diffusearch.planner.Planner not importable ({type(e).__name__}: {e})")
     objectives = ObjectiveSet.default().without(*without)
     kw = dict(refiner=refiner, guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
     if not paper:
@@ -126,12 +113,7 @@ def names(include_ablations: bool = True) -> tuple[str, ...]:
     """Every row name (ablations only if the objective registry is importable)."""
     out = list(BASELINES) + list(PEERS) + list(DIFFUSEARCH_ROWS)
     if include_ablations:
-        try:
-            from diffusearch.objectives import ObjectiveSet
-
-            out += [_ABLATION_PREFIX + n for n in ObjectiveSet.default().names]
-        except Exception:  # noqa: BLE001 - no objectives yet: no ablation rows
-            pass
+        out += [_ABLATION_PREFIX + n for n in ObjectiveSet.default().names]
     return tuple(out)
 
 

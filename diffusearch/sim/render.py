@@ -16,19 +16,23 @@ from pathlib import Path
 
 import numpy as np
 
+from diffusearch.data import load_scenes
+from diffusearch.sim import load_rollout, save_rollout, simulate
+from diffusearch.sim.planners import make_planner
+from diffusearch.sim.simulator import rollout_scene
+from diffusearch.synthetic import SCENARIO_KINDS, make_scenario, suite
 from diffusearch.types import Rollout
 
 
 def draw_frame(rollout: Rollout, t: int, radius_m: float = 50.0, dpi: int = 80,
                figsize=(6.0, 6.0)):
     """One frame (PIL RGB image) of ``rollout`` at step ``t``."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib and PIL load only when a frame is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from PIL import Image
 
-    from diffusearch.sim.simulator import rollout_scene
     from diffusearch.viz import plot_scene
 
     scene = rollout_scene(rollout, t)
@@ -97,8 +101,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _find_scene(name: str, split: str, data):
     if split == "synthetic":
-        from diffusearch.synthetic import SCENARIO_KINDS, make_scenario, suite
-
         for s in suite(64):
             if s.name == name:
                 return s
@@ -106,7 +108,6 @@ def _find_scene(name: str, split: str, data):
         if kind in SCENARIO_KINDS:
             return make_scenario(kind, int(seed or 0))
         raise SystemExit(f"--scenario {name!r}: not a synthetic scene (kinds: {SCENARIO_KINDS})")
-    from diffusearch.data import load_scenes
 
     for s in load_scenes(split=split, data_dir=data, future_steps=80, max_future_steps=230):
         if s.name == name:
@@ -115,9 +116,6 @@ def _find_scene(name: str, split: str, data):
 
 
 def run(args: argparse.Namespace) -> int:
-    from diffusearch.sim import load_rollout, save_rollout, simulate
-    from diffusearch.sim.planners import make_planner
-
     if args.rollout:
         ro = load_rollout(args.rollout)
     else:

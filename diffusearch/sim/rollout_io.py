@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import shapely
 
 from diffusearch.types import Lane, Map, Rollout, Tracks, VehicleParams
 
@@ -42,8 +43,6 @@ def _jsonable(x):
 
 def save_rollout(rollout: Rollout, path) -> Path:
     """Write ``rollout`` to ``<stem>.npz`` and ``<stem>.json``; returns the npz path."""
-    import shapely
-
     stem = _stem(path)
     stem.parent.mkdir(parents=True, exist_ok=True)
     arrays = {"ego": rollout.ego, "ego_accel": rollout.ego_accel, "ego_steer": rollout.ego_steer,
@@ -82,8 +81,6 @@ def load_rollout(path) -> Rollout:
     Raises:
         FileNotFoundError / ValueError naming the file and what is missing.
     """
-    import shapely
-
     stem = _stem(path)
     npz, js = stem.with_suffix(".npz"), stem.with_suffix(".json")
     for f in (npz, js):

@@ -21,8 +21,12 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
+import shapely
 
+from diffusearch import map_index
+from diffusearch.data import load_scenes
 from diffusearch.sim.simulator import ScenarioTooShort, sim_steps
+from diffusearch.synthetic import suite
 from diffusearch.types import VEHICLE_TYPES, Scene
 
 DATASETS = ("highD", "SinD", "exiD")
@@ -64,14 +68,11 @@ def benchmark_scenes(split: str = "val", datasets=None, data_dir=None,
     SinD and exiD only, up to ``max_per_dataset`` each, drawn from 25 x as many candidates).
     """
     if split == "synthetic":
-        from diffusearch.synthetic import suite
-
         scenes = suite(max_per_dataset or 12, seed=seed)
         return select(scenes, None, seed, duration_s, min_duration_s)
     hard_only = split == "val-hard"
     if split not in ("val", "train", "val-hard"):
         raise ValueError(f"--split {split!r}: expected val, train, val-hard or synthetic")
-    from diffusearch.data import load_scenes
 
     datasets = list(datasets or (("SinD", "exiD") if hard_only else DATASETS))
     scenes = []
@@ -99,8 +100,6 @@ def _turn(path: np.ndarray) -> bool:
 
 
 def _crossing_traffic(scene: Scene, steps: int) -> bool:
-    import shapely
-
     c, dt = scene.current, scene.dt_s
     e = scene.ego.window(c, c + steps)
     exy = np.stack([e.x[0], e.y[0]], -1)
@@ -132,7 +131,7 @@ def _lane_change_with_traffic(scene: Scene, steps: int) -> bool:
     if len(path) < 2:
         return False
     m = scene.map
-    start, end = set(m.lanes_at(path[0, :2])), set(m.lanes_at(path[-1, :2]))
+    start, end = set(map_index.lanes_at(m, path[0, :2])), set(map_index.lanes_at(m, path[-1, :2]))
     if not start or not end:
         return False
     seen, frontier = set(start), set(start)

@@ -19,12 +19,15 @@ from __future__ import annotations
 
 import dataclasses
 import random
+import sys
 import time
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from diffusearch.sim.agents import AGENT_MODES, make_agents
+from diffusearch.tracker import track
 from diffusearch.types import (HISTORY_STEPS, HORIZON_STEPS, Rollout, Scene, Tracks,
                                check_scene_type)
 
@@ -58,8 +61,6 @@ def sim_steps(scene: Scene, duration_s: float = 15.0, min_duration_s: float = 8.
 
 def _seed_all(seed: int) -> None:
     """Seed python, numpy and (if imported) torch global generators for one planning call."""
-    import sys
-
     random.seed(seed)
     np.random.seed(seed % (2**32))
     if "torch" in sys.modules:
@@ -68,13 +69,7 @@ def _seed_all(seed: int) -> None:
 
 def _blas_one_thread():
     """Context limiting BLAS to 1 thread (small matrices; 2 threads on a 2-core CPU made
-    the tracker's 80x80 solves ~25x slower). A no-op without ``threadpoolctl``."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # optional: only speed depends on it
-        import contextlib
-
-        return contextlib.nullcontext()
+    the tracker's 80x80 solves ~25x slower)."""
     return threadpool_limits(limits=1, user_api="blas")
 
 
@@ -174,8 +169,6 @@ def simulate(scene: Scene, planner, agents: str = "log", duration_s: float = 15.
 
 
 def _simulate(scene, planner, agents, duration_s, seed, min_duration_s, planner_name, horizon):
-    from diffusearch.tracker import track  # nuPlan's LQR tracker + bicycle
-
     if agents not in AGENT_MODES:
         raise ValueError(f"agents={agents!r}: unknown agent mode, expected one of {AGENT_MODES}")
     check_scene_type(scene, "simulate")

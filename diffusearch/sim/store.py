@@ -18,6 +18,8 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
+
 
 def job_key(planner: str, agents: str, scenario: str, seed: int = 0) -> str:
     """Identity of one simulation in the store."""
@@ -89,8 +91,6 @@ class ResultStore:
 
 
 def _default(x):
-    import numpy as np
-
     if isinstance(x, np.generic):
         return x.item()
     if isinstance(x, np.ndarray):

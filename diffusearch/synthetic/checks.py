@@ -7,6 +7,7 @@ All checks take a :class:`~diffusearch.types.Scene` and use the exact box geomet
 from __future__ import annotations
 
 import numpy as np
+import shapely
 
 from diffusearch.geometry import box_corners, box_signed_distance, fcl_first_collision
 from diffusearch.types import HORIZON_STEPS, Scene
@@ -50,8 +51,6 @@ def agents_clearance(scene: Scene) -> float:
 def expert_offroad_m(scene: Scene, start: int | None = None) -> float:
     """Largest distance [m] of an ego box corner outside the drivable area (0 if inside),
     over steps ``start`` (default: the current step) to the end of the axis."""
-    import shapely
-
     start = scene.current if start is None else start
     valid = scene.ego.valid[0, start:]
     corners = box_corners(ego_boxes(scene)[start:][valid]).reshape(-1, 2)

@@ -13,9 +13,11 @@ Lane ids: ``100 * segment + lane index`` on roads (lane 0 is the rightmost).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
+import shapely
 
 from diffusearch.types import Lane, Map
 
@@ -133,8 +135,6 @@ def _road_lanes(ref: RefPath, cuts: list[float], num_lanes: int, width_m: float,
 
 
 def _make_map(lanes: dict[int, Lane], name: str) -> Map:
-    import shapely
-
     area = shapely.union_all([ln.polygon() for ln in lanes.values()])
     m = Map(lanes=lanes, drivable_area=area, name=name)
     m.validate()
@@ -200,7 +200,6 @@ def on_ramp(num_lanes: int = 2, length_m: float = 1200.0, *, ramp_start_s: float
     acc = offset_lane(9001, ref, accel_start_s, accel_end_s, -width_m, width_m=width_m,
                       speed_limit_mps=speed_limit_mps, predecessors=(9000,), adjacent_left=100)
     lanes[9000], lanes[9001] = ramp, acc
-    import dataclasses
     lanes[100] = dataclasses.replace(lanes[100], adjacent_right=9001)
     return Layout(_make_map(lanes, "on_ramp"), {"road": ref}, width_m,
                   {"num_lanes": num_lanes, "ramp_start_s": ramp_start_s,

@@ -11,10 +11,12 @@ import argparse
 import dataclasses
 from pathlib import Path
 
+from diffusearch.synthetic import DENSITIES, KIND_NOTES, SCENARIO_KINDS, make_scenario
+from diffusearch.synthetic.checks import constant_velocity_future
+from diffusearch.viz import plot_scene
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from diffusearch.synthetic import DENSITIES, SCENARIO_KINDS
-
     parser.add_argument("--kind", choices=SCENARIO_KINDS, default="cut_in")
     parser.add_argument("--all", action="store_true", help="a grid with every kind")
     parser.add_argument("--seed", type=int, default=0)
@@ -29,11 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import matplotlib.pyplot as plt
-
-    from diffusearch.synthetic import KIND_NOTES, SCENARIO_KINDS, make_scenario
-    from diffusearch.synthetic.checks import constant_velocity_future
-    from diffusearch.viz import plot_scene
+    import matplotlib.pyplot as plt  # here: after diffusearch.viz has chosen the Agg backend
 
     kinds = SCENARIO_KINDS if args.all else (args.kind,)
     cols = 3 if len(kinds) > 1 else 1

@@ -14,6 +14,7 @@ import zlib
 
 import numpy as np
 
+from diffusearch import map_index
 from diffusearch.synthetic import checks
 from diffusearch.synthetic.kinds import (_BUILDERS, _EGO, _EXPERT_MARGIN_M, _MAX_DRAWS, CURRENT,
                                          CV_COLLIDES, CV_SAFE, DENSITIES, EXPERT_MAX_DECEL,
@@ -43,7 +44,7 @@ def _route(scene_map, xy: np.ndarray) -> tuple[int, ...]:
 
     route: list[int] = []
     for t in range(0, len(xy), 2):
-        ids = scene_map.lanes_at(xy[t])
+        ids = map_index.lanes_at(scene_map, xy[t])
         if route:
             ids = [i for i in ids if linked(route[-1], i)] or ids
         if not ids:

@@ -47,10 +47,6 @@ def case():
 
 
 def _make(name: str):
-    try:
-        refiners.refiner_class(name)
-    except ModuleNotFoundError as e:
-        pytest.skip(f"refiner {name!r} is registered but its module is not there yet ({e.name})")
     return refiners.get_refiner(name)
 
 

@@ -53,14 +53,18 @@ to the problem at hand):
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from diffusearch.dynamics import bicycle_step
+from diffusearch.objectives import casadi_context, casadi_cost
 from diffusearch.objectives._ops import FOOTPRINT_UNITS, PSI_LINEAR_FROM
 from diffusearch.objectives.casadi_context import cubic_bspline
+from diffusearch.objectives.progress import band
 from diffusearch.refiners.casadi.config import CasadiConfig
 
 NZ, NU = 7, 2  # node state (x, y, heading, speed, accel, steer, distance); jerk, steer rate
@@ -119,8 +123,6 @@ class _Params:
     """Collects named MX parameters into one vector (the layout fills it)."""
 
     def __init__(self):
-        import casadi as ca
-
         self._ca, self.syms, self.layout, self.size = ca, [], {}, 0
 
     def parameter(self, rows: int = 1, cols: int = 1, name: str | None = None):
@@ -146,8 +148,6 @@ class _CctxFactory:
 # ----------------------------------------------------------------------------- smooth pieces
 def psi1(x):
     """Psi(x) - 1 = e^x - x - 1 for x >= 0, linear beyond PSI_LINEAR_FROM (as the shared terms)."""
-    import casadi as ca
-
     xm = PSI_LINEAR_FROM
     xc = ca.fmin(x, xm)
     return ca.expm1(xc) - xc + float(np.expm1(xm)) * ca.fmax(x - xm, 0.0)
@@ -156,23 +156,17 @@ def psi1(x):
 def ramp(v, width: float):
     """A C-infinity max(v, 0): ``(v + sqrt(v^2 + width^2)) / 2`` (``width / 2`` at 0,
     ``~width^2 / (4 |v|)`` far below)."""
-    import casadi as ca
-
     return 0.5 * (v + ca.sqrt(v * v + width * width))
 
 
 def _smooth_max2(a, b, width: float):
     """A C-infinity max(a, b) (the construction of :func:`ramp`)."""
-    import casadi as ca
-
     return 0.5 * (a + b + ca.sqrt((a - b) ** 2 + width * width))
 
 
 def point_box_distance(px, py, cx, cy, c, s, hl, hw, width: float):
     """Signed distance of points to boxes (centre, heading cos/sin, half sizes), broadcast,
     C-infinity: smoothed at the box's edges and axes by ``width`` [m]."""
-    import casadi as ca
-
     dx, dy = px - cx, py - cy
     u = ca.sqrt((dx * c + dy * s) ** 2 + width * width)  # |coordinates| in the box's frame
     v = ca.sqrt((-dx * s + dy * c) ** 2 + width * width)
@@ -186,8 +180,6 @@ def minkowski_gap(ego, agent, width: float):
     centre to the agent's box grown by the ego's extents along the agent's axes, i.e. the
     bounding box (in the agent's frame) of the two boxes' Minkowski sum. ``ego`` = (x, y, cos,
     sin, half length, half width), ``agent`` the same."""
-    import casadi as ca
-
     ex, ey, ec, es, el, ew = ego
     ax, ay, ac, as_, al, aw = agent
     cos_r = ca.sqrt((ec * ac + es * as_) ** 2 + 1e-4)  # |cos|, |sin| of the relative heading
@@ -208,19 +200,12 @@ def checked_steps(cfg: CasadiConfig, horizon: int) -> np.ndarray:
 
 def _rep(e, m: int):
     """[T, 1] -> [T * m, 1], each row repeated m times (row t * m + i)."""
-    import casadi as ca
-
     return ca.reshape(ca.repmat(e, 1, m).T, -1, 1)
 
 
 # ----------------------------------------------------------------------------- the problem
 def build(objectives, horizon: int, cfg: CasadiConfig, template_ctx) -> Ocp:
     """Build the problem and its solver (vehicle, world and proposal are parameters)."""
-    import casadi as ca
-
-    from diffusearch.objectives import casadi_context, casadi_cost
-    from diffusearch.objectives.progress import band
-
     k, dt = cfg.substeps, 0.1
     n, h, t_steps, slots = horizon // k, cfg.nlp_dt_s, horizon, cfg.agent_slots
     own = {name: (objectives.weights[name], objectives.params[name]) for name in OWN_TERMS
@@ -398,8 +383,6 @@ def _equality(lbg, ubg) -> list[bool]:
 
 def _expandable(w, p, f, g) -> bool:
     """Whether the whole problem has SX twins (expand=True: fast evaluation)."""
-    import casadi as ca
-
     try:
         ca.Function("probe", [w, p], [f, g]).expand()
         return True
@@ -409,8 +392,6 @@ def _expandable(w, p, f, g) -> bool:
 
 def _make_solver(nlp, cfg: CasadiConfig, expand: bool, stop, equality):
     """The configured solver; ``stop``: an iteration callback (or None)."""
-    import casadi as ca
-
     common = {"expand": expand, "print_time": False}
     if stop is not None:
         common["iteration_callback"] = stop
@@ -440,10 +421,6 @@ def _make_solver(nlp, cfg: CasadiConfig, expand: bool, stop, equality):
 
 def _deadline_stop(nx: int, ng: int, np_: int):
     """An iteration callback that returns 1 (= stop) once ``.deadline`` (perf_counter) passed."""
-    import time
-
-    import casadi as ca
-
     class DeadlineStop(ca.Callback):
         def __init__(self):
             ca.Callback.__init__(self)

@@ -19,10 +19,12 @@ from typing import Any
 import numpy as np
 
 from diffusearch.dynamics import actions_from_trajectory
+from diffusearch.objectives import ObjectiveSet, breakdown, torch_context
 from diffusearch.refiners.casadi import ocp as _ocp
 from diffusearch.refiners.casadi import world as _world
 from diffusearch.refiners.casadi.config import CasadiConfig
-from diffusearch.types import Budget, PlanningContext, Prediction, Refinement
+from diffusearch.types import (Budget, EsdfGrid, PlanningContext, Prediction, Refinement,
+    VehicleParams)
 
 _OK = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "SOLVER_RET_SUCCESS"}
 
@@ -54,7 +56,6 @@ class CasadiRefiner:
         self._ocps: dict[Any, _ocp.Ocp] = {}
         # running estimates [s] for a deadline: one solver iteration, the work after the solve
         self._iter_s, self._finish_s = _Ema(0.005), _Ema(0.01)
-        from diffusearch.objectives import ObjectiveSet
 
         self._get_ocp(objectives or ObjectiveSet.default(), cfg.horizon_steps)
 
@@ -224,8 +225,6 @@ def _warm_up(problem: _ocp.Ocp) -> None:
 
 def _template_context(cfg: CasadiConfig) -> PlanningContext:
     """Shape-only context (invalid agents, T steps, an ESDF grid) to build the problem with."""
-    from diffusearch.types import EsdfGrid, VehicleParams
-
     m, horizon = cfg.max_agents, cfg.horizon_steps
     boxes = np.zeros((m, horizon, 5))
     boxes[..., 0] = 1e4
@@ -254,8 +253,6 @@ class _Scorer:
     used twice: decision and ``info``)."""
 
     def __init__(self, objectives, context):
-        from diffusearch.objectives import breakdown, torch_context
-
         self._objs, self._tctx, self._breakdown = objectives, torch_context(context), breakdown
         self._w = {n: float(objectives.weights[n]) for n in objectives.names}
         self._memo: dict = {}

@@ -14,7 +14,8 @@ import numpy as np
 from diffusearch.dynamics import center_to_rear
 from diffusearch.objectives._ops import FAR_M, FOOTPRINT_UNITS
 from diffusearch.refiners.casadi.config import CasadiConfig
-from diffusearch.refiners.casadi.ocp import NU, NZ, Ocp
+from diffusearch.refiners.casadi.ocp import NU, NZ, Ocp, esdf_points
+from diffusearch.types import EsdfGrid
 
 _FAR_LOCAL_M = 1.0e3  # where empty agent slots are parked (local frame): never within reach
 
@@ -262,8 +263,6 @@ def esdf_grid(ocp_cfg: CasadiConfig, context, origin) -> dict:
     """The problem's ESDF values (local frame): the context's grid resampled (bilinear) onto
     the problem's grid of ``esdf_size_m`` at ``esdf_resolution_m``, scaled by 2 or 4 (same point
     count) where the context's grid is larger, same centre."""
-    from diffusearch.refiners.casadi.ocp import esdf_points
-
     g = context.esdf
     n = esdf_points(ocp_cfg)
     x0, x1, y0, y1 = g.extent
@@ -296,8 +295,6 @@ def twin_values(ocp: Ocp, context, origin) -> dict:
 def _resampled_esdf(grid, cctx, origin):
     """The context's ESDF (shifted to the local frame) resampled (bilinear) onto the twin
     context's grid shape and resolution, same centre."""
-    from diffusearch.types import EsdfGrid
-
     h, w = cctx.esdf_shape
     res = cctx.esdf_resolution_m
     x0, x1, y0, y1 = grid.extent

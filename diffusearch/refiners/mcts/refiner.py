@@ -8,6 +8,8 @@ from typing import Literal
 
 import numpy as np
 
+from diffusearch import objectives as obj
+from diffusearch.dynamics import actions_from_trajectory
 from diffusearch.refiners.base import emergency_brake
 from diffusearch.refiners.mcts.actions import ActionGrid, make_grid
 from diffusearch.refiners.mcts.search import RewardFn, SearchResult, search
@@ -149,8 +151,6 @@ class MCTSRefiner:
             proposal: [T, 4] proposed ego trajectory (steps 1..T).
             t_start: ``time.perf_counter()`` at which the budget's deadline started.
         """
-        from diffusearch.dynamics import actions_from_trajectory
-
         c = self.config
         state0 = np.asarray(state0, np.float64)
         prop_actions = actions_from_trajectory(state0[None], np.asarray(proposal, np.float64)[None],
@@ -173,8 +173,6 @@ class MCTSRefiner:
                           t_start: float) -> SearchResult:
         """What the search would return for a proposal of reward 0 (no node can be strictly
         better, so it keeps the proposal), without running it."""
-        from diffusearch.dynamics import actions_from_trajectory
-
         v = context.vehicle
         acts = actions_from_trajectory(np.asarray(context.ego_state0, np.float64)[None],
                                        np.asarray(proposal, np.float64)[None], v,
@@ -201,8 +199,6 @@ class MCTSRefiner:
         ``trajectories``, ``reward_calls``, ``reward_time_s``, ``search_time_s``, ``time_s``,
         ``depth`` (of the plan's tree prefix), ``emergency_brake``, ``failed``, ``message``.
         """
-        from diffusearch import objectives as obj
-
         t0 = time.perf_counter()
         c = self.config
         _check_inputs(prediction, context)

@@ -1,0 +1,37 @@
+"""The import-layer contract of pyproject.toml ([tool.importlinter]) holds: each floor of the
+package imports only the floors below it (import-linter, function-level imports included)."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("importlinter", reason="install the test extra: pip install -e '.[test]'")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _lint_imports(*args: str) -> subprocess.CompletedProcess:
+    exe = shutil.which("lint-imports") or str(Path(sys.executable).with_name("lint-imports"))
+    return subprocess.run([exe, "--no-cache", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_layers_contract_is_kept():
+    res = _lint_imports()
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "0 broken" in res.stdout
+
+
+def test_a_broken_layer_fails(tmp_path):
+    """The check is live: a contract that puts geometry below types is reported broken."""
+    cfg = tmp_path / "inverted.toml"
+    cfg.write_text('[tool.importlinter]\nroot_package = "diffusearch"\n\n'
+                   '[[tool.importlinter.contracts]]\nname = "inverted"\ntype = "layers"\n'
+                   'layers = ["diffusearch.types", "diffusearch.geometry"]\n')
+    res = _lint_imports("--config", str(cfg))
+    assert res.returncode != 0 and "BROKEN" in res.stdout, res.stdout + res.stderr
