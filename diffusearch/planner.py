@@ -72,8 +72,8 @@ class Planner:
         guidance_objectives: guidance objective set (None = same as ``objectives``).
         seed: diffusion noise seed and the refiner's ``seed`` option (if it has one).
         model: a loaded ``DiffusionModel`` (default: loaded on first use for proposal="model").
-        emergency_horizon_s, emergency_decel_mps2: the planner-level emergency brake (used when
-            the refiner did not run its own check).
+        emergency_horizon_s, emergency_decel_mps2: the emergency brake, the one brake stage,
+            run after every refiner (refiners do not brake).
         max_offroad_m: largest distance of the current ego position from the drivable area.
         sampling_steps: diffusion solver steps.
         esdf_resolution_m: grid spacing of the drivable-area ESDF in the context [m].
@@ -157,17 +157,15 @@ class Planner:
         refiner = self.refiner if budget is not None else NoneRefiner()
         ref = refiner.refine(prediction, ctx, self.objectives, budget or self.budget)
         clock.lap("refine")
-        # 4. Emergency brake if the plan still collides with the predicted agents soon
-        traj, braked = ref.trajectory, bool(ref.info.get("emergency_brake", False))
-        if not ref.info.get("emergency_checked", False):
-            traj, _, braked = emergency_brake(traj, ref.actions, ctx,
-                                              int(round(self.emergency_horizon_s / ctx.dt_s)),
-                                              self.emergency_decel_mps2)
+        # 4. Emergency brake (the only brake stage) if the plan collides with the predicted
+        #    agents soon and braking postpones or avoids it
+        traj, _, braked = emergency_brake(ref.trajectory, ref.actions, ctx,
+                                          int(round(self.emergency_horizon_s / ctx.dt_s)),
+                                          self.emergency_decel_mps2)
         clock.lap("emergency_brake")
         parts = obj.breakdown(self.objectives, ctx, traj[None])
         info = {"timings_s": clock.laps, "time_s": clock.total(), "emergency_brake": braked,
-                "reward": (float(ref.info["reward"]) if "reward" in ref.info and braked ==
-                           bool(ref.info.get("emergency_brake", False))
+                "reward": (float(ref.info["reward"]) if "reward" in ref.info and not braked
                            else float(obj.mcts_reward(self.objectives, ctx)(traj[None])[0])),
                 "breakdown": {k: float(np.asarray(v).reshape(-1)[0]) for k, v in parts.items()},
                 "refinement": ref.info, "proposal_source": prediction.source}

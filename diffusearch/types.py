@@ -531,8 +531,8 @@ class Refinement:
     """What a refiner returns: the refined ego plan, its actions and diagnostics.
 
     ``info`` keys used across refiners: ``reward`` (float), ``breakdown`` ({objective: cost}),
-    ``time_s``, ``failed`` (bool), ``message`` (str), ``emergency_brake`` (bool);
-    the MCTS adds ``visits`` and ``simulations``.
+    ``time_s``, ``failed`` (bool), ``message`` (str); the MCTS adds ``visits`` and
+    ``simulations``. Refiners do not brake: the planner's emergency-brake stage follows them.
     """
 
     trajectory: np.ndarray  # [T, 4] refined ego centre states, steps 1..T

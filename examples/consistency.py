@@ -1,10 +1,11 @@
 """Trajectory consistency of refiners: how far does each refiner move the diffusion proposal?
 
 For every scene ONE joint diffusion proposal is drawn (the same seed for all refiners) and refined
-by each refiner ("mcts", "casadi", "pluto" and the reference "none"). As in the paper's trajectory
-consistency table, it reports the deviation between the initial and the refined ego trajectory,
-ΔL2 [m], Δheading [rad], Δspeed [m/s] (time-averaged, then mean ± std over scenes), and per
-refiner: the exact (python-fcl) collision rate with the predicted and with the recorded agents,
+by each refiner ("mcts", "casadi", "pluto" and the reference "none"), each followed by the
+Planner's emergency-brake stage (refiners do not brake; "none" stays the proposal). As in the
+paper's trajectory consistency table, it reports the deviation between the initial and the
+refined ego trajectory, ΔL2 [m], Δheading [rad], Δspeed [m/s] (time-averaged, then mean ± std
+over scenes), and per refiner: the exact (python-fcl) collision rate with the predicted and with the recorded agents,
 drivable-area violations, the mean shared objective value and the runtime (median, p90); for a
 refiner that reports solver statuses (casadi) also, over the scenes it did not skip, the share
 of optimal or acceptable ends, the statuses, iterations and the solve and refine times.
@@ -37,6 +38,7 @@ import numpy as np
 REFINERS = ("none", "mcts", "casadi", "pluto")
 DRIVABLE_TOL_M = 0.3  # nuPlan's drivable_area_compliance max_violation_threshold
 ESDF_RESOLUTION_M = 0.5  # drivable-area grid of the planning context (0.25 m costs 4x the time)
+BRAKE_HORIZON_S, BRAKE_DECEL_MPS2 = 3.0, 6.0  # the Planner's emergency-brake stage (defaults)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -131,6 +133,22 @@ def make_refiners(names: list[str], args) -> dict:
 
     cfg = {"casadi": make_casadi_config(args)}
     return {n: get_refiner(n, **cfg.get(n, {})) for n in names}
+
+
+def with_brake_stage(name: str, refinement, ctx):
+    """The refinement as the Planner executes it: followed by its emergency-brake stage
+    (3 s look-ahead, 6 m/s^2; refiners do not brake). The reference "none" stays the proposal."""
+    import dataclasses
+
+    from diffusearch.refiners import emergency_brake
+
+    if name == "none":
+        return dataclasses.replace(refinement, info={**refinement.info, "emergency_brake": False})
+    traj, actions, braked = emergency_brake(refinement.trajectory, refinement.actions, ctx,
+                                            int(round(BRAKE_HORIZON_S / ctx.dt_s)),
+                                            BRAKE_DECEL_MPS2)
+    return dataclasses.replace(refinement, trajectory=traj, actions=actions,
+                               info={**refinement.info, "emergency_brake": braked})
 
 
 # ----------------------------------------------------------------------------- measures
@@ -408,7 +426,7 @@ def run(args) -> dict:
         trajs, spread = {"initial": np.asarray(prediction.ego)}, 0.0
         for name, refiner in refiners.items():
             t0 = time.perf_counter()
-            refinement = refiner.refine(prediction, ctx, objs, budget)
+            refinement = with_brake_stage(name, refiner.refine(prediction, ctx, objs, budget), ctx)
             dt = time.perf_counter() - t0
             row = evaluate(scene, prediction, ctx, objs, name, refinement, dt)
             rows.append(row)

@@ -104,7 +104,7 @@ MIXED = [("free_road", 2, "cv"), ("curve", 0, "cv"), ("curve", 0, "expert"),
 
 @pytest.mark.slow
 def test_never_worse_than_the_proposal():
-    from diffusearch.refiners.base import first_collision
+    from diffusearch.refiners.base import emergency_brake, first_collision
 
     for kind, seed, proposal in MIXED:
         scene, pred, ctx = _case(kind, seed, proposal)
@@ -112,8 +112,8 @@ def test_never_worse_than_the_proposal():
         ref = _refine(pred, ctx)
         r_prop = float(reward(_replay(pred, ctx)[None])[0])
         r_ref = float(reward(ref.trajectory[None])[0])
-        # the emergency brake is a safety override and may cost reward; none expected here
-        assert not ref.info["emergency_brake"], (kind, seed, proposal)
+        # the planner's emergency brake is a safety override and may cost reward; none here
+        assert not emergency_brake(ref.trajectory, ref.actions, ctx)[2], (kind, seed, proposal)
         tol = 1e-4 * max(1.0, abs(r_prop))  # the search rolls out in float32 (~1e-5 m)
         r_self = float(reward(np.asarray(pred.ego)[None])[0])
         assert r_ref >= r_prop - tol, (kind, seed, proposal, r_ref, r_prop)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from diffusearch.geometry import box_corners, fcl_first_collision
-from diffusearch.refiners.base import ego_boxes
+from diffusearch.refiners.base import ego_boxes, emergency_brake
 from diffusearch.types import Budget
 
 import diffusearch.synthetic  # noqa: E402,F401
@@ -55,6 +55,14 @@ def _refine(pred, ctx, **cfg):
     return get_refiner("mcts", **cfg).refine(pred, ctx, objectives.ObjectiveSet.default(), Budget())
 
 
+def _planned(pred, ctx):
+    """The MCTS refinement followed by the planner's emergency-brake stage (as
+    ``Planner.plan`` runs them): (executed trajectory, braked, refinement)."""
+    ref = _refine(pred, ctx)
+    traj, _, braked = emergency_brake(ref.trajectory, ref.actions, ctx)
+    return traj, braked, ref
+
+
 @pytest.mark.slow
 def test_refined_plan_avoids_the_collision():
     outcomes = []
@@ -62,11 +70,9 @@ def test_refined_plan_avoids_the_collision():
         for seed in SEEDS:
             scene, pred, ctx = _case(kind, seed)
             assert _collision_step(pred.ego, scene, pred) >= 0, "scene premise: CV collides"
-            ref = _refine(pred, ctx)
-            ok = (_collision_step(ref.trajectory, scene, pred) < 0
-                  and _outside_m(ref.trajectory, scene) < 0.25)
-            outcomes.append((kind, seed, ok, ref.info["emergency_brake"],
-                             round(ref.info["reward"], 2)))
+            traj, braked, ref = _planned(pred, ctx)
+            ok = (_collision_step(traj, scene, pred) < 0 and _outside_m(traj, scene) < 0.25)
+            outcomes.append((kind, seed, ok, braked, round(ref.info["reward"], 2)))
     rate = np.mean([o[2] for o in outcomes])
     assert rate >= 0.95, outcomes
 
@@ -77,9 +83,9 @@ def test_safe_proposal_is_kept():
     for seed in SEEDS:
         scene, pred, ctx = _case("free_road", seed)
         assert _collision_step(pred.ego, scene, pred) < 0, "scene premise: CV is safe"
-        ref = _refine(pred, ctx)
-        dists.append(float(np.linalg.norm(ref.trajectory[:, :2] - pred.ego[:, :2], axis=1).mean()))
-        assert not ref.info["emergency_brake"]
+        traj, braked, _ = _planned(pred, ctx)
+        dists.append(float(np.linalg.norm(traj[:, :2] - pred.ego[:, :2], axis=1).mean()))
+        assert not braked
     assert np.mean(dists) <= 0.5, dists
 
 

@@ -132,6 +132,26 @@ def test_emergency_brake_when_the_plan_collides(free_road):
     assert plan.refined[-1, 3] < plan.initial[-1, 3]
 
 
+@pytest.mark.parametrize("refiner", ["none", "mcts", "pluto", "casadi"])
+def test_one_emergency_brake_stage_after_every_refiner(monkeypatch, refiner):
+    """Refiners do not brake; the planner runs its brake check exactly once per cycle."""
+    from diffusearch import planner as planner_module
+    from diffusearch.refiners import base
+    from diffusearch.synthetic import make_scenario
+
+    calls = []
+
+    def counted(*args, **kw):
+        calls.append(1)
+        return base.emergency_brake(*args, **kw)
+
+    monkeypatch.setattr(planner_module, "emergency_brake", counted)
+    plan = _planner(refiner=refiner).plan(make_scenario("stopped_vehicle", 0))
+    assert len(calls) == 1 and "emergency_brake" in plan.info
+    assert "emergency_brake" not in plan.info["refinement"]
+    assert "emergency_checked" not in plan.info["refinement"]
+
+
 def test_emergency_brake_only_when_braking_postpones_the_collision():
     """A faster car closing in from behind: braking would bring the collision earlier."""
     from diffusearch import objectives as obj

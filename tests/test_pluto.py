@@ -53,20 +53,26 @@ def test_free_road_keeps_the_proposal(refiner):
     scene, pred, ctx, objs = setup(gap_m=None)
     out = refiner.refine(pred, ctx, objs, Budget())
     assert not out.info["failed"], out.info["message"]
-    assert out.info["candidate"] == 0 and not out.info["emergency_brake"]
+    assert out.info["candidate"] == 0 and "emergency_brake" not in out.info
     np.testing.assert_array_equal(out.trajectory, pred.ego)  # the selected plan itself
 
 
-def test_emergency_brake_when_every_candidate_collides():
+def test_the_planner_brakes_when_every_candidate_collides():
+    """PLUTO does not brake; the Planner's one emergency-brake stage after it does."""
+    from diffusearch.planner import Planner
     from diffusearch.refiners import get_refiner
 
     scene, pred, ctx, objs = setup(gap_m=12.0)  # 1.2 s ahead at 10 m/s
     # only forward candidates in the own lane: none avoids the car
-    r = get_refiner("pluto", lateral_offsets_m=(0.0,), speed_scales=(1.0, 0.9))
-    out = r.refine(pred, ctx, objs, Budget())
-    assert out.info["emergency_brake"] is True
-    assert out.trajectory[-1, 3] < 1e-6  # braked to a stop
-    assert np.all(np.diff(out.trajectory[:, 3]) <= 1e-9)
+    cfg = dict(lateral_offsets_m=(0.0,), speed_scales=(1.0, 0.9))
+    out = get_refiner("pluto", **cfg).refine(pred, ctx, objs, Budget())
+    assert "emergency_brake" not in out.info and collides(out.trajectory, ctx)
+    planner = Planner(refiner="pluto", refiner_config=cfg, proposal=lambda s: pred,
+                      objectives=objs, guidance=False)
+    plan = planner.plan(scene)
+    assert plan.info["emergency_brake"] is True
+    assert plan.refined[-1, 3] < 1e-6  # braked to a stop
+    assert np.all(np.diff(plan.refined[:, 3]) <= 1e-9)
 
 
 def test_a_tight_deadline_evaluates_fewer_candidates():

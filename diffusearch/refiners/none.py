@@ -38,7 +38,7 @@ class NoneRefiner:
         ego = np.asarray(prediction.ego, np.float64)
         actions = actions_from_trajectory(context.ego_state0[None], ego[None], context.vehicle,
                                           context.dt_s)[0]
-        info = {"failed": False, "message": "", "emergency_brake": False}
+        info = {"failed": False, "message": ""}
         if self.config.score and objectives is not None:
             info["reward"] = float(obj.mcts_reward(objectives, context)(ego[None])[0])
             info["breakdown"] = {k: float(v[0]) for k, v in

@@ -14,9 +14,8 @@ As PLUTO (``src/post_processing/trajectory_evaluator.py``) post-processes its le
    no at-fault collision, drivable area, driving direction; weighted progress 5, TTC 5, speed
    limit 2, comfort 2) + ``closeness_weight`` x exp(-mean L2 to the proposal / ``closeness_m``),
    the stand-in for PLUTO's "+ 0.25 x learned score".
-4. The best candidate wins (ties: the earliest, so the proposal); then the shared emergency brake
-   (:func:`diffusearch.refiners.base.emergency_brake`) if it still collides with the predicted
-   agents within ``brake_horizon_steps``.
+4. The best candidate wins (ties: the earliest, so the proposal). The emergency brake is the
+   planner's stage after every refiner (:func:`diffusearch.refiners.base.emergency_brake`).
 
 ``Budget.deadline_s``: when a full call is estimated (running average) to take longer than the
 deadline, only the proposal's speed scalings are evaluated (no lateral offsets).
@@ -35,7 +34,6 @@ import numpy as np
 
 from diffusearch import objectives as obj
 from diffusearch.dynamics import actions_from_trajectory, rollout
-from diffusearch.refiners.base import emergency_brake
 from diffusearch.scoring import score_candidates
 from diffusearch.tracker import track
 from diffusearch.types import AgentType, Budget, PlanningContext, Prediction, Refinement
@@ -53,9 +51,6 @@ class PlutoConfig:
         ramp_s: time over which a lateral offset is blended in [s].
         closeness_weight: weight of the closeness-to-proposal term (PLUTO: 0.25 x learned score).
         closeness_m: length scale of the closeness term [m].
-        emergency_brake: brake if the winner collides with the predicted agents early.
-        brake_horizon_steps: collision look-ahead of the brake (10 Hz steps).
-        brake_decel_mps2: braking deceleration [m/s^2].
     """
 
     lateral_offsets_m: tuple[float, ...] = (0.0, -0.5, 0.5, -1.0, 1.0)
@@ -63,9 +58,6 @@ class PlutoConfig:
     ramp_s: float = 3.0
     closeness_weight: float = 0.25
     closeness_m: float = 2.0
-    emergency_brake: bool = True
-    brake_horizon_steps: int = 30
-    brake_decel_mps2: float = 6.0
 
     def validate(self) -> None:
         """Raise ValueError naming the field if a value is out of range."""
@@ -73,11 +65,11 @@ class PlutoConfig:
             raise ValueError("PlutoConfig: lateral_offsets_m and speed_scales must be non-empty")
         if min(self.speed_scales) < 0:
             raise ValueError(f"PlutoConfig.speed_scales must be >= 0, got {self.speed_scales}")
-        for name in ("ramp_s", "closeness_m", "brake_decel_mps2"):
+        for name in ("ramp_s", "closeness_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PlutoConfig.{name} must be > 0, got {getattr(self, name)}")
-        if self.closeness_weight < 0 or self.brake_horizon_steps < 1:
-            raise ValueError("PlutoConfig: closeness_weight >= 0 and brake_horizon_steps >= 1")
+        if self.closeness_weight < 0:
+            raise ValueError("PlutoConfig: closeness_weight must be >= 0")
 
 
 class PlutoRefiner:
@@ -108,7 +100,7 @@ class PlutoRefiner:
         Returns:
             Refinement (trajectory [T, 4] = the winning candidate, actions [T, 2]); info has
             ``score`` (winner), ``proposal_score``, ``candidate``, ``lateral_offset_m``,
-            ``speed_scale``, ``emergency_brake``, ``reward``, ``breakdown``, ``failed``.
+            ``speed_scale``, ``reward``, ``breakdown``, ``failed``.
         """
         t0 = time.perf_counter()
         proposal = np.asarray(prediction.ego, np.float64)
@@ -128,8 +120,7 @@ class PlutoRefiner:
         except Exception as exc:  # noqa: BLE001 -- never raise into the planning loop
             traj = proposal.copy()
             actions = actions_from_trajectory(state0[None], proposal[None], context.vehicle)[0]
-            info = {"failed": True, "message": f"PlutoRefiner: kept the proposal: {exc!r}",
-                    "emergency_brake": False}
+            info = {"failed": True, "message": f"PlutoRefiner: kept the proposal: {exc!r}"}
         _add_objective_info(info, objectives, context, traj)
         info["time_s"] = time.perf_counter() - t0
         if not info["failed"] and not info.get("reduced_candidates"):
@@ -162,13 +153,7 @@ class PlutoRefiner:
                                           context.dt_s)[0]
         traj = proposal.copy() if best == 0 else rollout(state0[None], actions[None],
                                                          context.vehicle, context.dt_s)[0]
-        # 4. emergency brake
-        braked = False
-        if cfg.emergency_brake:
-            traj, actions, braked = emergency_brake(traj, actions, context,
-                                                    cfg.brake_horizon_steps, cfg.brake_decel_mps2)
-        info = {"failed": False, "message": "", "emergency_brake": bool(braked),
-                "candidate": best, "num_candidates": k, "score": float(total[best]),
+        info = {"failed": False, "message": "", "candidate": best, "num_candidates": k, "score": float(total[best]),
                 "proposal_score": float(total[0]), "lateral_offset_m": float(offsets[best]),
                 "speed_scale": float(scales[best]),
                 "score_terms": {n: float(np.asarray(v)[best]) for n, v in scores.terms.items()}}

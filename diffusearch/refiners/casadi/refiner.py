@@ -318,7 +318,7 @@ def _refinement(traj, actions, scorer: _Scorer | None, t_start, *, failed, messa
                 iterations, solve_s, kept_proposal, cost) -> Refinement:
     info: dict = {"failed": bool(failed), "message": message, "status": status,
                   "iterations": int(iterations), "solve_s": float(solve_s),
-                  "kept_proposal": bool(kept_proposal), "emergency_brake": False}
+                  "kept_proposal": bool(kept_proposal)}
     if scorer is not None:
         try:
             traj_cost, info["breakdown"] = scorer.evaluate(np.asarray(traj))

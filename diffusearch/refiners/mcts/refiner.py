@@ -1,4 +1,4 @@
-"""The MCTS refiner: :func:`.search.search` around the proposal + the emergency brake."""
+"""The MCTS refiner: :func:`.search.search` around the proposal."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ import numpy as np
 
 from diffusearch import objectives as obj
 from diffusearch.dynamics import actions_from_trajectory
-from diffusearch.refiners.base import emergency_brake
 from diffusearch.refiners.mcts.actions import ActionGrid, make_grid
 from diffusearch.refiners.mcts.search import RewardFn, SearchResult, search
 from diffusearch.types import Budget, PlanningContext, Prediction, Refinement, VehicleParams
@@ -54,10 +53,7 @@ class MCTSConfig:
             children of the node being expanded ("siblings").
         value_transform: "log" keeps sign(R) log(1 + |R|) in the tree (monotone; tames the
             collision penalty's tail before averaging), "none" the reward itself.
-        emergency_brake: brake if the refined plan collides with the predicted agents.
-        emergency_horizon_s: horizon of that check [s].
-        emergency_decel_mps2: braking deceleration (positive) [m/s^2].
-        deadline_margin_s: stop this much before ``Budget.deadline_s`` (final rollout, brake check).
+        deadline_margin_s: stop this much before ``Budget.deadline_s`` (final rollout).
         compile_reward: ``compile`` of ``objectives.mcts_reward`` (None: its default policy).
         seed: tie-break seed (the search is deterministic for a given seed).
     """
@@ -79,9 +75,6 @@ class MCTSConfig:
     backup: Literal["max", "mean"] = "max"
     q_normalization: Literal["tree", "siblings"] = "siblings"
     value_transform: Literal["log", "none"] = "log"
-    emergency_brake: bool = True
-    emergency_horizon_s: float = 3.0
-    emergency_decel_mps2: float = 6.0
     deadline_margin_s: float = 0.002
     compile_reward: bool | None = None
     seed: int = 0
@@ -89,13 +82,12 @@ class MCTSConfig:
     def validate(self) -> None:
         """Raise ValueError naming the option and the reason."""
         positive = ("action_interval_s", "track_horizon_s", "max_lat_accel_mps2", "c_puct", "prior_sigma_accel_mps2",
-                    "prior_sigma_steer_rad", "emergency_decel_mps2")
+                    "prior_sigma_steer_rad")
         for name in positive:
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
                 raise ValueError(f"MCTSConfig.{name} must be finite and > 0, got {v}")
-        for name in ("max_accel_change_mps2", "max_steer_change_rad", "emergency_horizon_s",
-                     "deadline_margin_s"):
+        for name in ("max_accel_change_mps2", "max_steer_change_rad", "deadline_margin_s"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"MCTSConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.selections_per_batch < 1:
@@ -197,7 +189,7 @@ class MCTSRefiner:
         actions are the replay's),
         ``best_reward``, ``breakdown``, ``visits`` (root children), ``simulations``,
         ``trajectories``, ``reward_calls``, ``reward_time_s``, ``search_time_s``, ``time_s``,
-        ``depth`` (of the plan's tree prefix), ``emergency_brake``, ``failed``, ``message``.
+        ``depth`` (of the plan's tree prefix), ``failed``, ``message``.
         """
         t0 = time.perf_counter()
         c = self.config
@@ -210,15 +202,11 @@ class MCTSRefiner:
         else:
             res = self.search(context.ego_state0, prediction.ego, reward_fn, context.vehicle,
                               budget, context.dt_s, t0)
-        traj, acts, braked = res.trajectory, res.actions, False
+        traj, acts = res.trajectory, res.actions
         reward, kept = res.reward, res.kept_proposal
         if self_reward >= reward:
             traj, acts = np.array(prediction.ego, np.float64), res.proposal_actions
             reward, kept = self_reward, True
-        if c.emergency_brake:
-            traj, acts, braked = emergency_brake(
-                traj, acts, context, int(round(c.emergency_horizon_s / context.dt_s)),
-                c.emergency_decel_mps2)
         info = {
             "reward": reward, "proposal_reward": res.proposal_reward,
             "proposal_self_reward": self_reward, "kept_proposal": kept,
@@ -227,11 +215,8 @@ class MCTSRefiner:
             "simulations": res.simulations, "trajectories": res.trajectories,
             "reward_calls": res.reward_calls, "reward_time_s": res.reward_time_s,
             "search_time_s": res.time_s, "depth": len(res.principal_variation) - 1,
-            "emergency_brake": braked, "emergency_checked": c.emergency_brake,
             "failed": False, "message": "",
         }
-        if braked:
-            info["reward"] = float(reward_fn(traj[None])[0])
         info["time_s"] = time.perf_counter() - t0
         return Refinement(trajectory=traj, actions=acts, info=info)
 
