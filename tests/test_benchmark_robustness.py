@@ -196,16 +196,16 @@ def test_bad_values_from_the_library_stop_before_any_work(tmp_path):
                         ({"agents": "nope"}, "expected agent modes"),
                         ({"duration_s": 0.0}, "--duration"),
                         ({"workers": -3}, "--workers"),
-                        ({"workers": 0, "sim_timeout": 5.0}, "--sim-timeout needs a local process")]:
+                        ({"workers": 0, "sim_timeout": 5.0}, "--sim-timeout needs a process pool")]:
         call = {"planners": "expert", "agents": "log", "workers": 0, **kw}
         with pytest.raises(SystemExit, match=re.escape(message)):
             run_on_scenes(scenes, call.pop("planners"), call.pop("agents"), out, referee=False,
                           progress=False, **call)
     args = _parser().parse_args(["--split", "synthetic", "--workers", "0", "--sim-timeout", "5",
                                  "--out", str(out)])
-    with pytest.raises(SystemExit, match="--sim-timeout needs a local process pool"):
+    with pytest.raises(SystemExit, match="--sim-timeout needs a process pool"):
         run(args)
-    with pytest.raises(ValueError, match="sim_timeout needs a local process pool"):
+    with pytest.raises(ValueError, match="sim_timeout needs a process pool"):
         run_jobs([Job("expert", "log", 0, "lib_a")], scenes, ResultStore(tmp_path / "r.jsonl"),
                  CFG, workers=0, progress=False, sim_timeout=5.0)
     assert not out.exists()

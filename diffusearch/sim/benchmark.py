@@ -13,7 +13,7 @@ Faults: one run at a time owns ``<out>`` (an OS lock on ``<out>/.lock``, :func:`
 second run on the same folder exits naming the holder's pid, a dead holder's lock is free). A
 pool worker that dies inside a simulation (killed, out of memory, a crash in native code) turns
 that simulation into an error row and is replaced; ``--sim-timeout S`` does the same for a
-simulation running longer than S s (the worker is killed; needs a process pool). Pool workers
+simulation running longer than S s (the worker is killed; a process pool or Ray). Pool workers
 die with the benchmark's process (``PR_SET_PDEATHSIG`` on Linux, else a parent watch).
 
 With ``--referee`` (default) every rollout is also checked by commonroad-drivability-checker
@@ -242,6 +242,16 @@ def _registered_rows(needed: set[str]) -> dict[str, bytes]:
     return rows
 
 
+def _register_rows(rows: dict[str, bytes]) -> None:
+    """Register the rows of :func:`_registered_rows` that this worker lacks."""
+    for name, blob in rows.items():
+        if name not in reg._REGISTRY:
+            try:  # its module may not import here: then its jobs say "unknown planner row"
+                reg.register(name, ForkingPickler.loads(blob))
+            except Exception:  # noqa: BLE001
+                pass
+
+
 def _worker_main(conn, parent_pid: int) -> None:
     """One pool worker: receive (scenes, hard, rows, cfg), then Jobs; answer each with
     ("started", None) and ("row", row); None ends."""
@@ -253,12 +263,7 @@ def _worker_main(conn, parent_pid: int) -> None:
         return
     _init_worker(scenes, hard)
 
-    for name, blob in rows.items():
-        if name not in reg._REGISTRY:
-            try:  # its module may not import here: then its jobs say "unknown planner row"
-                reg.register(name, ForkingPickler.loads(blob))
-            except Exception:  # noqa: BLE001
-                pass
+    _register_rows(rows)
     while True:
         try:
             job = conn.recv()
@@ -415,14 +420,29 @@ def _ray_remote():
     import ray  # lazy: the ray extra
 
     @ray.remote(num_cpus=1)
-    def _ray_job(job: Job, scenes_ref, hard, cfg: RunConfig) -> dict:
+    def _ray_job(job: Job, scenes_ref, hard, cfg: RunConfig, rows: dict[str, bytes]) -> dict:
         _init_worker([], [])
+        _register_rows(rows)
         return run_job(job, scenes_ref[job.scene_index], hard[job.scene_index], cfg)
 
-    return _ray_job
+    @ray.remote(num_cpus=1)
+    def _ray_warm() -> int:
+        _init_worker([], [])  # this module (and torch) imported: the worker is warm
+        return os.getpid()
+
+    return _ray_job, _ray_warm
 
 
-def _run_ray(jobs, scenes, hard, cfg, address: str | None, num_cpus: int | None) -> Iterator[dict]:
+def _run_ray(jobs, scenes, hard, cfg, address: str | None, num_cpus: int | None,
+             sim_timeout: float | None = None) -> Iterator[dict]:
+    """Rows of ``jobs`` run as Ray tasks, as they finish.
+
+    At most as many tasks as the cluster has CPUs are in flight, so a task runs from its
+    submission (with a timeout the workers are warmed first, so their imports do not count);
+    one running longer than ``sim_timeout`` s is cancelled (``force=True`` kills its worker)
+    and recorded as timed out, and a task whose worker died or raised becomes an error row;
+    the other tasks go on.
+    """
     import ray  # lazy: the ray extra
 
     started = False
@@ -438,13 +458,39 @@ def _run_ray(jobs, scenes, hard, cfg, address: str | None, num_cpus: int | None)
                      include_dashboard=False, log_to_driver=False)
         started = True
     try:
-        remote = _ray_remote()
+        remote, warm = _ray_remote()
         scenes_ref = ray.put(scenes)
-        pending = [remote.remote(j, scenes_ref, hard, cfg) for j in jobs]
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            for d in done:
-                yield ray.get(d)
+        rows = ray.put(_registered_rows({j.planner for j in jobs}))
+        capacity = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        if sim_timeout is not None:  # a cold worker's imports must not count as the job's time
+            ray.get([warm.remote() for _ in range(min(capacity, len(jobs)))])
+        queue = list(jobs)[::-1]
+        running: dict = {}  # ObjectRef -> (job, submit time)
+        while queue or running:
+            while queue and len(running) < capacity:
+                j = queue.pop()
+                running[remote.remote(j, scenes_ref, hard, cfg, rows)] = (j, time.perf_counter())
+            wait_s = None
+            if sim_timeout is not None:
+                first_end = min(t + sim_timeout for _, t in running.values())
+                wait_s = max(0.0, first_end - time.perf_counter())
+            done, _ = ray.wait(list(running), num_returns=1, timeout=wait_s)
+            for ref in done:
+                j, t = running.pop(ref)
+                try:
+                    yield ray.get(ref)
+                except Exception as exc:  # noqa: BLE001 -- a failed task is a row, not the end
+                    yield _error_row(j, scenes[j.scene_index], hard[j.scene_index],
+                                     f"RayTaskFailed: {type(exc).__name__}: {exc}"[:500],
+                                     time.perf_counter() - t)
+            now = time.perf_counter()
+            for ref, (j, t) in list(running.items()) if sim_timeout is not None else []:
+                if now - t >= sim_timeout:
+                    ray.cancel(ref, force=True)
+                    running.pop(ref)
+                    yield _error_row(j, scenes[j.scene_index], hard[j.scene_index],
+                                     f"SimulationTimeout: timed out after {sim_timeout:g} s "
+                                     "(Ray task cancelled)", now - t)
     finally:
         if started:
             ray.shutdown()
@@ -458,7 +504,7 @@ def run_jobs(jobs: list[Job], scenes: list[Scene], store: ResultStore, cfg: RunC
     Args:
         workers: 0 = in this process, N = local process pool, "ray" = Ray.
         sim_timeout: seconds one simulation may run (None: no limit); a longer one becomes an
-            error row and its worker is killed. Needs the process pool (workers >= 1).
+            error row and its worker is killed. Needs the process pool (workers >= 1) or Ray.
     Returns:
         {"done": n simulations run now, "errors": n, "wall_s": s, "sims_per_min": rate}.
     """
@@ -466,8 +512,8 @@ def run_jobs(jobs: list[Job], scenes: list[Scene], store: ResultStore, cfg: RunC
         if not (isinstance(sim_timeout, (int, float)) and math.isfinite(sim_timeout)
                 and sim_timeout > 0):
             raise ValueError(f"sim_timeout={sim_timeout!r}: expected a number of seconds > 0")
-        if workers == "ray" or int(workers) <= 0:
-            raise ValueError(f"sim_timeout needs a local process pool (workers >= 1), not "
+        if workers != "ray" and int(workers) <= 0:
+            raise ValueError(f"sim_timeout needs a process pool (workers >= 1) or Ray, not "
                              f"workers={workers!r}: a simulation in this process cannot be "
                              "stopped from outside")
     if hard is None:
@@ -476,7 +522,7 @@ def run_jobs(jobs: list[Job], scenes: list[Scene], store: ResultStore, cfg: RunC
     todo = [j for j in jobs if j.key not in have]
     t0 = time.perf_counter()
     if workers == "ray":
-        it = _run_ray(todo, scenes, hard, cfg, ray_address, None)
+        it = _run_ray(todo, scenes, hard, cfg, ray_address, None, sim_timeout)
     elif int(workers) <= 0:
         it = _run_serial(todo, scenes, hard, cfg)
     else:
@@ -645,7 +691,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=_seconds, default=15.0, help="seconds per scenario")
     p.add_argument("--sim-timeout", type=_seconds, default=None, metavar="S",
                    help="a simulation running longer than S s becomes an error row (its worker "
-                        "is killed and replaced); needs --workers N >= 1 (default: no limit)")
+                        "is killed and replaced); needs --workers N >= 1 or ray (default: no limit)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save-rollouts", action="store_true", help="write every rollout (npz+json)")
     p.add_argument("--no-progress", action="store_true")
@@ -700,9 +746,9 @@ def run_on_scenes(scenes: list[Scene], planners: str, agents: str, out: Path, *,
     workers = _check(workers, _workers, "--workers")
     if sim_timeout is not None:
         _check(str(sim_timeout), _seconds, "--sim-timeout")
-        if workers == "ray" or workers == 0:
-            raise SystemExit(f"--sim-timeout needs a local process pool (--workers N >= 1), not "
-                             f"--workers {workers}")
+        if workers == 0:
+            raise SystemExit("--sim-timeout needs a process pool (--workers N >= 1) or Ray, not "
+                             "--workers 0")
     out = Path(out)
     with out_lock(out):
         store_path = out / "results.jsonl"
@@ -759,9 +805,9 @@ def run(args: argparse.Namespace) -> int:
                "--max-scenarios")
     sim_timeout = getattr(args, "sim_timeout", None)
     workers = _check(args.workers, _workers, "--workers")
-    if sim_timeout is not None and workers in ("ray", 0):
-        raise SystemExit(f"--sim-timeout needs a local process pool (--workers N >= 1), not "
-                         f"--workers {workers}")
+    if sim_timeout is not None and workers == 0:
+        raise SystemExit("--sim-timeout needs a process pool (--workers N >= 1) or Ray, not "
+                         "--workers 0")
     out = Path(args.out)
     with out_lock(out):  # before the scenes load: a second run on this folder stops at once
         datasets = args.datasets.split(",") if args.datasets else None
