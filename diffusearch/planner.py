@@ -57,6 +57,15 @@ MIN_REFINE_S = 0.002  # [s] less than this left of a deadline: no refinement
 PROPOSAL_SHARE = 0.6  # of a deadline, after which the diffusion solver stops (anytime)
 
 
+def _check_positive(name: str, value, allow_inf: bool = False) -> None:
+    """ValueError naming the Planner option unless ``value`` is a number > 0 (NaN never is;
+    inf only where ``allow_inf``: it switches that check off explicitly)."""
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not (ok and value > 0 and (allow_inf or np.isfinite(value))):
+        kind = "a number > 0 (inf: no limit)" if allow_inf else "a finite number > 0"
+        raise ValueError(f"Planner.{name}: must be {kind}, got {value!r}")
+
+
 class Planner:
     """``plan(scene) -> Plan``: proposal, context, refinement, emergency brake.
 
@@ -104,6 +113,13 @@ class Planner:
         if budget.simulations is None and budget.deadline_s is None:
             raise ValueError("Planner.budget: needs simulations or deadline_s "
                              "(else it never stops)")
+        for name, value in (("max_offroad_m", max_offroad_m), ("esdf_resolution_m", esdf_resolution_m),
+                            ("emergency_horizon_s", emergency_horizon_s),
+                            ("emergency_decel_mps2", emergency_decel_mps2)):
+            _check_positive(name, value, allow_inf=name == "max_offroad_m")
+        if isinstance(sampling_steps, bool) or not isinstance(sampling_steps, (int, np.integer)) \
+                or sampling_steps < 1:
+            raise ValueError(f"Planner.sampling_steps: must be an int >= 1, got {sampling_steps!r}")
         self.objectives = _objective_set(objectives)
         self.guidance_objectives = (self.objectives if guidance_objectives is None
                                     else _objective_set(guidance_objectives))

@@ -226,3 +226,17 @@ def test_deadline_covers_the_whole_cycle(free_road):
     assert left.deadline_s == pytest.approx(0.03 - EMERGENCY_RESERVE_S) and left.simulations is None
     unbounded = _planner(budget=Budget(simulations=8))
     assert unbounded._refine_budget(10.0) is unbounded.budget  # no deadline: the budget as given
+
+
+@pytest.mark.parametrize("option, value", [
+    ("max_offroad_m", float("nan")), ("max_offroad_m", 0.0), ("esdf_resolution_m", -1.0),
+    ("esdf_resolution_m", float("inf")), ("emergency_decel_mps2", float("nan")),
+    ("emergency_horizon_s", 0), ("sampling_steps", 0), ("sampling_steps", 2.5)])
+def test_bad_planner_options_are_rejected_naming_the_option(option, value):
+    """NaN used to disable the off-road check silently (every comparison with NaN is False)."""
+    with pytest.raises(ValueError, match=f"Planner.{option}"):
+        Planner(proposal="constant_velocity", **{option: value})
+
+
+def test_infinite_offroad_limit_is_an_explicit_off_switch():
+    assert _planner(max_offroad_m=float("inf")).max_offroad_m == float("inf")
