@@ -303,7 +303,8 @@ def _code_version(out: Path, fresh: bool, code_version) -> str:
     path = out / "code_version"
     if (fresh and not (out / "results.jsonl").exists()) or not path.exists():
         out.mkdir(parents=True, exist_ok=True)
-        path.write_text(code_version() + "\n")
+        now = _dt.datetime.now(_dt.timezone.utc)
+        path.write_text(f"{code_version()}, simulations started {now:%Y-%m-%d %H:%M} UTC\n")
     return path.read_text().strip()
 
 
@@ -332,9 +333,9 @@ def _run(args: argparse.Namespace, benchmark) -> int:
     limit = f" --max-scenes {args.max_scenes}" if args.max_scenes else ""
     head = (f"Command: `diffusearch decide --split {args.split} --per-dataset {args.per_dataset} "
             f"--hard {args.hard}{limit} --workers {args.workers} --out {args.out}`  \n"
-            f"Date: {started:%Y-%m-%d %H:%M} UTC (start)  \n"
+            f"Tabulated: {started:%Y-%m-%d %H:%M} UTC  \n"
             f"Machine: {benchmark.machine_line()}; load average {load:.1f} at the start; "
-            f"commit {version} (at the run's first start)  \n"
+            f"commit {version}  \n"
             f"{len(scenes)} scenes (" + (f"the first {len(scenes)} of {total}: " if len(scenes) < total
                                         else "") +
             f"{args.per_dataset} val per dataset, seeded hash order, + "
