@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,6 +28,7 @@ from _machine import cpu_and_memory  # noqa: E402
 
 from diffusearch.model.evaluate import write_section  # noqa: E402
 from diffusearch.planner import EMERGENCY_RESERVE_S, Planner  # noqa: E402
+from diffusearch.sim.benchmark import code_version  # noqa: E402
 from diffusearch.synthetic import suite  # noqa: E402
 from diffusearch.types import Budget  # noqa: E402
 
@@ -57,8 +57,7 @@ def measure(deadline_s: float, scenes, repeats: int, margin_s: float) -> dict:
 
 def markdown(rows: list[dict], cmd: str, busy: int, load: float, margin_ms: float) -> str:
     cpus, model, mem = cpu_and_memory()
-    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                         text=True).stdout.strip()
+    rev = code_version()
     lines = [f"Command: `{cmd}`  ",
              f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; commit {rev}; "
              f"machine: {cpus} CPU ({model}), {mem:.0f} GB, no GPU; {busy} spinning processes "
