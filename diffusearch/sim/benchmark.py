@@ -483,8 +483,10 @@ def _run_ray(jobs, scenes, hard, cfg, address: str | None, num_cpus: int | None,
                     yield _error_row(j, scenes[j.scene_index], hard[j.scene_index],
                                      f"RayTaskFailed: {type(exc).__name__}: {exc}"[:500],
                                      time.perf_counter() - t)
+            if sim_timeout is None:
+                continue
             now = time.perf_counter()
-            for ref, (j, t) in list(running.items()) if sim_timeout is not None else []:
+            for ref, (j, t) in list(running.items()):
                 if now - t >= sim_timeout:
                     ray.cancel(ref, force=True)
                     running.pop(ref)
