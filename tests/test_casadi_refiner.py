@@ -291,7 +291,7 @@ def test_deadline_is_respected_and_flagged():
     from diffusearch.refiners import get_refiner
 
     # tolerances out of reach: only the deadline can stop the solver
-    refiner = get_refiner("casadi", tol=1e-14, acceptable_tol=1e-14, acceptable_iter=1000,
+    refiner = get_refiner("casadi", tol=1e-30, acceptable_tol=1e-30, acceptable_iter=1000,
                           max_iter=100_000)
     _scene, pred, ctx = synthetic_case("stopped_vehicle", 0)
     objs = setup()[3]
