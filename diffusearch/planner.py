@@ -93,8 +93,12 @@ class Planner:
             observed agent not behind the ego (:func:`proposals.with_constant_velocity_agents`),
             so the plan is checked against agents that do not yield as well.
         route_proposal: also propose the route's centre line driven by IDM (the PDM-Closed
-            prior); the refiner starts from whichever of the two the shared objectives rate
-            better (the diffusion proposal on ties).
+            prior); the refiner starts from whichever proposal the shared objectives rate
+            best (the diffusion proposal on ties).
+        route_speed_fractions, route_offsets_m: the route proposals (with ``route_proposal``):
+            IDM target speeds as fractions of the route's speed limit times lateral offsets of
+            the centre line [m] (left > 0), as PDM-Closed's proposal set; default one, the
+            centre line at the limit.
         guidance_config: the model's guidance settings for this planner (default: those
             shipped with the weights).
     """
@@ -106,6 +110,7 @@ class Planner:
                  max_offroad_m: float = 5.0, sampling_steps: int = 10,
                  esdf_resolution_m: float = 0.25, num_threads: int | None = 1,
                  cv_agents: bool = False, route_proposal: bool = False,
+                 route_speed_fractions=(1.0,), route_offsets_m=(0.0,),
                  guidance_config: GuidanceConfig | None = None):
         if not (callable(proposal) or proposal in ("model", *_SCRIPTED)):
             raise ValueError(f"Planner.proposal: {proposal!r}; expected 'model', "
@@ -131,6 +136,14 @@ class Planner:
         self.num_threads = num_threads
         self.cv_agents = cv_agents
         self.route_proposal = route_proposal
+        self.route_speed_fractions = np.asarray(route_speed_fractions, np.float64).reshape(-1)
+        self.route_offsets_m = np.asarray(route_offsets_m, np.float64).reshape(-1)
+        if (self.route_speed_fractions.size == 0 or self.route_offsets_m.size == 0
+                or not np.all(np.isfinite(self.route_offsets_m))
+                or not np.all((self.route_speed_fractions > 0) & (self.route_speed_fractions <= 2))):
+            raise ValueError("Planner.route_speed_fractions / route_offsets_m: need at least one "
+                             "speed fraction in (0, 2] and one finite offset, got "
+                             f"{route_speed_fractions!r} / {route_offsets_m!r}")
         self.guidance_config = guidance_config
         self._paths: dict = {}
         self.refiner = self._make_refiner(refiner, dict(refiner_config or {}), seed)
@@ -211,22 +224,30 @@ class Planner:
         return Budget(simulations=b.simulations, deadline_s=left)
 
     def _best_prior(self, scene: Scene, prediction: Prediction, ctx) -> Prediction:
-        """The diffusion proposal, or the route-following one if it scores strictly better.
+        """The diffusion proposal, or the best route-following one if it scores strictly better.
 
-        The route proposal is IDM along the route's centre line, executed from the current
-        state by the LQR tracker (as PDM-Closed scores its proposals), so it starts where the
-        ego is instead of jumping onto the centre line.
+        The route proposals are IDM along the route's centre line (at each of
+        ``route_speed_fractions`` of the speed limit and each of ``route_offsets_m`` beside it),
+        executed from the current state by the LQR tracker (as PDM-Closed scores its
+        proposals), so they start where the ego is instead of jumping onto the centre line.
         """
         steps = prediction.ego.shape[0]
         path = reference_path(scene, cache=self._paths)
         v = target_speed(scene, path, float(path.project(scene.ego_state[:2])[0]))
-        line = idm_rollout(scene, path, np.array([v]), np.zeros(1), steps=steps, dt_s=scene.dt_s)
+        speeds = np.repeat(self.route_speed_fractions * v, self.route_offsets_m.size)
+        offsets = np.tile(self.route_offsets_m, self.route_speed_fractions.size)
+        lines = idm_rollout(scene, path, speeds, offsets, steps=steps, dt_s=scene.dt_s)
+        k = lines.shape[0]
         a0, d0 = actuators_from_history(scene)
-        route = np.asarray(track(scene.ego_state[None], line, scene.vehicle, steps=steps,
-                                 dt_s=scene.dt_s, accel0=a0, steer0=d0).states, np.float64)[0]
-        reward = obj.mcts_reward(self.objectives, ctx)(np.stack([prediction.ego, route]))
-        if reward[1] > reward[0] + 1e-6:
-            return dataclasses.replace(prediction, ego=route, source=prediction.source + "+route")
+        routes = np.asarray(track(np.repeat(scene.ego_state[None], k, 0), lines, scene.vehicle,
+                                  steps=steps, dt_s=scene.dt_s, accel0=np.repeat(a0, k),
+                                  steer0=np.repeat(d0, k)).states, np.float64)
+        reward = obj.mcts_reward(self.objectives, ctx)(np.concatenate([prediction.ego[None],
+                                                                        routes]))
+        best = int(np.argmax(reward[1:]))
+        if reward[1 + best] > reward[0] + 1e-6:
+            return dataclasses.replace(prediction, ego=routes[best],
+                                       source=prediction.source + "+route")
         return prediction
 
     def check_scene(self, scene: Scene) -> None:

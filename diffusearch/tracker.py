@@ -205,23 +205,31 @@ def track(state0: np.ndarray, plan: np.ndarray, vehicle: VehicleParams = Vehicle
     return res
 
 
+def _running(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """[B, N] -> (sum over N, the running sum BEFORE each entry [B, N]), summed in order."""
+    c = np.cumsum(a, 1)
+    return c[:, -1], np.concatenate([np.zeros_like(c[:, :1]), c[:, :-1]], 1)
+
+
 def _lateral_lqr(x0, v0, a_cmd, kappa, wb, dt_s, q, r) -> np.ndarray:
     """One-step LQR over the LTV lateral model; x0 [B, 3] = (e_lat, e_psi, delta) -> u [B].
 
     Each step matrix is [[1, v dt, 0], [0, 1, v dt / L], [0, 0, 1]], so the rolled-out A keeps
     that unit upper-triangular form: A = [[1, p, pq], [0, 1, rr], [0, 0, 1]] is tracked entrywise.
+    Every entry is a running sum over the horizon (step k adds al_k, be_k or al_k times another
+    entry before step k), so the horizon is cumulative sums, in the order of a step loop.
     """
     n_h = kappa.shape[1]
-    zero = np.zeros_like(v0)
-    p, pq, rr = zero, zero, zero  # A entries (0,1), (0,2), (1,2)
-    b0, b1, b2 = zero, zero, zero  # B (input matrix, 3 x 1)
-    g0, g1 = zero, zero  # affine term (g2 stays 0)
-    for k in range(n_h):  # sequential axis: the LQR horizon
-        vk = v0 + a_cmd * k * dt_s
-        al, be = vk * dt_s, vk * dt_s / wb
-        p, pq, rr = p + al, pq + al * rr, rr + be
-        b0, b1, b2 = b0 + al * b1, b1 + be * b2, b2 + dt_s
-        g0, g1 = g0 + al * g1, g1 - vk * kappa[:, k] * dt_s
+    vk = v0[:, None] + a_cmd[:, None] * np.arange(n_h) * dt_s  # [B, N] speed at horizon step k
+    al, be = vk * dt_s, vk * dt_s / wb
+    b2, b2_before = _running(np.full((1, n_h), dt_s))  # B entry 2 (steering), the same for all
+    p, _ = _running(al)
+    rr, rr_before = _running(be)
+    b1, b1_before = _running(be * b2_before)
+    g1, g1_before = _running(-vk * kappa * dt_s)
+    pq, _ = _running(al * rr_before)
+    b0, _ = _running(al * b1_before)
+    g0, _ = _running(al * g1_before)
     e0 = x0[:, 0] + p * x0[:, 1] + pq * x0[:, 2] + g0
     e1 = wrap_angle(x0[:, 1] + rr * x0[:, 2] + g1)  # heading error and steering are angles
     e2 = wrap_angle(x0[:, 2])

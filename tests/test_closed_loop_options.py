@@ -80,6 +80,31 @@ def test_route_prior_replaces_a_proposal_that_leaves_the_road():
     assert keep.info["proposal_source"] == "constant_velocity"
 
 
+def test_route_proposal_set_reaches_idm_and_the_best_candidate_is_taken():
+    scene = road_scene([])
+
+    def drifting(sc):
+        pred = constant_velocity_prediction(sc)
+        ego = pred.ego.copy()
+        ego[:, 1] -= np.linspace(0.0, 6.0, ego.shape[0])
+        return dataclasses.replace(pred, ego=ego, source="drifting")
+
+    kw = dict(refiner="none", proposal=drifting, route_proposal=True)
+    slow_left = Planner(route_speed_fractions=(0.5,), route_offsets_m=(1.0,), **kw).plan(scene)
+    assert slow_left.info["proposal_source"] == "drifting+route"
+    assert abs(slow_left.refined[-1, 1] - 1.0) < 0.3  # the offset reaches the centre line
+    assert slow_left.refined[-1, 3] < scene.ego_state[3]  # and the speed fraction the IDM
+    # of (-1, 0, +1) m the first one puts the box over the right road edge: it is not taken
+    pdm_set = Planner(route_offsets_m=(-1.0, 0.0, 1.0), **kw).plan(scene)
+    assert pdm_set.info["proposal_source"] == "drifting+route"
+    assert abs(pdm_set.refined[-1, 1] + 1.0) > 0.5
+    assert pdm_set.info["breakdown"]["drivable"] == 0.0
+    for bad in (dict(route_speed_fractions=()), dict(route_speed_fractions=(0.0,)),
+                dict(route_offsets_m=(np.nan,))):
+        with pytest.raises(ValueError, match="route_speed_fractions"):
+            Planner(route_proposal=True, proposal="constant_velocity", **bad)
+
+
 def test_constant_velocity_hypotheses_cover_agents_ahead_not_behind():
     scene = busy_scene()  # leader 30 m ahead, follower 15 m behind, one in lane 2 5 m ahead
     pred = constant_velocity_prediction(scene)
@@ -102,4 +127,7 @@ def test_benchmark_rows_use_the_closed_loop_settings_and_the_paper_row_does_not(
     assert paper.guidance_config is None and paper.model.guidance.accel_cap_mps2 is None
     assert not rows.make_planner("diffusion_only").route_proposal
     assert rows.make_planner("diffusion_mcts").route_proposal
+    assert tuple(ds.route_offsets_m) == rows.CLOSED_LOOP_ROUTE_OFFSETS_M
+    assert tuple(ds.route_speed_fractions) == rows.CLOSED_LOOP_ROUTE_SPEED_FRACTIONS
+    assert tuple(paper.route_offsets_m) == (0.0,)
 

@@ -21,8 +21,10 @@ The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use 
 departures from the library's paper-literal defaults (docs/CLOSED_LOOP.md):
 ``CLOSED_LOOP_DRIVABLE_MARGIN_M`` (the drivable objective starts this far inside the road edge,
 in guidance and MCTS alike), ``CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2`` (guidance may not move the
-plan's point k steps ahead by more than a * (k dt)^2 / 2) and, for the MCTS rows, the
-route-following prior (``Planner(route_proposal=True)``).
+plan's point k steps ahead by more than a * (k dt)^2 / 2) and, for the MCTS rows, route-following
+priors (``Planner(route_proposal=True)``): PDM-Closed's proposal set, IDM along the centre line
+at ``CLOSED_LOOP_ROUTE_SPEED_FRACTIONS`` of the limit times ``CLOSED_LOOP_ROUTE_OFFSETS_M``
+beside it; the search starts from the best of these and the diffusion proposal.
 
 A row whose pieces are missing raises :class:`PlannerUnavailable` (one line: what is missing).
 """
@@ -51,6 +53,8 @@ _ABLATION_PREFIX = "diffusearch_no_"
 CLOSED_LOOP_MAX_OFFROAD_M = 1e6
 CLOSED_LOOP_DRIVABLE_MARGIN_M = 0.5
 CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2 = 2.0
+CLOSED_LOOP_ROUTE_SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)  # PDM-Closed's proposal set
+CLOSED_LOOP_ROUTE_OFFSETS_M = (-1.0, 0.0, 1.0)
 
 
 class PlannerUnavailable(RuntimeError):
@@ -97,7 +101,9 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
     kw = dict(refiner=refiner, guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
     if not paper:
         objectives = objectives.with_params(drivable={"margin_m": CLOSED_LOOP_DRIVABLE_MARGIN_M})
-        kw["route_proposal"] = refiner != "none"
+        if refiner != "none":
+            kw.update(route_proposal=True, route_speed_fractions=CLOSED_LOOP_ROUTE_SPEED_FRACTIONS,
+                      route_offsets_m=CLOSED_LOOP_ROUTE_OFFSETS_M)
     kw["objectives"] = objectives
     try:
         planner = Planner.from_pretrained(**kw)
