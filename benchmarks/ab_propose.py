@@ -23,10 +23,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from diffusearch.provenance import code_version, machine_line, write_section
 
-from benchmarks._machine import cpu_and_memory  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 CHILD = """
 import json, statistics, sys, time
@@ -75,9 +74,7 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=40, help="timed calls per round and tree")
     ap.add_argument("--md", type=Path, default=None, help="write the table into this markdown")
     a = ap.parse_args()
-    base_rev, head_rev = _git("rev-parse", "--short", a.rev), _git("rev-parse", "--short", "HEAD")
-    changed = _git("status", "--porcelain", "--untracked-files=no")
-    dirty = " (with uncommitted changes)" if changed else ""
+    base_rev, head_rev = _git("rev-parse", "--short", a.rev), code_version()  # head: "+dirty"
     weights = ROOT / "diffusearch" / "model" / "weights"
     res: dict[str, dict[str, list[float]]] = {}
     with tempfile.TemporaryDirectory(prefix="ab_propose_") as tmp:
@@ -91,13 +88,12 @@ def main() -> int:
                         res[mode][tag].append(time_tree(tree, weights, a.repeats, mode))
         finally:
             _git("worktree", "remove", "--force", str(base))
-    cpus, cpu, mem = cpu_and_memory()
     lines = [f"## Speed A/B (`python benchmarks/ab_propose.py --rev {a.rev}`)", "",
-             f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {cpus}-core {cpu}, "
-             f"{mem:.0f} GB, torch 1 thread; `propose` on the synthetic cut_in scene, same "
+             (f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {machine_line()}, "
+             f"torch 1 thread; `propose` on the synthetic cut_in scene, same "
              f"weights; {a.rounds} alternating rounds of {a.repeats} timed calls per tree "
-             "(guided: planning context given, as in bench_model).", "",
-             f"| propose | {base_rev} [ms] | {head_rev}{dirty} [ms] | ratio (median of rounds) |",
+             "(guided: planning context given, as in bench_model)."), "",
+             f"| propose | {base_rev} [ms] | {head_rev} [ms] | ratio (median of rounds) |",
              "|---|---|---|---|"]
     for mode, r in res.items():
         ratio = statistics.median(h / b for h, b in zip(r["head"], r["base"]))
@@ -106,8 +102,6 @@ def main() -> int:
     text = "\n".join(lines) + "\n"
     print(text)
     if a.md:
-        from diffusearch.model.evaluate import write_section
-
         write_section(a.md, "speed_ab", text)
     return 0
 

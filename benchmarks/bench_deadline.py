@@ -22,15 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
-
-from _machine import cpu_and_memory  # noqa: E402
-
-from diffusearch.model.evaluate import write_section  # noqa: E402
-from diffusearch.planner import EMERGENCY_RESERVE_S, Planner  # noqa: E402
-from diffusearch.sim.benchmark import code_version  # noqa: E402
-from diffusearch.synthetic import suite  # noqa: E402
-from diffusearch.types import Budget  # noqa: E402
+from diffusearch.planner import EMERGENCY_RESERVE_S, Planner
+from diffusearch.provenance import code_version, machine_line, write_section
+from diffusearch.synthetic import suite
+from diffusearch.types import Budget
 
 
 def _spin(stop) -> None:
@@ -56,14 +51,13 @@ def measure(deadline_s: float, scenes, repeats: int, margin_s: float) -> dict:
 
 
 def markdown(rows: list[dict], cmd: str, busy: int, load: float, margin_ms: float) -> str:
-    cpus, model, mem = cpu_and_memory()
     rev = code_version()
     lines = [f"Command: `{cmd}`  ",
-             f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; commit {rev}; "
-             f"machine: {cpus} CPU ({model}), {mem:.0f} GB, no GPU; {busy} spinning processes "
-             f"beside it, load average {load:.1f} at the end", "",
-             f"| deadline [ms] | cycles | wall median / p90 / max [ms] | largest overrun [ms] | "
-             f"within deadline + {margin_ms:.0f} ms | MCTS simulations (median) |",
+             (f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; commit {rev}; "
+             f"machine: {machine_line()}; {busy} spinning processes "
+             f"beside it, load average {load:.1f} at the end"), "",
+             (f"| deadline [ms] | cycles | wall median / p90 / max [ms] | largest overrun [ms] | "
+             f"within deadline + {margin_ms:.0f} ms | MCTS simulations (median) |"),
              "|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {1e3 * r['deadline_s']:.0f} | {r['n']} | {1e3 * r['median']:.0f} / "

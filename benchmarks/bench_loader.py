@@ -13,19 +13,11 @@ import argparse
 import os
 import statistics
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
-
-from _machine import cpu_and_memory  # noqa: E402
-
-
-def _machine() -> str:
-    cpus, model, mem = cpu_and_memory()
-    return f"{cpus}-core {model}, {mem:.0f} GB RAM, no GPU"
+from diffusearch.provenance import machine_line
 
 
 def _write_section(path: Path, body: str) -> None:
@@ -80,12 +72,11 @@ def main() -> int:
                  statistics.median(sc), args.repeats))
     print(f"load_scenes val 200: median {statistics.median(sc):.2f} s")
     if args.markdown:
-        date = subprocess.run(["date", "-u"], capture_output=True, text=True).stdout.strip()
+        date = subprocess.run(["date", "-u"], capture_output=True, text=True, check=False).stdout.strip()
         lines = ["| step | median [s] | runs |", "|---|---|---|"]
         lines += [f"| {name} | {t:.2f} | {n} |" for name, t, n in rows]
-        lines += ["", f"{res.files} files, {len(res.packed)} recordings. Command: `nice python "
-                  f"benchmarks/bench_loader.py --markdown {args.markdown}`; {date}; {_machine()}; "
-                  f"the machine was shared with other jobs."]
+        lines += ["", (f"{res.files} files, {len(res.packed)} recordings. Command: `nice python "
+                  f"benchmarks/bench_loader.py --markdown {args.markdown}`; {date}; {machine_line()}.")]
         _write_section(Path(args.markdown), "\n".join(lines))
     return 0
 

@@ -8,22 +8,21 @@ MALLOC_TOP_PAD_=100000000 python benchmarks/bench_model.py [--repeats 30] [--md 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import statistics
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from diffusearch.model import DiffusionModel
+from diffusearch.model import data as md
+from diffusearch.model.train import diffusion_loss
+from diffusearch.provenance import code_version, write_section
+from diffusearch.scene import features as ft
 
-from diffusearch.model import DiffusionModel  # noqa: E402
-from diffusearch.model import data as md  # noqa: E402
-from diffusearch.model.train import diffusion_loss  # noqa: E402
-from diffusearch.scene import features as ft  # noqa: E402
+TESTS = Path(__file__).resolve().parents[1] / "tests"
 
 
 def _scene():
@@ -32,9 +31,11 @@ def _scene():
 
         return make_scenario("cut_in", 0), "synthetic cut_in seed 0"
     except Exception:  # noqa: BLE001 - fall back to the analytic test scene
-        from test_model_scenes import toy_scene
-
-        return toy_scene(n_agents=12, stopped_ahead_m=40.0), "toy two-lane road, 12 agents"
+        spec = importlib.util.spec_from_file_location("test_model_scenes",
+                                                      TESTS / "test_model_scenes.py")
+        scenes = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(scenes)
+        return scenes.toy_scene(n_agents=12, stopped_ahead_m=40.0), "toy two-lane road, 12 agents"
 
 
 def _median(fn, repeats: int) -> float:
@@ -124,27 +125,21 @@ def main() -> int:
     rows[f"training step, batch 64, {a.train_threads} thread(s)"] = ms
     thr = 64 / (ms / 1e3)
     date = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, check=False).stdout.strip()
-    except OSError:
-        rev = "?"
-    load = open("/proc/loadavg").read().split()[0] if Path("/proc/loadavg").is_file() else "?"
+    rev = code_version()
+    load = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").is_file() else "?"
     lines = [f"## Speed (`python benchmarks/bench_model.py`), {date}, commit {rev}", "",
-             f"2-core KVM Xeon, 24 GB, no GPU; torch {torch.__version__}, 1 thread (eager); "
+             (f"2-core KVM Xeon, 24 GB, no GPU; torch {torch.__version__}, 1 thread (eager); "
              f"scene: {what}; {net.num_parameters() / 1e6:.2f} M parameters; medians of "
              f"{a.repeats} runs; load average at the end {load} (the machine is shared: "
-             "contention inflates every figure).", "", "| stage | median [ms] |", "|---|---|"]
+             "contention inflates every figure)."), "", "| stage | median [ms] |", "|---|---|"]
     lines += [f"| {k} | {v:.2f} |" for k, v in rows.items()]
-    lines += ["", f"Training throughput: **{thr:.0f} samples/s** (batch 64, {a.train_threads} thread(s), "
-              f"augmentation + forward + backward + AdamW)."]
+    lines += ["", (f"Training throughput: **{thr:.0f} samples/s** (batch 64, {a.train_threads} thread(s), "
+              f"augmentation + forward + backward + AdamW).")]
     if not guided_ok:
         lines.append("Guided timing not measured (objectives unavailable).")
     text = "\n".join(lines)
     print(text)
     if a.md:
-        from diffusearch.model.evaluate import write_section
-
         write_section(a.md, "speed", text)
     return 0
 

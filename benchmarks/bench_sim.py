@@ -14,19 +14,11 @@ import os
 import resource
 import statistics
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
-
-from _machine import cpu_and_memory  # noqa: E402
-
-
-def _machine() -> str:
-    cpus, model, mem = cpu_and_memory()
-    return f"{cpus} CPU ({model}), {mem:.0f} GB, no GPU"
+from diffusearch.provenance import machine_line
 
 
 def main() -> int:
@@ -84,15 +76,15 @@ def main() -> int:
                 results.setdefault(name, []).append(rate)
                 print(f"repeat {rep} {name}: {st['done']} sims in {wall:.1f} s = {rate:.1f} sims/min",
                       flush=True)
-    date = subprocess.run(["date", "-u"], capture_output=True, text=True).stdout.strip()
+    date = subprocess.run(["date", "-u"], capture_output=True, text=True, check=False).stdout.strip()
     cmd = "python benchmarks/bench_sim.py " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "md" and v is not None)
-    lines = [f"Command: `{cmd}`  ", f"Date: {date}  ", f"Machine: {_machine()} (shared)  ",
-             f"Jobs: {len(jobs)} simulations of {args.duration:.0f} s ({len(scenes)} {args.split} "
+    lines = [f"Command: `{cmd}`  ", f"Date: {date}  ", f"Machine: {machine_line()}  ",
+             (f"Jobs: {len(jobs)} simulations of {args.duration:.0f} s ({len(scenes)} {args.split} "
              f"scenes x planners {args.planners} x agents {args.agents}); wall time includes the "
-             "pool / cluster start.", "",
-             f"Load average (1 min) after each config: {min(loads):.1f}-{max(loads):.1f} "
-             "(other jobs share the 2 cores; these runs are niced).", "",
+             "pool / cluster start."), "",
+             (f"Load average (1 min) after each config: {min(loads):.1f}-{max(loads):.1f} "
+             "(other jobs share the 2 cores; these runs are niced)."), "",
              "| executor | sims/min (median) | runs | worker CPU s / sim |", "|---|---|---|---|"]
     for name, rates in results.items():
         c = cpu_per_sim.get(name)

@@ -26,11 +26,10 @@ from tqdm import tqdm
 from diffusearch import objectives as ob
 from diffusearch.model import DiffusionModel
 from diffusearch.model import diffusion as dm
-from diffusearch.model.evaluate import write_section
 from diffusearch.model.guidance import guide_x0, local_to_map_states
 from diffusearch.proposals import complete_prediction
+from diffusearch.provenance import machine_line, write_section
 from diffusearch.scene import features as ft
-from diffusearch.sim.benchmark import machine_line
 from diffusearch.sim.decision import decision_scenes
 
 CONFIGS = {"shipped (peak step)": {}, "peak + cap 2 m/s^2 (closed-loop rows)": {"accel_cap_mps2": 2.0},

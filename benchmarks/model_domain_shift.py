@@ -15,7 +15,6 @@ Usage: ``python benchmarks/model_domain_shift.py [--scenes 300] [--md docs/MODEL
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -23,13 +22,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from benchmarks._machine import cpu_and_memory  # noqa: E402
-from diffusearch.model import DiffusionModel  # noqa: E402
-from diffusearch.model import data as md  # noqa: E402
-from diffusearch.model.evaluate import constant_velocity, write_section  # noqa: E402
-from diffusearch.scene import features as ft  # noqa: E402
+from diffusearch.model import DiffusionModel
+from diffusearch.model import data as md
+from diffusearch.model.evaluate import constant_velocity
+from diffusearch.provenance import machine_line, write_section
+from diffusearch.scene import features as ft
 
 GROUPS = (("highD", "train"), ("highD", "val"), ("SinD", "train"), ("SinD", "val"),
           ("exiD", "val"))
@@ -94,20 +91,19 @@ def main() -> int:
         if scenes and (ds, split) == ("highD", "train"):  # the seen road, one lane narrower
             gen = torch.Generator().manual_seed(0)
             res[(ds, "train, one outer lane removed")] = measure(
-                model, scenes, transform=lambda b: md.drop_outer_lane(b, gen, prob=1.0))
+                model, scenes, transform=lambda b, gen=gen: md.drop_outer_lane(b, gen, prob=1.0))
     if not res:
         print("model_domain_shift: no real scenes (../shared/data absent?)")
         return 1
-    cpus, cpu, mem = cpu_and_memory()
-    f = lambda v, p=2: f"{v:.{p}f}"  # noqa: E731
+    f = lambda v, p=2: f"{v:.{p}f}"
     lines = ["## Seen vs unseen recordings (`python benchmarks/model_domain_shift.py`)", "",
-             f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {cpus}-core {cpu}, "
-             f"{mem:.0f} GB; {time.time() - t0:.0f} s; weights {a.weights or 'shipped'}, "
+             (f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {machine_line()}; "
+             f"{time.time() - t0:.0f} s; weights {a.weights or 'shipped'}, "
              f"unguided, seed 0; up to {a.scenes} scenes per row (start every 5 s). Along-track "
-             "error: ego-frame x of prediction minus record at 8 s (negative = too slow).", "",
-             "| dataset | split | recording files | scenes | lane tokens | ego FDE model [m] | "
+             "error: ego-frame x of prediction minus record at 8 s (negative = too slow)."), "",
+             ("| dataset | split | recording files | scenes | lane tokens | ego FDE model [m] | "
              "ego FDE CV [m] | reduction vs CV [%] | scenes model beats CV [%] | "
-             "along-track error model [m] | along-track error CV [m] |",
+             "along-track error model [m] | along-track error CV [m] |"),
              "|---" * 11 + "|"]
     for (ds, split), rows in res.items():
         s = summary(rows)
@@ -116,8 +112,8 @@ def main() -> int:
                      f"{f(100 * s['beats_cv'], 1)} | {f(s['long_model'], 2)} | "
                      f"{f(s['long_cv'], 2)} |")
     lines += ["", "highD by the gap to the car ahead in the ego's lane:", "",
-              "| split | gap [m] | scenes | ego FDE model [m] | ego FDE CV [m] | "
-              "along-track error model [m] |", "|---" * 6 + "|"]
+              ("| split | gap [m] | scenes | ego FDE model [m] | ego FDE CV [m] | "
+              "along-track error model [m] |"), "|---" * 6 + "|"]
     for split in ("train", "val"):
         rows = res.get(("highD", split), [])
         for name, lo, hi in GAP_BINS:

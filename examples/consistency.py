@@ -145,7 +145,7 @@ def with_brake_stage(name: str, refinement, ctx):
     if name == "none":
         return dataclasses.replace(refinement, info={**refinement.info, "emergency_brake": False})
     traj, actions, braked = emergency_brake(refinement.trajectory, refinement.actions, ctx,
-                                            int(round(BRAKE_HORIZON_S / ctx.dt_s)),
+                                            round(BRAKE_HORIZON_S / ctx.dt_s),
                                             BRAKE_DECEL_MPS2)
     return dataclasses.replace(refinement, trajectory=traj, actions=actions,
                                info={**refinement.info, "emergency_brake": braked})
@@ -220,7 +220,7 @@ def summarise(rows: list[dict], names: list[str]) -> dict:
     out = {}
     for name in names:
         r = [row for row in rows if row["refiner"] == name]
-        col = lambda k: np.array([row[k] for row in r], np.float64)  # noqa: E731
+        col = lambda k, r=r: np.array([row[k] for row in r], np.float64)
         out[name] = {
             "scenes": len(r),
             **{f"{k}_{s}": float(f(col(k))) for k in ("dl2_m", "dheading_rad", "dspeed_mps")
@@ -354,29 +354,14 @@ def draw_figure(examples: list[tuple], max_scenes: int):
     return fig
 
 
-def _machine() -> str:
-    """A short description of this computer (CPU model, cores, memory)."""
-    import platform
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-        with open("/proc/meminfo") as f:
-            mem = int(next(ln.split()[1] for ln in f if ln.startswith("MemTotal"))) / 2**20
-        return f"{os.cpu_count()}-core {cpu}, {mem:.0f} GB"
-    except (OSError, StopIteration, ValueError):
-        return f"{os.cpu_count()}-core {cpu}"
-
-
 def write_markdown(path: Path, section: str, doc: dict) -> None:
     """Replace the block between the section's markers (appended if absent) with the result."""
     body = "\n".join([
         f"Command: `{doc['command']}`  ",
         f"Date: {doc['date_utc']} UTC; machine: {doc['machine']}  ",
-        f"Scenes: {doc['scenes']} from {doc['source']}; proposal: {doc['proposal']} "
+        (f"Scenes: {doc['scenes']} from {doc['source']}; proposal: {doc['proposal']} "
         f"(seed {doc['seed']}); MCTS budget: {doc['mcts_simulations']} simulations; "
-        f"wall time {doc['wall_s']:.0f} s",
+        f"wall time {doc['wall_s']:.0f} s"),
         "", doc["table"], ""]
         + ([("Solver statistics over the scenes a refiner did not skip (its proposal's "
              "objective > 0):"), "", doc["solver_table"], ""] if doc.get("solver_table") else []))
@@ -396,6 +381,7 @@ def run(args) -> dict:
     import torch
 
     from diffusearch.objectives import ObjectiveSet, planning_context
+    from diffusearch.provenance import machine_line
     from diffusearch.types import Budget
 
     t_start = time.perf_counter()
@@ -440,7 +426,7 @@ def run(args) -> dict:
         "command": "python examples/consistency.py " + " ".join(sys.argv[1:]),
         "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M"),
         "source": source, "scenes": len(scenes), "seed": args.seed, "proposal": proposal_kind,
-        "machine": _machine(), "refiners": names, "mcts_simulations": args.simulations,
+        "machine": machine_line(), "refiners": names, "mcts_simulations": args.simulations,
         "drivable_tolerance_m": DRIVABLE_TOL_M, "esdf_resolution_m": ESDF_RESOLUTION_M,
         "objectives": list(objs.names), "solvers": solvers,
         "casadi_config": make_casadi_config(args),

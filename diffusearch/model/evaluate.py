@@ -18,10 +18,12 @@ import numpy as np
 import shapely
 import torch
 
-from diffusearch import map_index, objectives as ob
+from diffusearch import map_index
+from diffusearch import objectives as ob
 from diffusearch.geometry import box_corners, box_signed_distance
 from diffusearch.model import data as md
 from diffusearch.model.diffusion import DiffusionModel, _to_prediction
+from diffusearch.provenance import write_section
 from diffusearch.scene import features as ft
 from diffusearch.types import HORIZON_STEPS, Scene
 
@@ -228,7 +230,7 @@ def _summarise(rows: list, grows: list) -> dict:
 def markdown(res: dict, header: str) -> str:
     """Tables of :func:`evaluate_scenes` output."""
     cols = [d for d in (*DATASETS, "synthetic") if d in res] + ["overall"]
-    f = lambda v, p=2: "n/a" if v is None or not np.isfinite(v) else f"{v:.{p}f}"  # noqa: E731
+    f = lambda v, p=2: "n/a" if v is None or not np.isfinite(v) else f"{v:.{p}f}"
     lines = [header, "", "| figure | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
 
     def row(name, key, p=2, scale=1.0):
@@ -259,8 +261,8 @@ def markdown(res: dict, header: str) -> str:
     row("  (recorded expert, same check) [%]", "overlap_log_expert", 1, 100)
     if not any(res[c].get("guided_scenes", 0) for c in cols):
         return "\n".join(lines) + "\n"
-    lines += ["", "Guidance on vs off (same seed; objective values from `objectives.breakdown`, "
-              "context agents = the model's unguided estimate):", "",
+    lines += ["", ("Guidance on vs off (same seed; objective values from `objectives.breakdown`, "
+              "context agents = the model's unguided estimate):"), "",
               "| figure | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     row("scenes", "guided_scenes", 0)
     terms = sorted({k[4:] for c in cols for k in res[c] if k.startswith("off_")} -
@@ -273,19 +275,6 @@ def markdown(res: dict, header: str) -> str:
     row("scenes where guidance raises the drivable term", "drivable_up", 0)
     row("  of these, scenes where it lowers the collision term", "drivable_up_collision_down", 0)
     return "\n".join(lines) + "\n"
-
-
-def write_section(path: Path, name: str, text: str) -> None:
-    """Replace (or append) the block between ``<!-- name:begin -->`` and ``<!-- name:end -->``."""
-    b, e = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    old = path.read_text() if path.is_file() else ""
-    block = f"{b}\n{text.rstrip()}\n{e}"
-    if b in old and e in old:
-        new = old[:old.index(b)] + block + old[old.index(e) + len(e):]
-    else:
-        new = old.rstrip() + ("\n\n" if old else "") + block + "\n"
-    path.write_text(new)
 
 
 def run(args: argparse.Namespace) -> int:

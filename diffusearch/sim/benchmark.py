@@ -39,17 +39,15 @@ import json
 import math
 import multiprocessing as mp
 import os
-import platform
 import signal
-import subprocess
 import sys
 import threading
 import time
 import traceback
+from collections.abc import Iterator
 from multiprocessing.connection import wait as wait_any
 from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
-from typing import Iterator
 
 import torch
 from tqdm import tqdm
@@ -57,7 +55,8 @@ from tqdm import tqdm
 from diffusearch.metrics import evaluate, scenario_score
 from diffusearch.peers import missing_extra
 from diffusearch.peers.referee import referee_rollout
-from diffusearch.sim import agreement, planners as reg, tables
+from diffusearch.sim import agreement, tables
+from diffusearch.sim import planners as reg
 from diffusearch.sim.agents import AGENT_MODES
 from diffusearch.sim.planners import make_planner
 from diffusearch.sim.rollout_io import save_rollout
@@ -248,7 +247,7 @@ def _register_rows(rows: dict[str, bytes]) -> None:
         if name not in reg._REGISTRY:
             try:  # its module may not import here: then its jobs say "unknown planner row"
                 reg.register(name, ForkingPickler.loads(blob))
-            except Exception:  # noqa: BLE001
+            except Exception:  # noqa: BLE001, S110
                 pass
 
 
@@ -699,31 +698,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--referee", action=argparse.BooleanOptionalAction, default=True,
                    help="check every rollout with commonroad-drivability-checker (peers extra)")
-
-
-def machine_line() -> str:
-    """CPUs, CPU model and memory of this machine, for the tables' machine line."""
-    try:
-        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo")
-                     if line.startswith("model name"))
-    except (OSError, StopIteration):
-        model = platform.processor() or "unknown CPU"
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return f"{os.cpu_count()} CPU ({model}), {mem:.0f} GB, no GPU"
-
-
-def code_version() -> str:
-    """``git describe``-like short commit of the working tree (``+dirty`` with local edits),
-    or "unknown" outside a git checkout."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
-                             text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return (rev + ("+dirty" if dirty else "")) if rev else "unknown"
 
 
 def run_on_scenes(scenes: list[Scene], planners: str, agents: str, out: Path, *,

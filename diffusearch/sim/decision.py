@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from diffusearch.metrics.nuplan import MULTIPLIERS, WEIGHTS
-from diffusearch.model.evaluate import write_section
+from diffusearch.provenance import code_version, machine_line, write_section
 from diffusearch.sim import benchmark
 from diffusearch.sim.render import render
 from diffusearch.sim.rollout_io import load_rollout
@@ -318,7 +318,7 @@ def _run(args: argparse.Namespace, benchmark) -> int:
     total = len(scenes)
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
     out = Path(args.out)
-    version = _code_version(out, not (args.resume or args.report_only), benchmark.code_version)
+    version = _code_version(out, not (args.resume or args.report_only), code_version)
     planners, modes, rows, stats = benchmark.run_on_scenes(
         scenes, args.planners, args.agents, out, workers=args.workers,
         ray_address=args.ray_address, resume=args.resume or args.report_only,
@@ -334,7 +334,7 @@ def _run(args: argparse.Namespace, benchmark) -> int:
     head = (f"Command: `diffusearch decide --split {args.split} --per-dataset {args.per_dataset} "
             f"--hard {args.hard}{limit} --workers {args.workers} --out {args.out}`  \n"
             f"Tabulated: {started:%Y-%m-%d %H:%M} UTC  \n"
-            f"Machine: {benchmark.machine_line()}; load average {load:.1f} at the start; "
+            f"Machine: {machine_line()}; load average {load:.1f} at the start; "
             f"commit {version}  \n"
             f"{len(scenes)} scenes (" + (f"the first {len(scenes)} of {total}: " if len(scenes) < total
                                         else "") +
