@@ -12,8 +12,8 @@ The first step of every scenario is reported separately ("first"): it pays the p
 from __future__ import annotations
 
 import argparse
+import collections
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -21,15 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from diffusearch import map_index
+from diffusearch.provenance import code_version, machine_line
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
-
-from _machine import cpu_and_memory  # noqa: E402
-
-
-def _machine() -> str:
-    cpus, model, mem = cpu_and_memory()
-    return f"{cpus} CPU ({model}), {mem:.0f} GB, no GPU"
+STAGES = ("proposal", "context", "refine", "emergency_brake")
 
 
 def _scenes(n_syn: int, n_real: int, duration: float):
@@ -72,8 +66,23 @@ def _random_model_planner():
     return Planner(refiner="mcts", guidance=True, proposal="model", model=DiffusionModel())
 
 
+class _StageTimer:
+    """Wraps a planner's ``plan`` and keeps the per-stage times of its ``Plan.info``."""
+
+    def __init__(self, planner):
+        self.planner, self.laps = planner, collections.defaultdict(list)
+
+    def plan(self, scene):
+        p = self.planner.plan(scene)
+        for k, v in (p.info or {}).get("timings_s", {}).items():
+            self.laps[k].append(v)
+        return p
+
+
 def run(planners: list[str], n_syn: int, n_real: int, duration: float, agents: str,
         torch_threads: int = 0) -> list[dict]:
+    """Closed-loop step times per (row, data kind); the rows take turns on every scene (scene
+    outer, row inner) so that the machine's state is shared fairly by all rows."""
     import torch
 
     from diffusearch.sim.planners import make_planner
@@ -82,28 +91,53 @@ def run(planners: list[str], n_syn: int, n_real: int, duration: float, agents: s
     if torch_threads > 0:  # 0: torch's default (what a plain caller of simulate gets)
         torch.set_num_threads(torch_threads)
     print(f"torch threads in the caller: {torch.get_num_threads()}", flush=True)
-    rows = []
     scenes = _scenes(n_syn, n_real, duration)
+    built = {n: _StageTimer(_random_model_planner() if n == RANDOM_MODEL_ROW else make_planner(n))
+             for n in planners}
+    steps = {(n, k): ([], []) for n in planners for k in ("synthetic", "real")}  # (rest, first)
+    stage = {(n, k): collections.defaultdict(list) for n in planners for k in ("synthetic", "real")}
+    for kind, s in scenes:
+        for name in planners:
+            timer = built[name]
+            timer.laps.clear()
+            ro = simulate(s, timer, agents=agents, duration_s=duration,
+                          min_duration_s=min(duration, 8.0), planner_name=name)
+            r = ro.info["planner_runtime_s"]
+            steps[name, kind][1].append(r[0])
+            steps[name, kind][0].extend(r[1:])
+            for k, v in timer.laps.items():
+                stage[name, kind][k].extend(v[1:])
+    rows = []
     for name in planners:
-        planner = _random_model_planner() if name == RANDOM_MODEL_ROW else make_planner(name)
         for kind in ("synthetic", "real"):
-            rt, first = [], []
-            for k, s in scenes:
-                if k != kind:
-                    continue
-                ro = simulate(s, planner, agents=agents, duration_s=duration,
-                              min_duration_s=min(duration, 8.0), planner_name=name)
-                r = ro.info["planner_runtime_s"]
-                first.append(r[0])
-                rt += r[1:]
+            rt, first = steps[name, kind]
             if not rt:
                 continue
             a = 1e3 * np.asarray(rt)
             rows.append(dict(planner=name, data=kind, scenes=len(first), steps=len(a),
                              median_ms=float(np.median(a)), p90_ms=float(np.percentile(a, 90)),
-                             max_ms=float(a.max()), first_ms=float(1e3 * np.median(first))))
+                             max_ms=float(a.max()), first_ms=float(1e3 * np.median(first)),
+                             stages={k: float(1e3 * np.median(stage[name, kind][k]))
+                                     for k in STAGES if stage[name, kind][k]}))
             print(rows[-1], flush=True)
     return rows
+
+
+def ratio_markdown(rows: list[dict], base: str = "pdm_closed") -> str:
+    """Median and p90 of every row against ``base`` on the same scenes, and the stage split."""
+    ref = {r["data"]: r for r in rows if r["planner"] == base}
+    lines = [f"| planner | data | median ms | p90 ms | p90 / median | median / {base} | "
+             f"p90 / {base} | " + " | ".join(f"{k} ms" for k in STAGES) + " |",
+             "|---|---|---|---|---|---|---|" + "---|" * len(STAGES)]
+    for r in rows:
+        b = ref.get(r["data"])
+        rm = f"{r['median_ms'] / b['median_ms']:.1f}" if b else "-"
+        rp = f"{r['p90_ms'] / b['p90_ms']:.1f}" if b else "-"
+        st = r.get("stages", {})
+        lines.append(f"| {r['planner']} | {r['data']} | {r['median_ms']:.0f} | {r['p90_ms']:.0f} | "
+                     f"{r['p90_ms'] / r['median_ms']:.2f} | {rm} | {rp} | "
+                     + " | ".join(f"{st[k]:.1f}" if k in st else "-" for k in STAGES) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def _reference_esdf(area, centre, size_m: float, res: float) -> np.ndarray:
@@ -190,9 +224,7 @@ def _threads() -> int:
 
 def markdown(rows: list[dict], cmd: str, label: str) -> str:
     date = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                         text=True).stdout.strip()
-    lines = [f"{label} -- `{cmd}` ({date}, commit {rev}, {_machine()}, "
+    lines = [f"{label} -- `{cmd}` ({date}, commit {code_version()}, {machine_line()}, "
              f"load {os.getloadavg()[0]:.1f}, caller's torch threads {_threads()})", "",
              "| planner | data | scenes | steps | median ms | p90 ms | max ms | first step ms |",
              "|---|---|---|---|---|---|---|---|"]
@@ -238,6 +270,8 @@ def main() -> int:
     rows = run(args.planners.split(","), args.synthetic, args.real, args.duration, args.agents,
                args.torch_threads)
     md = markdown(rows, "python " + " ".join(sys.argv), args.label)
+    if any(r["planner"] == "pdm_closed" for r in rows):
+        md += "\n" + ratio_markdown(rows)
     print(md)
     if args.md:
         Path(args.md).parent.mkdir(parents=True, exist_ok=True)

@@ -126,3 +126,15 @@ def test_report_only_tabulates_without_simulating(tmp_path):
     rows = (out / "results.jsonl").read_text().splitlines()
     assert len(rows) == 1  # nothing was simulated
     assert "Simulations per row: idm" in (out / "decision.md").read_text()
+
+
+def test_header_names_the_commit_of_rows_resumed_with_newer_code():
+    _row_commits = decision._row_commits
+    first = "abc1234, simulations started 2026-01-01 00:00 UTC"
+    same = [{"planner": "idm"}, {"planner": "pdm_closed", "code": "abc1234"}]
+    assert _row_commits(same, ["idm", "pdm_closed"], first) == ""
+    mixed = same + [{"planner": "diffusearch", "code": "def5678"}]
+    line = _row_commits(mixed, ["idm", "pdm_closed", "diffusearch"], first)
+    assert "idm abc1234" in line and "diffusearch def5678" in line
+    both = mixed + [{"planner": "diffusearch", "code": "abc1234"}]
+    assert "diffusearch abc1234 + def5678" in _row_commits(both, ["diffusearch"], first)

@@ -55,6 +55,7 @@ from tqdm import tqdm
 from diffusearch.metrics import evaluate, scenario_score
 from diffusearch.peers import missing_extra
 from diffusearch.peers.referee import referee_rollout
+from diffusearch.provenance import code_version
 from diffusearch.sim import agreement, tables
 from diffusearch.sim import planners as reg
 from diffusearch.sim.agents import AGENT_MODES
@@ -89,6 +90,7 @@ class RunConfig:
     min_duration_s: float = 8.0
     rollout_dir: str | None = None  # save every rollout here (npz + json) if set
     referee: bool = False  # check every rollout with commonroad-drivability-checker
+    code: str = ""  # the commit the simulations run (recorded in every row)
 
 
 # ----------------------------------------------------------------------------- one simulation
@@ -128,7 +130,7 @@ def run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
 def _run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
     row = {"key": job.key, "planner": job.planner, "agents": job.agents,
            "scenario": job.scenario, "dataset": scene.dataset, "hard": hard, "seed": job.seed,
-           "metrics": {}, "score": None, "error": None, "traceback": None}
+           "metrics": {}, "score": None, "error": None, "traceback": None, "code": cfg.code}
     t0 = time.perf_counter()
     try:
         if job.planner not in _PLANNERS:
@@ -752,7 +754,8 @@ def run_on_scenes(scenes: list[Scene], planners: str, agents: str, out: Path, *,
             print(f"referee off: {why}")
             referee = False
         cfg = RunConfig(duration_s=duration_s, referee=bool(referee),
-                        rollout_dir=str(out / "rollouts") if save_rollouts else None)
+                        rollout_dir=str(out / "rollouts") if save_rollouts else None,
+                        code=code_version())
         store = ResultStore(store_path)
         if simulate_missing:
             stats = run_jobs(jobs, scenes, store, cfg, workers, ray_address, progress=progress,

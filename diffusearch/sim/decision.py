@@ -308,6 +308,18 @@ def _code_version(out: Path, fresh: bool, code_version) -> str:
     return path.read_text().strip()
 
 
+def _row_commits(rows: list[dict], planners, version: str) -> str:
+    """A header line naming the commit each row's simulations ran, if they are not all the
+    run's first commit (rows resumed with newer code; rows without a record ran the first)."""
+    first = version.split(",")[0].strip()
+    commits = {p: sorted({r.get("code") or first for r in rows if r["planner"] == p})
+               for p in planners}
+    if all(c in ([], [first]) for c in commits.values()):
+        return ""
+    return "  \nCommits per row: " + ", ".join(f"{p} {' + '.join(c)}" for p, c in commits.items()
+                                               if c) + "."
+
+
 def _run(args: argparse.Namespace, benchmark) -> int:
     started = _dt.datetime.now(_dt.timezone.utc)
     load = os.getloadavg()[0]
@@ -345,7 +357,7 @@ def _run(args: argparse.Namespace, benchmark) -> int:
             f"{stats['wall_s']:.0f} s wall for the {stats['done']} run now.  \n"
             "Simulations per row: " + ", ".join(
                 f"{p} {sum(r['planner'] == p and not r.get('error') for r in rows)}"
-                for p in planners) + ".\n\n")
+                for p in planners) + "." + _row_commits(rows, planners, version) + "\n\n")
     (out / "decision.md").write_text(head + md)
     (out / "decision_scenes.json").write_text(json.dumps([s.name for s in scenes], indent=1))
     print(head + md)
