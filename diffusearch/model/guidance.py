@@ -138,7 +138,10 @@ def guide_x0(x0n: torch.Tensor, denorm: Callable[[torch.Tensor], torch.Tensor],
         g_m = g[..., :2] / target_std[:2]  # gradient w.r.t. positions in metres
         if smooth is not None:
             g_m = smooth @ g_m
-        peak = g_m.norm(dim=-1).amax(dim=(1, 2)).clamp(min=1e-12)  # [B]
+        peak = g_m.norm(dim=-1).amax(dim=(1, 2))  # [B]
+        if not bool((peak > 0).any()):  # no objective active: every step would be 0 (sparse)
+            break
+        peak = peak.clamp(min=1e-12)
         length = torch.full_like(peak, cfg.weight * cfg.max_step_m)  # largest displacement [m]
         if cfg.step_rule == "polyak":  # O / |g|^2 along -g, in metres
             g2 = g_m.square().sum(dim=(1, 2, 3)).clamp(min=1e-24)
