@@ -57,6 +57,36 @@ def pytest_unconfigure(config):
         atexit.register(_filter_nanobind_leak_reports)
 
 
+# --------------------------------------------------------------------- slow tests
+# ``@pytest.mark.slow`` tests are deselected by default, so that a developer's
+# ``python -m pytest -q`` stays quick; ``--runslow`` or DIFFUSEARCH_RUN_SLOW=1 selects them
+# (.ci/run exports it, so CI runs them with the README's test command). A ``-m`` expression
+# that names ``slow`` decides on its own (``-m slow`` runs only them).
+def pytest_addoption(parser):
+    parser.addoption("--runslow", action="store_true", default=False,
+                     help="also run tests marked slow (or set DIFFUSEARCH_RUN_SLOW=1)")
+
+
+def _run_slow(config) -> bool:
+    return (config.getoption("--runslow") or os.environ.get("DIFFUSEARCH_RUN_SLOW") == "1"
+            or "slow" in (config.getoption("markexpr") or ""))
+
+
+def pytest_collection_modifyitems(config, items):
+    if _run_slow(config):
+        return
+    slow = [it for it in items if it.get_closest_marker("slow") is not None]
+    if slow:
+        config.hook.pytest_deselected(items=slow)
+        items[:] = [it for it in items if it.get_closest_marker("slow") is None]
+
+
+def pytest_report_header(config):
+    if not _run_slow(config):
+        return "slow tests deselected (--runslow or DIFFUSEARCH_RUN_SLOW=1 runs them)"
+    return None
+
+
 @pytest.fixture(scope="session")
 def data_dir():
     from diffusearch.data.paths import default_data_dir
