@@ -63,7 +63,8 @@ def worker(planners: list[str], n_scenes: int, duration_s: float, out: Path) -> 
                           min_duration_s=min(duration_s, 8.0), planner_name=name)
             n += len(ro.info["planner_runtime_s"])
         steps[name] = n
-    out.write_text(json.dumps({"steps": steps, "scenes": [s.name for s in scenes]}))
+    out.write_text(json.dumps({"steps": steps, "scenes": [s.name for s in scenes],
+                               "code": code_version()}))
 
 
 def split(raw: Path, rate_hz: int) -> dict[str, float]:
@@ -82,11 +83,11 @@ def split(raw: Path, rate_hz: int) -> dict[str, float]:
 
 
 def markdown(results: dict[str, tuple[dict[str, float], int]], cmd: str, scenes: list[str],
-             rate: int) -> str:
+             rate: int, code: str) -> str:
     """``results``: row -> (seconds per category, closed-loop steps)."""
     lines = [f"Command: `{cmd}`  ",
              (f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; commit "
-              f"{code_version()}; machine: {machine_line()}; py-spy at {rate} Hz  "),
+              f"{code}; machine: {machine_line()}; py-spy at {rate} Hz  "),
              (f"{len(scenes)} decision scenes, log-replay agents; ms per closed-loop step "
               "(samples / rate / steps)."), "",
              "| planner | stage | ms per step | share |", "|---|---|---|---|"]
@@ -115,7 +116,7 @@ def main() -> int:
         return 0
     if shutil.which("py-spy") is None:
         raise SystemExit("profile_cycle: py-spy is not installed (pip install py-spy)")
-    results, scenes = {}, []
+    results, scenes, code = {}, [], ""
     for row in planners:  # one py-spy run per row
         with tempfile.TemporaryDirectory() as tmp:
             raw, meta = Path(tmp) / "profile.raw", Path(tmp) / "steps.json"
@@ -125,8 +126,8 @@ def main() -> int:
                             "--worker", str(meta)], check=True)
             info = json.loads(meta.read_text())
             results[row] = (split(raw, args.rate), max(1, info["steps"][row]))
-            scenes = info["scenes"]
-    md = markdown(results, "python " + " ".join(sys.argv), scenes, args.rate)
+            scenes, code = info["scenes"], info["code"]
+    md = markdown(results, "python " + " ".join(sys.argv), scenes, args.rate, code)
     print(md)
     if args.md:
         write_section(Path(args.md), args.section, md)
