@@ -67,14 +67,14 @@ def _random_model_planner():
 
 
 class _StageTimer:
-    """Wraps a planner's ``plan`` and keeps the per-stage times of its ``Plan.info``."""
+    """Wraps a planner's ``plan`` and keeps the per-stage times of its ``Plan.timings_s``."""
 
     def __init__(self, planner):
         self.planner, self.laps = planner, collections.defaultdict(list)
 
     def plan(self, scene):
         p = self.planner.plan(scene)
-        for k, v in (p.info or {}).get("timings_s", {}).items():
+        for k, v in getattr(p, "timings_s", {}).items():
             self.laps[k].append(v)
         return p
 

@@ -42,7 +42,7 @@ def measure(deadline_s: float, scenes, repeats: int, margin_s: float) -> dict:
             t = time.perf_counter()
             plan = planner.plan(scene)
             walls.append(time.perf_counter() - t)
-            sims.append(plan.info["refinement"].get("simulations", 0))
+            sims.append(plan.refinement.extras.get("simulations", 0))
     w = np.asarray(walls)
     return {"deadline_s": deadline_s, "n": len(w), "median": np.median(w),
             "p90": np.percentile(w, 90), "max": w.max(), "overrun": max(0.0, w.max() - deadline_s),

@@ -93,11 +93,11 @@ def main(argv=None) -> int:
 
     # 1. MCTS 256 and its reward share
     w256, c256, out = _timed(lambda: refine(refiner, Budget(simulations=256)), n)
-    info = out.info
+    info = out.extras
     shares = []
     for _ in range(n):
-        i = refine(refiner, Budget(simulations=256)).info
-        shares.append(i["reward_time_s"] / i["time_s"])
+        i = refine(refiner, Budget(simulations=256))
+        shares.append(i.extras["reward_time_s"] / i.time_s)
     rows.append(_row("MCTS 256 simulations (`refine`)", w256, c256,
                      f"{info['trajectories']} trajectories in {info['reward_calls']} reward calls; "
                      f"reward share {np.median(shares):.0%}"))
@@ -123,7 +123,7 @@ def main(argv=None) -> int:
     # 4. budgets
     for sims in (32, 64, 128, 256, 512, 1024):
         w, c, o = _timed(lambda: refine(refiner, Budget(simulations=sims)), max(3, n // 2))
-        rows.append(_row(f"budget {sims}", w, c, f"{o.info['trajectories']} trajectories, "
+        rows.append(_row(f"budget {sims}", w, c, f"{o.extras['trajectories']} trajectories, "
                          f"{w / sims * 1e3:.2f} ms per simulation"))
 
     # 5. selections per reward call (virtual visits)
@@ -132,7 +132,7 @@ def main(argv=None) -> int:
         refine(r, Budget(simulations=256))
         w, c, o = _timed(lambda: refine(r, Budget(simulations=256)), max(3, n // 2))
         rows.append(_row(f"256 simulations, {k} selections per reward call", w, c,
-                         f"{o.info['reward_calls']} reward calls, reward {o.info['reward']:.2f}"))
+                         f"{o.extras['reward_calls']} reward calls, reward {o.reward:.2f}"))
 
     # 6. whole planning cycle
     from diffusearch.planner import Planner
@@ -153,7 +153,7 @@ def main(argv=None) -> int:
     for name, pl in cycles:
         pl.plan(scene)
         w, c, p = _timed(lambda: pl.plan(scene), n)
-        stages = ", ".join(f"{k} {v * 1e3:.1f}" for k, v in p.info["timings_s"].items())
+        stages = ", ".join(f"{k} {v * 1e3:.1f}" for k, v in p.timings_s.items())
         rows.append(_row(f"`Planner.plan` cycle, proposal={name}", w, c, f"last run ms: {stages}"))
     if planner is None:
         rows.append(f"| `Planner.plan` with the model | - | - | {label} |")

@@ -42,7 +42,7 @@ def run_split(ex, data: str | None, n: int) -> dict[str, dict]:
 
     from diffusearch.objectives import ObjectiveSet, planning_context
     from diffusearch.refiners import get_refiner
-    from diffusearch.types import Budget
+    from diffusearch.types import Budget, RefineStatus
 
     torch.set_num_threads(1)
     args = ex.parse_args((["--data", data] if data else []) + ["--n", str(n)])
@@ -59,7 +59,8 @@ def run_split(ex, data: str | None, n: int) -> dict[str, dict]:
         for sc, p, ctx in zip(scenes, preds, ctxs):
             r = ref.refine(p, ctx, objs, Budget(simulations=256))
             rows.append(ex.evaluate(sc, p, ctx, objs, name, r, 0.0)
-                        | {"kept": bool(r.info.get("kept_proposal", False))})
+                        | {"kept": r.status in (RefineStatus.KEPT_PROPOSAL,
+                                              RefineStatus.SKIPPED)})
         dl2 = np.array([r["dl2_m"] for r in rows])
         out[name] = {"dl2": dl2.mean(), "dl2_std": dl2.std(), "kept": np.mean([r["kept"] for r in rows]),
                      "objective": np.mean([r["objective"] for r in rows]), "proposal": kind}

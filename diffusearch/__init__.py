@@ -21,7 +21,8 @@ from __future__ import annotations
 import importlib
 
 from diffusearch.types import (Budget, Lane, Map, Plan, PlanningContext, Prediction, Recording,
-                               Refinement, Rollout, Scene, StateIdx, Tracks, VehicleParams)
+                               Refinement, RefineStatus, Rollout, Scene, StateIdx, Tracks,
+                               VehicleParams)
 
 __version__ = "0.1.0"
 
@@ -40,7 +41,8 @@ _LAZY = {
 }
 
 __all__ = ["Budget", "Lane", "Map", "Plan", "PlanningContext", "Prediction", "Recording",
-           "Refinement", "Rollout", "Scene", "StateIdx", "Tracks", "VehicleParams", *_LAZY]
+           "Refinement", "RefineStatus", "Rollout", "Scene", "StateIdx", "Tracks", "VehicleParams",
+           *_LAZY]
 
 
 def __getattr__(name: str):

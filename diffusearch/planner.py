@@ -1,7 +1,7 @@
 """The DiffuSearch planner: guided joint diffusion proposal -> MCTS refinement -> emergency brake.
 
     planner = Planner(refiner="mcts", proposal="model")     # or Planner.from_pretrained()
-    plan = planner.plan(scene)                   # Plan(initial, refined, prediction, info)
+    plan = planner.plan(scene)                   # Plan(initial, trajectory, prediction, ...)
 
 ``objectives`` (the refiner's reward) and ``guidance_objectives`` (the diffusion guidance;
 default: the same set, as in the paper) are independent ``ObjectiveSet`` s, so a user objective
@@ -193,12 +193,13 @@ class Planner:
                                           self.emergency_decel_mps2)
         clock.lap("emergency_brake")
         parts = obj.breakdown(self.objectives, ctx, traj[None])
-        info = {"timings_s": clock.laps, "time_s": clock.total(), "emergency_brake": braked,
-                "reward": (float(ref.info["reward"]) if "reward" in ref.info and not braked
-                           else float(obj.mcts_reward(self.objectives, ctx)(traj[None])[0])),
-                "breakdown": {k: float(np.asarray(v).reshape(-1)[0]) for k, v in parts.items()},
-                "refinement": ref.info, "proposal_source": prediction.source}
-        return Plan(initial=prediction.ego, refined=traj, prediction=prediction, info=info)
+        scored = not (braked or np.isnan(ref.reward))
+        return Plan(initial=prediction.ego, trajectory=traj, prediction=prediction,
+                    timings_s=clock.laps, time_s=clock.total(), emergency_brake=braked,
+                    reward=(float(ref.reward) if scored
+                            else float(obj.mcts_reward(self.objectives, ctx)(traj[None])[0])),
+                    breakdown={k: float(np.asarray(v).reshape(-1)[0]) for k, v in parts.items()},
+                    proposal_source=prediction.source, refinement=ref)
 
     def _proposal_deadline(self, clock: "_Clock") -> float | None:
         """When the model's solver must stop: after :data:`PROPOSAL_SHARE` of the cycle's
@@ -290,7 +291,7 @@ class Planner:
 
 
 class _Clock:
-    """Lap timer for the stage timings in ``Plan.info``."""
+    """Lap timer for ``Plan.timings_s``."""
 
     def __init__(self):
         self.t0 = self.last = time.perf_counter()

@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any, Callable
 
 import numpy as np
@@ -526,33 +528,128 @@ class Budget:
                                  f"> 0, got {d}")
 
 
-@dataclass(frozen=True)
-class Refinement:
-    """What a refiner returns: the refined ego plan, its actions and diagnostics.
+class RefineStatus(enum.Enum):
+    """How a refinement ended (:attr:`Refinement.status`).
 
-    ``info`` keys used across refiners: ``reward`` (float), ``breakdown`` ({objective: cost}),
-    ``time_s``, ``failed`` (bool), ``message`` (str); the MCTS adds ``visits`` and
-    ``simulations``. Refiners do not brake: the planner's emergency-brake stage follows them.
+    OK: the refiner ran and returns its own result (better than the proposal on its objective).
+    KEPT_PROPOSAL: the refiner ran and found nothing better: the plan is the proposal (or, for
+        the MCTS, possibly the proposal's bicycle replay).
+    SKIPPED: no refinement was attempted: the proposal is the plan (the identity refiner, a
+        proposal whose objective is already 0, a planner deadline with no time left to refine).
+    FAILED: the refiner could not refine (an error, a solver that did not converge or ran out
+        of time); ``message`` says why. The plan is the proposal or what the refiner fell back
+        on (see the refiner's docstring).
     """
 
-    trajectory: np.ndarray  # [T, 4] refined ego centre states, steps 1..T
-    actions: np.ndarray  # [T, 2] (acceleration, steering) that produce it
-    info: dict = field(default_factory=dict)
+    OK = "ok"
+    KEPT_PROPOSAL = "kept_proposal"
+    SKIPPED = "skipped"
+    FAILED = "failed"
+
+
+_EMPTY: Mapping[str, Any] = MappingProxyType({})
+
+
+def _readonly(mapping: Mapping | None) -> Mapping:
+    """A read-only copy of ``mapping`` (the empty proxy for None or an empty one)."""
+    if not mapping:
+        return _EMPTY
+    return MappingProxyType(dict(mapping))
+
+
+def _plain(value: Any) -> Any:
+    """``value`` with every read-only mapping in it (nested too) as a dict (pickle and deepcopy
+    cannot copy a ``MappingProxyType``)."""
+    if isinstance(value, MappingProxyType):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
+
+
+class _ReadOnlyMappings:
+    """Pickling (and deepcopy) of a frozen dataclass whose mappings are read-only proxies:
+    rebuilt through ``__init__``, which makes them read-only again."""
+
+    def __reduce__(self):
+        return (type(self), tuple(_plain(getattr(self, f.name))
+                                  for f in dataclasses.fields(self)))
 
 
 @dataclass(frozen=True)
-class Plan:
-    """Output of a planning cycle: initial proposal, refined plan and the prediction."""
+class Refinement(_ReadOnlyMappings):
+    """What a refiner returns: the refined ego plan, its actions and typed diagnostics.
 
-    initial: np.ndarray  # [T, 4] ego proposal
-    refined: np.ndarray  # [T, 4] what the planner commits to (executed by the tracker)
-    prediction: Prediction | None = None
-    info: dict = field(default_factory=dict)
+    Attributes:
+        trajectory: [T, 4] refined ego centre states, steps 1..T.
+        actions: [T, 2] (acceleration, steering) that produce it.
+        reward: the shared objective's MCTS reward of ``trajectory`` (<= 0); NaN: not scored.
+        breakdown: {objective: unweighted cost} of ``trajectory`` (empty: not reported).
+        time_s: wall time of the ``refine`` call [s].
+        status: how it ended (:class:`RefineStatus`).
+        message: why it failed or what it did instead (free text; "" when nothing to say).
+        extras: refiner-specific diagnostics (keys documented in each refiner's ``refine``).
+    Mappings are stored read-only. Refiners do not brake: the planner's emergency-brake stage
+    follows them.
+    """
+
+    trajectory: np.ndarray
+    actions: np.ndarray
+    reward: float = float("nan")
+    breakdown: Mapping[str, float] = field(default_factory=lambda: _EMPTY)
+    time_s: float = 0.0
+    status: RefineStatus = RefineStatus.OK
+    message: str = ""
+    extras: Mapping[str, object] = field(default_factory=lambda: _EMPTY)
+
+    def __post_init__(self):
+        if not isinstance(self.status, RefineStatus):
+            raise TypeError(f"Refinement.status: must be a RefineStatus, got {self.status!r}")
+        object.__setattr__(self, "breakdown", _readonly(self.breakdown))
+        object.__setattr__(self, "extras", _readonly(self.extras))
 
     @property
-    def trajectory(self) -> np.ndarray:
-        """The trajectory to execute (= refined)."""
-        return self.refined
+    def failed(self) -> bool:
+        """``status is RefineStatus.FAILED``."""
+        return self.status is RefineStatus.FAILED
+
+
+@dataclass(frozen=True)
+class Plan(_ReadOnlyMappings):
+    """Output of a planning cycle.
+
+    Attributes:
+        initial: [T, 4] the ego proposal the plan started from.
+        trajectory: [T, 4] the executed plan: what the planner commits to (the tracker follows
+            it in closed loop).
+        prediction: the joint prediction (None for planners without one).
+        timings_s: {stage: wall time [s]} in stage order (``Planner``: proposal, context,
+            refine, emergency_brake; empty for planners without stages).
+        time_s: wall time of the whole cycle [s] (NaN: not measured).
+        emergency_brake: the plan is a braking manoeuvre that replaced the planner's plan.
+        reward: the shared objective's MCTS reward of ``trajectory`` (NaN: not scored).
+        breakdown: {objective: unweighted cost} of ``trajectory`` (empty: not scored).
+        proposal_source: where ``initial`` came from ("model", "constant_velocity", "log",
+            ... ; "+route" when a route prior replaced the diffusion proposal).
+        refinement: the refiner's result (None for planners without a refiner).
+        extras: planner-specific diagnostics (e.g. PDM-Closed's ``scores``, ``best``,
+            ``target_speed_mps``; documented by each planner).
+    Mappings are stored read-only.
+    """
+
+    initial: np.ndarray
+    trajectory: np.ndarray
+    prediction: Prediction | None = None
+    timings_s: Mapping[str, float] = field(default_factory=lambda: _EMPTY)
+    time_s: float = float("nan")
+    emergency_brake: bool = False
+    reward: float = float("nan")
+    breakdown: Mapping[str, float] = field(default_factory=lambda: _EMPTY)
+    proposal_source: str = ""
+    refinement: Refinement | None = None
+    extras: Mapping[str, object] = field(default_factory=lambda: _EMPTY)
+
+    def __post_init__(self):
+        for name in ("timings_s", "breakdown", "extras"):
+            object.__setattr__(self, name, _readonly(getattr(self, name)))
 
 
 @dataclass(frozen=True)

@@ -137,18 +137,21 @@ def make_refiners(names: list[str], args) -> dict:
 
 def with_brake_stage(name: str, refinement, ctx):
     """The refinement as the Planner executes it: followed by its emergency-brake stage
-    (3 s look-ahead, 6 m/s^2; refiners do not brake). The reference "none" stays the proposal."""
+    (3 s look-ahead, 6 m/s^2; refiners do not brake). The reference "none" stays the proposal.
+
+    Returns:
+        (the refinement with the executed trajectory and actions, whether the brake fired).
+    """
     import dataclasses
 
     from diffusearch.refiners import emergency_brake
 
     if name == "none":
-        return dataclasses.replace(refinement, info={**refinement.info, "emergency_brake": False})
+        return refinement, False
     traj, actions, braked = emergency_brake(refinement.trajectory, refinement.actions, ctx,
                                             round(BRAKE_HORIZON_S / ctx.dt_s),
                                             BRAKE_DECEL_MPS2)
-    return dataclasses.replace(refinement, trajectory=traj, actions=actions,
-                               info={**refinement.info, "emergency_brake": braked})
+    return dataclasses.replace(refinement, trajectory=traj, actions=actions), braked
 
 
 # ----------------------------------------------------------------------------- measures
@@ -190,8 +193,10 @@ def drivable_violation(traj, vehicle, drivable_area) -> bool:
     return bool(np.any(dist > DRIVABLE_TOL_M))
 
 
-def evaluate(scene, prediction, ctx, objs, name, refinement, runtime_s) -> dict:
-    """One CSV row: deviations, collisions, drivable area, objective, runtime."""
+def evaluate(scene, prediction, ctx, objs, name, refinement, runtime_s,
+             emergency_brake: bool = False) -> dict:
+    """One CSV row: deviations, collisions, drivable area, objective, runtime (``status``,
+    ``iterations``, ``solve_s``: the CasADi refiner's ``extras``)."""
     from diffusearch.objectives import mcts_reward
 
     init, ref = np.asarray(prediction.ego), np.asarray(refinement.trajectory)
@@ -207,11 +212,11 @@ def evaluate(scene, prediction, ctx, objs, name, refinement, runtime_s) -> dict:
                                                      scene.map.drivable_area)),
         "objective": float(-np.asarray(mcts_reward(objs, ctx)(ref[None]))[0]),
         "runtime_s": runtime_s,
-        "failed": int(bool(refinement.info.get("failed", False))),
-        "emergency_brake": int(bool(refinement.info.get("emergency_brake", False))),
-        "status": str(refinement.info.get("status", "")),
-        "iterations": int(refinement.info.get("iterations", 0)),
-        "solve_s": float(refinement.info.get("solve_s", float("nan"))),
+        "failed": int(refinement.failed),
+        "emergency_brake": int(bool(emergency_brake)),
+        "status": str(refinement.extras.get("solver_status", "")),
+        "iterations": int(refinement.extras.get("iterations", 0)),
+        "solve_s": float(refinement.extras.get("solve_s", float("nan"))),
     }
 
 
@@ -412,9 +417,10 @@ def run(args) -> dict:
         trajs, spread = {"initial": np.asarray(prediction.ego)}, 0.0
         for name, refiner in refiners.items():
             t0 = time.perf_counter()
-            refinement = with_brake_stage(name, refiner.refine(prediction, ctx, objs, budget), ctx)
+            refinement, braked = with_brake_stage(name, refiner.refine(prediction, ctx, objs,
+                                                                       budget), ctx)
             dt = time.perf_counter() - t0
-            row = evaluate(scene, prediction, ctx, objs, name, refinement, dt)
+            row = evaluate(scene, prediction, ctx, objs, name, refinement, dt, braked)
             rows.append(row)
             if name != "none":
                 trajs[name] = np.asarray(refinement.trajectory)

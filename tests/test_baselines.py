@@ -22,13 +22,13 @@ def test_expert_plan_is_the_log_and_extrapolates_past_it():
     p.set_log(sc)
     plan = p.plan(sc)
     fut, _ = sc.expert(80)
-    np.testing.assert_allclose(plan.refined, fut)
+    np.testing.assert_allclose(plan.trajectory, fut)
     short = sc.__class__(**{**{f: getattr(sc, f) for f in sc.__slots__},
                             "ego": sc.ego.window(0, 20 + 31)})  # log ends 3 s ahead
     p.set_log(short)
     plan = p.plan(short)
-    assert plan.refined.shape == (80, 4) and np.all(np.isfinite(plan.refined))
-    dx = np.diff(plan.refined[:, 0])
+    assert plan.trajectory.shape == (80, 4) and np.all(np.isfinite(plan.trajectory))
+    dx = np.diff(plan.trajectory[:, 0])
     np.testing.assert_allclose(dx, 1.0, atol=1e-9)  # 10 m/s at 0.1 s, also past the log
 
 
@@ -50,12 +50,12 @@ def test_idm_planner_reaches_speed_limit_on_free_road():
 def test_pdm_closed_scores_15_proposals_and_avoids_the_stopped_car():
     sc = _stopped_ahead(45.0)
     plan = PDMClosedPlanner().plan(sc)
-    assert len(plan.info["scores"]) == 15 and plan.refined.shape == (80, 4)
-    scores = np.asarray(plan.info["scores"]).reshape(5, 3)  # speed fraction x offset (-1, 0, 1)
+    assert len(plan.extras["scores"]) == 15 and plan.trajectory.shape == (80, 4)
+    scores = np.asarray(plan.extras["scores"]).reshape(5, 3)  # speed fraction x offset (-1, 0, 1)
     # 1 m to the right puts the ego's corners off the road (lane 1 is the right-most): 0
     assert np.all(scores[:, 0] == 0.0) and np.all(scores[:, 1:] > 0.5)
-    assert plan.info["best"] % 3 != 0
-    gap = sc.agents.x[0, 20] - plan.refined[:, 0] - 0.5 * (4.5 + 4.7)
+    assert plan.extras["best"] % 3 != 0
+    gap = sc.agents.x[0, 20] - plan.trajectory[:, 0] - 0.5 * (4.5 + 4.7)
     assert gap.min() > 0.0  # the executed proposal brakes for the stopped car
     r = simulate(sc, PDMClosedPlanner(), agents="idm", duration_s=10.0)
     gap = r.agents.x[0] - r.ego[:, 0] - 0.5 * (4.5 + 4.7)
@@ -66,5 +66,5 @@ def test_pdm_closed_scores_15_proposals_and_avoids_the_stopped_car():
 def test_pdm_closed_emergency_brake_when_every_proposal_collides():
     sc = _stopped_ahead(9.0, ego_v=15.0)
     plan = PDMClosedPlanner().plan(sc)
-    assert plan.info["emergency_brake"] and max(plan.info["scores"]) == 0.0
-    assert np.all(np.diff(plan.refined[:, 3]) <= 1e-9) and plan.refined[-1, 3] == 0.0
+    assert plan.emergency_brake and max(plan.extras["scores"]) == 0.0
+    assert np.all(np.diff(plan.trajectory[:, 3]) <= 1e-9) and plan.trajectory[-1, 3] == 0.0

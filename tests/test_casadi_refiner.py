@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from diffusearch.types import Budget, Lane, Map, Prediction, Scene, Tracks
+from diffusearch.types import Budget, Lane, Map, Prediction, RefineStatus, Scene, Tracks
 
 T_ALL, CURRENT, HORIZON = 101, 20, 80
 
@@ -123,12 +123,12 @@ def _check_dynamics_and_bounds(out, ctx, cfg):
 def test_speeds_up_a_slow_proposal_with_exact_dynamics_and_bounds(refiner):
     _scene, pred, ctx, objs = setup(gap_m=None, ego_speed=2.0)  # band 7.5-15 m/s
     out = refiner.refine(pred, ctx, objs, Budget())
-    assert out.info["status"] in CONVERGED and not out.info["failed"], out.info["message"]
-    assert not out.info["kept_proposal"], out.info["message"]
+    assert out.extras["solver_status"] in CONVERGED and not out.failed, out.message
+    assert not out.extras["kept_proposal"] and out.status is RefineStatus.OK, out.message
     # the regulariser towards the proposal's speed (speed_weight) holds it back from the band
     assert cost(objs, ctx, out.trajectory) < 0.7 * cost(objs, ctx, pred.ego)
     assert out.trajectory[:, 3].mean() > pred.ego[:, 3].mean() + 1.0
-    assert out.info["reward"] == pytest.approx(-cost(objs, ctx, out.trajectory), rel=1e-6)
+    assert out.reward == pytest.approx(-cost(objs, ctx, out.trajectory), rel=1e-6)
     _check_dynamics_and_bounds(out, ctx, refiner.config)
 
 
@@ -140,7 +140,7 @@ def test_keeps_clear_of_a_car_parked_close_to_the_lane(refiner):
     before = breakdown(objs, ctx, pred.ego[None])["collision"][0]
     assert before > 0 and not collides(pred.ego, ctx)  # a near miss (gap 0.8 m < radius)
     out = refiner.refine(pred, ctx, objs, Budget())
-    assert out.info["status"] in CONVERGED, out.info["message"]
+    assert out.extras["solver_status"] in CONVERGED, out.message
     after = breakdown(objs, ctx, out.trajectory[None])["collision"][0]
     assert after < 0.5 * before and not collides(out.trajectory, ctx)
     assert cost(objs, ctx, out.trajectory) < cost(objs, ctx, pred.ego)
@@ -151,7 +151,7 @@ def test_brakes_or_swerves_for_a_stopped_car_it_would_hit(refiner):
     _scene, pred, ctx, objs = setup(gap_m=30.0)
     assert collides(pred.ego, ctx)  # constant velocity at 10 m/s into the car 30 m ahead
     out = refiner.refine(pred, ctx, objs, Budget())
-    assert out.info["status"] in CONVERGED, out.info["message"]
+    assert out.extras["solver_status"] in CONVERGED, out.message
     assert not collides(out.trajectory, ctx)
     assert cost(objs, ctx, out.trajectory) < 0.01 * cost(objs, ctx, pred.ego)
     _check_dynamics_and_bounds(out, ctx, refiner.config)
@@ -170,7 +170,7 @@ def test_one_problem_serves_other_vehicles_and_esdf_grids(refiner):
     built = len(refiner._ocps)
     out = refiner.refine(pred, ctx, objs, Budget())
     assert len(refiner._ocps) == built  # no rebuild: vehicle and world are parameters
-    assert out.info["status"] in CONVERGED and not out.info["kept_proposal"], out.info["message"]
+    assert out.extras["solver_status"] in CONVERGED and not out.extras["kept_proposal"], out.message
     assert cost(objs, ctx, out.trajectory) < cost(objs, ctx, pred.ego)
     assert out.actions[:, 0].max() <= truck.max_accel_mps2 + 1e-6  # the truck's limits
     _check_dynamics_and_bounds(out, ctx, refiner.config)
@@ -191,8 +191,8 @@ def test_a_motorway_plan_that_leaves_the_road_comes_back(refiner):
     ctx = planning_context(scene, pred)
     before = breakdown(objs, ctx, pred.ego[None])["drivable"][0]
     out = refiner.refine(pred, ctx, objs, Budget())
-    assert before > 0 and not out.info["kept_proposal"], out.info["message"]
-    assert out.info["status"] in CONVERGED, out.info["message"]
+    assert before > 0 and not out.extras["kept_proposal"], out.message
+    assert out.extras["solver_status"] in CONVERGED, out.message
     assert breakdown(objs, ctx, out.trajectory[None])["drivable"][0] < 0.5 * before
 
 
@@ -200,9 +200,10 @@ def test_a_proposal_with_zero_objective_is_returned_unchanged(refiner):
     _scene, pred, ctx, objs = setup(gap_m=None)  # free road, 10 m/s inside the speed band
     assert cost(objs, ctx, pred.ego) == 0.0
     out = refiner.refine(pred, ctx, objs, Budget())
-    assert not out.info["failed"] and out.info["status"] == "skipped"
+    assert not out.failed and out.extras["solver_status"] == "skipped"
+    assert out.status is RefineStatus.SKIPPED
     np.testing.assert_array_equal(out.trajectory, pred.ego)
-    assert out.info["reward"] == 0.0
+    assert out.reward == 0.0
 
 
 @functools.cache
@@ -228,11 +229,13 @@ def test_converges_on_synthetic_scenes_and_is_never_worse(refiner, kind, seed):
     _scene, pred, ctx = synthetic_case(kind, seed)
     objs = ObjectiveSet.default()
     out = refiner.refine(pred, ctx, objs, Budget())
-    assert out.info["status"] != "skipped"  # these proposals have something to improve
-    assert out.info["status"] in CONVERGED and not out.info["failed"], out.info["message"]
-    assert out.info["iterations"] < refiner.config.max_iter
+    assert out.extras["solver_status"] != "skipped"  # these proposals have something to improve
+    assert out.extras["solver_status"] in CONVERGED and not out.failed, out.message
+    assert out.extras["iterations"] < refiner.config.max_iter
     assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
-    if not out.info["kept_proposal"]:
+    assert out.status is (RefineStatus.KEPT_PROPOSAL if out.extras["kept_proposal"]
+                          else RefineStatus.OK)
+    if not out.extras["kept_proposal"]:
         _check_dynamics_and_bounds(out, ctx, refiner.config)
 
 
@@ -249,7 +252,7 @@ def test_never_worse_than_the_proposal_on_its_objective(refiner, seed):
     out = refiner.refine(pred, ctx, objs, Budget())
     assert np.all(np.isfinite(out.trajectory))
     assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, ego) + 1e-9
-    assert out.info["reward"] == pytest.approx(-cost(objs, ctx, out.trajectory), rel=1e-6)
+    assert out.reward == pytest.approx(-cost(objs, ctx, out.trajectory), rel=1e-6)
 
 
 def test_two_fresh_refiners_agree_whatever_ran_before_and_however_slow(monkeypatch):
@@ -269,8 +272,8 @@ def test_two_fresh_refiners_agree_whatever_ran_before_and_however_slow(monkeypat
     monkeypatch.setattr(time, "perf_counter", lambda: real() + next(ticks))  # a slow machine
     second = other.refine(pred, ctx, objs, Budget())
     monkeypatch.undo()
-    assert first.info["status"] == second.info["status"] and first.info["status"] in CONVERGED
-    assert first.info["iterations"] == second.info["iterations"]
+    assert first.extras["solver_status"] == second.extras["solver_status"] and first.extras["solver_status"] in CONVERGED
+    assert first.extras["iterations"] == second.extras["iterations"]
     np.testing.assert_array_equal(first.trajectory, second.trajectory)
     np.testing.assert_array_equal(first.actions, second.actions)
 
@@ -281,8 +284,8 @@ def test_iteration_limit_is_flagged_and_returns_the_better_of_iterate_and_propos
 
     _scene, pred, ctx, objs = setup(gap_m=None, ego_speed=2.0)
     out = get_refiner("casadi", max_iter=2).refine(pred, ctx, objs, Budget())
-    assert out.info["failed"] is True
-    assert "Maximum_Iterations_Exceeded" in out.info["message"]
+    assert out.failed is True
+    assert "Maximum_Iterations_Exceeded" in out.message
     assert np.all(np.isfinite(out.trajectory))
     assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
 
@@ -301,11 +304,11 @@ def test_deadline_is_respected_and_flagged():
     t0 = time.perf_counter()
     out = refiner.refine(pred, ctx, objs, budget)
     assert time.perf_counter() - t0 < budget.deadline_s + 0.15  # slack for a loaded machine
-    assert out.info["failed"] is True and "Deadline_Reached" in out.info["message"]
-    assert out.info["iterations"] > 0  # stopped by the iteration callback, not before
+    assert out.failed is True and "Deadline_Reached" in out.message
+    assert out.extras["iterations"] > 0  # stopped by the iteration callback, not before
     assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
     late = refiner.refine(pred, ctx, objs, Budget(deadline_s=1e-4))  # over before it starts
-    assert late.info["failed"] is True and late.info["status"] == "Deadline_Reached"
+    assert late.failed is True and late.extras["solver_status"] == "Deadline_Reached"
     np.testing.assert_array_equal(late.trajectory, pred.ego)
 
 
@@ -313,7 +316,7 @@ def test_infeasible_problem_returns_flagged_result(refiner):
     # the current speed (60 m/s) is above the vehicle's limit (45 m/s): no feasible point
     _scene, pred, ctx, objs = setup(gap_m=None, ego_speed=60.0)
     out = refiner.refine(pred, ctx, objs, Budget())
-    assert out.info["failed"] is True
+    assert out.failed is True
     assert np.all(np.isfinite(out.trajectory)) and out.trajectory.shape == (HORIZON, 4)
     assert cost(objs, ctx, out.trajectory) <= cost(objs, ctx, pred.ego) + 1e-9
 
@@ -322,7 +325,7 @@ def test_broken_context_never_raises(refiner):
     _scene, pred, ctx, objs = setup(gap_m=30.0)
     bad = dataclasses.replace(ctx, agent_boxes=np.zeros((1, 7, 5)))  # wrong time axis
     out = refiner.refine(pred, bad, objs, Budget())
-    assert out.info["failed"] is True and "agent_boxes" in out.info["message"]
+    assert out.failed is True and "agent_boxes" in out.message
     np.testing.assert_array_equal(out.trajectory, pred.ego)
 
 

@@ -71,13 +71,13 @@ def test_route_prior_replaces_a_proposal_that_leaves_the_road():
     kw = dict(refiner="none", proposal=drifting, budget=Budget(simulations=8))
     off = Planner(**kw).plan(scene)
     on = Planner(route_proposal=True, **kw).plan(scene)
-    assert off.info["proposal_source"] == "drifting"
-    assert on.info["proposal_source"] == "drifting+route"
-    assert on.info["breakdown"]["drivable"] < off.info["breakdown"]["drivable"]
-    assert abs(on.refined[-1, 1]) < 0.5  # the route stays in the ego's lane
+    assert off.proposal_source == "drifting"
+    assert on.proposal_source == "drifting+route"
+    assert on.breakdown["drivable"] < off.breakdown["drivable"]
+    assert abs(on.trajectory[-1, 1]) < 0.5  # the route stays in the ego's lane
     # a proposal already as good as the route is kept (ties go to the diffusion proposal)
     keep = Planner(route_proposal=True, refiner="none", proposal="constant_velocity").plan(scene)
-    assert keep.info["proposal_source"] == "constant_velocity"
+    assert keep.proposal_source == "constant_velocity"
 
 
 def test_route_proposal_set_reaches_idm_and_the_best_candidate_is_taken():
@@ -91,14 +91,14 @@ def test_route_proposal_set_reaches_idm_and_the_best_candidate_is_taken():
 
     kw = dict(refiner="none", proposal=drifting, route_proposal=True)
     slow_left = Planner(route_speed_fractions=(0.5,), route_offsets_m=(1.0,), **kw).plan(scene)
-    assert slow_left.info["proposal_source"] == "drifting+route"
-    assert abs(slow_left.refined[-1, 1] - 1.0) < 0.3  # the offset reaches the centre line
-    assert slow_left.refined[-1, 3] < scene.ego_state[3]  # and the speed fraction the IDM
+    assert slow_left.proposal_source == "drifting+route"
+    assert abs(slow_left.trajectory[-1, 1] - 1.0) < 0.3  # the offset reaches the centre line
+    assert slow_left.trajectory[-1, 3] < scene.ego_state[3]  # and the speed fraction the IDM
     # of (-1, 0, +1) m the first one puts the box over the right road edge: it is not taken
     pdm_set = Planner(route_offsets_m=(-1.0, 0.0, 1.0), **kw).plan(scene)
-    assert pdm_set.info["proposal_source"] == "drifting+route"
-    assert abs(pdm_set.refined[-1, 1] + 1.0) > 0.5
-    assert pdm_set.info["breakdown"]["drivable"] == 0.0
+    assert pdm_set.proposal_source == "drifting+route"
+    assert abs(pdm_set.trajectory[-1, 1] + 1.0) > 0.5
+    assert pdm_set.breakdown["drivable"] == 0.0
     for bad in (dict(route_speed_fractions=()), dict(route_speed_fractions=(0.0,)),
                 dict(route_offsets_m=(np.nan,))):
         with pytest.raises(ValueError, match="route_speed_fractions"):

@@ -11,7 +11,7 @@ import pytest
 
 from diffusearch.dynamics import rollout
 from diffusearch.refiners.mcts import MCTSConfig, MCTSRefiner, make_grid, rollout_cumsum, search
-from diffusearch.types import Budget, VehicleParams
+from diffusearch.types import Budget, RefineStatus, VehicleParams
 
 VEH = VehicleParams()
 STATE0 = np.array([10.0, -5.0, 0.2, 10.0])
@@ -175,11 +175,11 @@ def test_a_perfect_proposal_skips_the_search_with_the_same_plan():
     scene = make_scenario("free_road", seed=0)
     planner = Planner(refiner="mcts", proposal="constant_velocity", budget=Budget(simulations=32))
     plan = planner.plan(scene)
-    ref = plan.info["refinement"]
-    assert ref["proposal_self_reward"] == 0.0 and ref["simulations"] == 0
-    assert ref["kept_proposal"]
+    ref = plan.refinement
+    assert ref.extras["proposal_self_reward"] == 0.0 and ref.extras["simulations"] == 0
+    assert ref.status is RefineStatus.SKIPPED
     full = planner.refiner.search(scene.ego_state, plan.prediction.ego,
                                   lambda e: np.zeros(len(e)), scene.vehicle,
                                   Budget(simulations=32), scene.dt_s, time.perf_counter())
     assert full.kept_proposal and full.simulations == 32
-    np.testing.assert_allclose(plan.refined, plan.prediction.ego)
+    np.testing.assert_allclose(plan.trajectory, plan.prediction.ego)

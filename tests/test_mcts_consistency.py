@@ -13,7 +13,7 @@ import pytest
 
 from diffusearch.dynamics import actions_from_trajectory, rollout
 from diffusearch.refiners.mcts.completion import ramp_inverses, track_completion
-from diffusearch.types import Budget, VehicleParams
+from diffusearch.types import Budget, RefineStatus, VehicleParams
 
 import diffusearch.synthetic  # noqa: E402,F401
 from diffusearch import objectives  # noqa: E402
@@ -121,8 +121,9 @@ def test_never_worse_than_the_proposal():
         # the returned actions execute to the returned trajectory (a kept proposal: closely)
         again = rollout(ctx.ego_state0[None], ref.actions[None], ctx.vehicle, ctx.dt_s)[0]
         err = np.abs(again[:, :2] - ref.trajectory[:, :2]).max()
-        assert err < (1.0 if ref.info["kept_proposal"] else 5e-3), err
-        if ref.info["kept_proposal"]:
+        kept = ref.status in (RefineStatus.KEPT_PROPOSAL, RefineStatus.SKIPPED)
+        assert err < (1.0 if kept else 5e-3), err
+        if kept:
             assert r_ref == pytest.approx(max(r_prop, r_self), rel=1e-3, abs=tol)
         assert first_collision(ref.trajectory, ctx, 30) < 0 or kind == "free_road"
 
@@ -130,7 +131,8 @@ def test_never_worse_than_the_proposal():
 def test_zero_objective_proposal_is_returned_unchanged():
     scene, pred, ctx = _case("free_road", 0, "cv")
     ref = _refine(pred, ctx)
-    assert ref.info["kept_proposal"] and ref.info["reward"] == 0.0
+    assert ref.status is RefineStatus.SKIPPED and ref.reward == 0.0
+    assert ref.extras["simulations"] == 0  # returned without searching
     np.testing.assert_array_equal(ref.trajectory, pred.ego)
 
 
@@ -141,5 +143,5 @@ def test_completion_option_is_validated_and_replay_still_runs():
         get_refiner("mcts", completion="nearest")
     scene, pred, ctx = _case("stopped_vehicle", 0, "cv")
     a, b = _refine(pred, ctx, completion="replay"), _refine(pred, ctx, completion="track")
-    assert a.info["reward"] > a.info["proposal_reward"] and b.info["reward"] > b.info["proposal_reward"]
+    assert a.reward > a.extras["proposal_reward"] and b.reward > b.extras["proposal_reward"]
     assert not np.allclose(a.trajectory, b.trajectory)

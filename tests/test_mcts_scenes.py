@@ -13,7 +13,7 @@ import pytest
 
 from diffusearch.geometry import box_corners, fcl_first_collision
 from diffusearch.refiners.base import ego_boxes, emergency_brake
-from diffusearch.types import Budget
+from diffusearch.types import Budget, RefineStatus
 
 import diffusearch.synthetic  # noqa: E402,F401
 from diffusearch import objectives  # noqa: E402
@@ -72,7 +72,7 @@ def test_refined_plan_avoids_the_collision():
             assert _collision_step(pred.ego, scene, pred) >= 0, "scene premise: CV collides"
             traj, braked, ref = _planned(pred, ctx)
             ok = (_collision_step(traj, scene, pred) < 0 and _outside_m(traj, scene) < 0.25)
-            outcomes.append((kind, seed, ok, braked, round(ref.info["reward"], 2)))
+            outcomes.append((kind, seed, ok, braked, round(ref.reward, 2)))
     rate = np.mean([o[2] for o in outcomes])
     assert rate >= 0.95, outcomes
 
@@ -89,14 +89,15 @@ def test_safe_proposal_is_kept():
     assert np.mean(dists) <= 0.5, dists
 
 
-def test_refinement_info_and_budget():
+def test_refinement_fields_and_budget():
     scene, pred, ctx = _case("stopped_vehicle", 0)
     ref = _refine(pred, ctx)
-    info = ref.info
+    info = ref.extras
     assert ref.trajectory.shape == (80, 4) and ref.actions.shape == (80, 2)
     assert info["simulations"] == 256 and int(np.sum(info["visits"])) == 256
-    assert info["reward"] > info["proposal_reward"]  # the search improved on the proposal
-    assert 0 < info["reward_time_s"] < info["time_s"]
+    assert ref.reward > info["proposal_reward"]  # the search improved on the proposal
+    assert ref.status is RefineStatus.OK
+    assert 0 < info["reward_time_s"] < ref.time_s
     again = _refine(pred, ctx)
     np.testing.assert_array_equal(ref.trajectory, again.trajectory)  # deterministic
 

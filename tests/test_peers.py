@@ -86,8 +86,8 @@ def test_reactive_planner_avoids_a_stopped_vehicle_in_closed_loop():
         ego = _history_tracks(np.array(hist[-21:]))
         scene = Scene(road, stopped.window(0, 21), ego, current=20, route=(1,), name="stop")
         plan = peer.plan(scene)
-        assert plan.refined.shape == (80, 4) and np.isfinite(plan.refined).all()
-        state = plan.refined[0]
+        assert plan.trajectory.shape == (80, 4) and np.isfinite(plan.trajectory).all()
+        state = plan.trajectory[0]
         hist.append(state)
         executed.append(state)
     ex = np.array(executed)

@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from diffusearch.types import Budget, Tracks
+from diffusearch.types import Budget, Refinement, RefineStatus, Tracks
 
 import diffusearch.synthetic  # noqa: E402,F401
 from diffusearch import objectives  # noqa: E402
@@ -30,13 +30,19 @@ def _planner(**kw):
 
 def test_plan_stages_and_info(free_road):
     plan = _planner().plan(free_road)
-    assert plan.initial.shape == plan.refined.shape == (80, 4)
-    assert np.all(np.isfinite(plan.refined))
-    assert list(plan.info["timings_s"]) == ["proposal", "context", "refine", "emergency_brake"]
-    assert set(plan.info["breakdown"]) == set(objectives.ObjectiveSet.default().names)
-    ref = plan.info["refinement"]
+    assert plan.initial.shape == plan.trajectory.shape == (80, 4)
+    assert np.all(np.isfinite(plan.trajectory))
+    assert list(plan.timings_s) == ["proposal", "context", "refine", "emergency_brake"]
+    assert plan.time_s >= sum(plan.timings_s.values()) > 0
+    assert set(plan.breakdown) == set(objectives.ObjectiveSet.default().names)
+    assert isinstance(plan.reward, float) and plan.reward <= 0.0
+    assert plan.proposal_source == "constant_velocity" and plan.emergency_brake is False
+    ref = plan.refinement
+    assert isinstance(ref, Refinement)
     # a proposal of reward 0 cannot be beaten (rewards are <= 0): the search is skipped
-    assert ref["simulations"] == (0 if ref["proposal_self_reward"] == 0.0 else 64)
+    skipped = ref.extras["proposal_self_reward"] == 0.0
+    assert ref.extras["simulations"] == (0 if skipped else 64)
+    assert (ref.status is RefineStatus.SKIPPED) == skipped
     assert plan.prediction.source == "constant_velocity"
     # the prediction holds every agent observed now (complete_prediction)
     now = free_road.agents.valid[:, free_road.current]
@@ -47,7 +53,7 @@ def test_scene_without_agents_plans(free_road):
     empty = dataclasses.replace(free_road, agents=Tracks.empty(free_road.ego.num_steps))
     plan = _planner().plan(empty)
     assert plan.prediction.agents.shape == (0, 80, 4)
-    assert not plan.info["emergency_brake"] and np.all(np.isfinite(plan.refined))
+    assert not plan.emergency_brake and np.all(np.isfinite(plan.trajectory))
 
 
 def test_nan_ego_state_is_a_clear_error(free_road):
@@ -95,10 +101,10 @@ def test_user_objective_is_used_by_the_refiner(free_road):
         capped = _planner(objectives=objs).plan(free_road)
     finally:
         objectives.unregister("test_speed_cap")
-    assert "test_speed_cap" in capped.info["breakdown"]
-    assert capped.refined[:, 3].mean() < base.refined[:, 3].mean() - 1.0
-    base_cap_cost = np.square(np.clip(base.refined[:, 3] - 8.0, 0, None)).mean()
-    assert capped.info["breakdown"]["test_speed_cap"] < 0.8 * base_cap_cost
+    assert "test_speed_cap" in capped.breakdown
+    assert capped.trajectory[:, 3].mean() < base.trajectory[:, 3].mean() - 1.0
+    base_cap_cost = np.square(np.clip(base.trajectory[:, 3] - 8.0, 0, None)).mean()
+    assert capped.breakdown["test_speed_cap"] < 0.8 * base_cap_cost
 
 
 def test_callable_proposal_and_same_seed_same_plan(free_road):
@@ -106,7 +112,7 @@ def test_callable_proposal_and_same_seed_same_plan(free_road):
 
     a = _planner(proposal=expert_prediction, seed=5).plan(free_road)
     b = _planner(proposal=expert_prediction, seed=5).plan(free_road)
-    np.testing.assert_array_equal(a.refined, b.refined)
+    np.testing.assert_array_equal(a.trajectory, b.trajectory)
     np.testing.assert_allclose(a.initial, free_road.expert(80)[0])
 
 
@@ -128,8 +134,8 @@ def test_emergency_brake_when_the_plan_collides(free_road):
         return dataclasses.replace(p, ego=ego)
 
     plan = _planner(refiner="none", proposal=colliding).plan(scene)
-    assert plan.info["emergency_brake"]
-    assert plan.refined[-1, 3] < plan.initial[-1, 3]
+    assert plan.emergency_brake
+    assert plan.trajectory[-1, 3] < plan.initial[-1, 3]
 
 
 @pytest.mark.parametrize("refiner", ["none", "mcts", "pluto", "casadi"])
@@ -147,9 +153,9 @@ def test_one_emergency_brake_stage_after_every_refiner(monkeypatch, refiner):
 
     monkeypatch.setattr(planner_module, "emergency_brake", counted)
     plan = _planner(refiner=refiner).plan(make_scenario("stopped_vehicle", 0))
-    assert len(calls) == 1 and "emergency_brake" in plan.info
-    assert "emergency_brake" not in plan.info["refinement"]
-    assert "emergency_checked" not in plan.info["refinement"]
+    assert len(calls) == 1 and isinstance(plan.emergency_brake, bool)
+    assert not hasattr(plan.refinement, "emergency_brake")
+    assert not {"emergency_brake", "emergency_checked"} & set(plan.refinement.extras)
 
 
 def test_emergency_brake_only_when_braking_postpones_the_collision():
@@ -184,8 +190,8 @@ def test_emergency_brake_only_when_braking_postpones_the_collision():
 def test_model_proposal(free_road):
     planner = Planner.from_pretrained(esdf_resolution_m=1.0, budget=Budget(simulations=32))
     plan = planner.plan(free_road)
-    assert plan.prediction.source and np.all(np.isfinite(plan.refined))
-    assert plan.info["timings_s"]["proposal"] > 0
+    assert plan.prediction.source and np.all(np.isfinite(plan.trajectory))
+    assert plan.timings_s["proposal"] > 0
 
 
 def test_plan_runs_on_one_torch_thread_and_restores_the_callers(free_road):
@@ -220,8 +226,9 @@ def test_deadline_covers_the_whole_cycle(free_road):
 
     planner = _planner(proposal=slow, budget=Budget(simulations=None, deadline_s=0.04))
     plan = planner.plan(free_road)
-    assert "simulations" not in plan.info["refinement"]  # the MCTS did not run
-    np.testing.assert_allclose(plan.refined[:, :2], plan.initial[:, :2], atol=1e-9)
+    assert plan.refinement.status is RefineStatus.SKIPPED  # the MCTS did not run
+    assert "simulations" not in plan.refinement.extras
+    np.testing.assert_allclose(plan.trajectory[:, :2], plan.initial[:, :2], atol=1e-9)
     left = planner._refine_budget(0.01)
     assert left.deadline_s == pytest.approx(0.03 - EMERGENCY_RESERVE_S) and left.simulations is None
     unbounded = _planner(budget=Budget(simulations=8))

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from diffusearch.types import Budget
+from diffusearch.types import Budget, RefineStatus
 from test_casadi_refiner import HORIZON, collides, setup  # the tiny hand-built road scene
 
 
@@ -41,19 +41,21 @@ def test_avoids_the_stopped_car_and_never_scores_below_the_proposal(refiner):
     assert collides(pred.ego, ctx)
     out = refiner.refine(pred, ctx, objs, Budget())
     assert out.trajectory.shape == (HORIZON, 4) and out.actions.shape == (HORIZON, 2)
-    assert not out.info["failed"], out.info["message"]
+    assert not out.failed, out.message
     assert not collides(out.trajectory, ctx)
-    assert out.info["candidate"] != 0  # the (colliding) proposal lost
-    assert out.info["score"] >= out.info["proposal_score"]
-    assert out.info["score_terms"]  # the scorer's terms are reported
+    assert out.extras["candidate"] != 0  # the (colliding) proposal lost
+    assert out.status is RefineStatus.OK
+    assert out.extras["score"] >= out.extras["proposal_score"]
+    assert out.extras["score_terms"]  # the scorer's terms are reported
     assert np.all(np.isfinite(out.trajectory))
 
 
 def test_free_road_keeps_the_proposal(refiner):
     scene, pred, ctx, objs = setup(gap_m=None)
     out = refiner.refine(pred, ctx, objs, Budget())
-    assert not out.info["failed"], out.info["message"]
-    assert out.info["candidate"] == 0 and "emergency_brake" not in out.info
+    assert not out.failed, out.message
+    assert out.extras["candidate"] == 0 and "emergency_brake" not in out.extras
+    assert out.status is RefineStatus.KEPT_PROPOSAL
     np.testing.assert_array_equal(out.trajectory, pred.ego)  # the selected plan itself
 
 
@@ -66,13 +68,13 @@ def test_the_planner_brakes_when_every_candidate_collides():
     # only forward candidates in the own lane: none avoids the car
     cfg = dict(lateral_offsets_m=(0.0,), speed_scales=(1.0, 0.9))
     out = get_refiner("pluto", **cfg).refine(pred, ctx, objs, Budget())
-    assert "emergency_brake" not in out.info and collides(out.trajectory, ctx)
+    assert "emergency_brake" not in out.extras and collides(out.trajectory, ctx)
     planner = Planner(refiner="pluto", refiner_config=cfg, proposal=lambda s: pred,
                       objectives=objs, guidance=False)
     plan = planner.plan(scene)
-    assert plan.info["emergency_brake"] is True
-    assert plan.refined[-1, 3] < 1e-6  # braked to a stop
-    assert np.all(np.diff(plan.refined[:, 3]) <= 1e-9)
+    assert plan.emergency_brake is True
+    assert plan.trajectory[-1, 3] < 1e-6  # braked to a stop
+    assert np.all(np.diff(plan.trajectory[:, 3]) <= 1e-9)
 
 
 def test_a_tight_deadline_evaluates_fewer_candidates():
@@ -81,16 +83,17 @@ def test_a_tight_deadline_evaluates_fewer_candidates():
     scene, pred, ctx, objs = setup(gap_m=30.0)
     r = get_refiner("pluto")
     full = r.refine(pred, ctx, objs, Budget(deadline_s=10.0))
-    assert full.info["num_candidates"] == 25 and not full.info["reduced_candidates"]
+    assert full.extras["num_candidates"] == 25 and not full.extras["reduced_candidates"]
     tight = r.refine(pred, ctx, objs, Budget(deadline_s=1e-3))  # below the measured time
-    assert tight.info["reduced_candidates"] and tight.info["num_candidates"] == 5
-    assert tight.info["lateral_offset_m"] == 0.0
+    assert tight.extras["reduced_candidates"] and tight.extras["num_candidates"] == 5
+    assert tight.extras["lateral_offset_m"] == 0.0
 
 
 def test_missing_scene_is_flagged_and_returns_the_proposal(refiner):
     scene, pred, ctx, objs = setup(gap_m=30.0)
     out = refiner.refine(pred, dataclasses.replace(ctx, scene=None), objs, Budget())
-    assert out.info["failed"] is True and "scene" in out.info["message"]
+    assert out.failed is True and "scene" in out.message
+    assert out.status is RefineStatus.FAILED and not out.extras
     np.testing.assert_array_equal(out.trajectory, pred.ego)
 
 

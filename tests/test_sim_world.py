@@ -74,11 +74,11 @@ class StopPlanner:
         tc = np.minimum(t, v / 3.0)
         s = v * tc - 1.5 * tc**2
         traj = np.stack([x + s * np.cos(h), y + s * np.sin(h), np.full(80, h), vv], -1)
-        return Plan(initial=traj, refined=traj)
+        return Plan(initial=traj, trajectory=traj)
 
 
 def test_worlds_are_valid_scenes():
     busy_scene().validate()
     road_scene([]).validate()
     p = StopPlanner().plan(busy_scene())
-    assert p.refined.shape == (80, 4) and p.refined[-1, 3] == 0.0
+    assert p.trajectory.shape == (80, 4) and p.trajectory[-1, 3] == 0.0

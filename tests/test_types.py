@@ -95,3 +95,37 @@ def test_tracks_window_select_and_views():
     assert exp.shape == (80, 4) and valid.all()
     np.testing.assert_array_equal(exp[0], s.ego.states()[0, s.current + 1])
     assert s.agents_future(80).num_steps == 80
+
+
+def test_refinement_and_plan_are_typed_and_read_only():
+    import copy
+    import pickle
+
+    from diffusearch.types import Plan, Refinement, RefineStatus
+
+    traj, acts = np.zeros((3, 4)), np.zeros((3, 2))
+    bd = {"comfort": 0.5}
+    ref = Refinement(traj, acts, reward=-0.5, breakdown=bd, status=RefineStatus.KEPT_PROPOSAL,
+                     extras={"simulations": 0})
+    bd["comfort"] = 9.0  # a copy is stored
+    assert ref.breakdown == {"comfort": 0.5} and not ref.failed and ref.message == ""
+    with pytest.raises(TypeError):
+        ref.breakdown["comfort"] = 1.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        ref.status = RefineStatus.OK
+    with pytest.raises(TypeError, match="RefineStatus"):
+        Refinement(traj, acts, status="failed")
+    bare = Refinement(traj, acts)  # the defaults: unscored, OK, nothing extra
+    assert np.isnan(bare.reward) and bare.status is RefineStatus.OK and not bare.extras
+    assert Refinement(traj, acts, status=RefineStatus.FAILED).failed
+
+    plan = Plan(traj, traj, timings_s={"refine": 0.1}, refinement=ref, extras={"best": 2})
+    assert not plan.emergency_brake and np.isnan(plan.time_s) and plan.proposal_source == ""
+    assert not hasattr(plan, "refined") and not hasattr(plan, "info")
+    with pytest.raises(TypeError):
+        plan.extras["best"] = 1
+    for copied in (pickle.loads(pickle.dumps(plan)), copy.deepcopy(plan)):
+        assert copied.timings_s == plan.timings_s and copied.extras == plan.extras
+        assert copied.refinement.status is RefineStatus.KEPT_PROPOSAL
+        with pytest.raises(TypeError):
+            copied.refinement.extras["simulations"] = 1

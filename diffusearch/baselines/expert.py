@@ -33,7 +33,7 @@ class ExpertPlanner:
         fut, valid = w.states()[0], w.valid[0]
         if not valid.all():
             fut = _extrapolate(fut, valid, log.ego.states()[0, min(col, log.ego.num_steps - 1)], dt)
-        return Plan(initial=fut, refined=fut, info={"source": "log"})
+        return Plan(initial=fut, trajectory=fut, proposal_source="log")
 
 
 def _extrapolate(fut: np.ndarray, valid: np.ndarray, now: np.ndarray, dt: float) -> np.ndarray:

@@ -267,9 +267,11 @@ class IDMPlanner:
         self._paths: dict = {}
 
     def plan(self, scene: Scene) -> Plan:
+        """IDM along the reference path (``initial`` = ``trajectory``); ``extras``:
+        ``target_speed_mps``."""
         path = reference_path(scene, cache=self._paths)
         s_e, _ = path.project(scene.ego_state[:2])
         v0 = target_speed(scene, path, float(s_e))
         traj = idm_rollout(scene, path, np.array([v0]), np.zeros(1), steps=self.horizon,
                            dt_s=scene.dt_s, decel_mps2=self.decel_mps2)[0]
-        return Plan(initial=traj, refined=traj, info={"target_speed_mps": v0})
+        return Plan(initial=traj, trajectory=traj, extras={"target_speed_mps": v0})

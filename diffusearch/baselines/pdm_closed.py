@@ -69,6 +69,9 @@ class PDMClosedPlanner:
         self._paths: dict = {}
 
     def plan(self, scene: Scene) -> Plan:
+        """The best scored proposal (``initial``), or the brake when none scores above 0
+        (``emergency_brake``). ``extras``: ``scores`` (tuple: the PDM score of every
+        proposal, speed fraction-major), ``best`` (its index), ``target_speed_mps``."""
         # 1. reference path and desired speed
         path = reference_path(scene, cache=self._paths)
         s_e, _ = path.project(scene.ego_state[:2])
@@ -89,14 +92,11 @@ class PDMClosedPlanner:
         total = np.asarray(res.total, float)
         best = int(np.argmax(total))
         # 6. the best proposal over 8 s, or the emergency brake
-        info = {"scores": total.tolist(), "best": best, "target_speed_mps": float(v_lim),
-                "emergency_brake": False}
-        if total[best] <= 0.0:
-            traj = self._brake(scene, path)
-            info["emergency_brake"] = True
-        else:
-            traj = props[best]
-        return Plan(initial=props[best], refined=traj, info=info)
+        braked = bool(total[best] <= 0.0)
+        traj = self._brake(scene, path) if braked else props[best]
+        return Plan(initial=props[best], trajectory=traj, emergency_brake=braked,
+                    extras={"scores": tuple(total.tolist()), "best": best,
+                            "target_speed_mps": float(v_lim)})
 
     def _brake(self, scene: Scene, path) -> np.ndarray:
         """Constant deceleration along the path to a stop [H, 4]."""

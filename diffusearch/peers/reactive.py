@@ -143,7 +143,10 @@ class ReactivePlannerPeer:
         return cc
 
     def plan(self, scene: Scene) -> Plan:
-        """3. set the initial state, 4. plan, 5. convert (rear axle -> centre, extend to 8 s)."""
+        """3. set the initial state, 4. plan, 5. convert (rear axle -> centre, extend to 8 s).
+
+        ``time_s`` is the call's wall time; ``extras``: ``failed`` (the peer raised or found
+        no trajectory: the plan brakes) and ``message``."""
         from commonroad_rp.state import ReactivePlannerState  # lazy: the peers extra
 
         t0 = time.perf_counter()
@@ -186,8 +189,9 @@ class ReactivePlannerPeer:
             v = np.array([st.velocity for st in sl])
             ctr = pos + off * np.c_[np.cos(psi), np.sin(psi)]
             traj = _extend(np.c_[ctr, psi, v], HORIZON_STEPS, scene.dt_s)
-        info = {"time_s": time.perf_counter() - t0, "failed": failed, "message": message}
-        return Plan(initial=traj, refined=traj, prediction=None, info=info)
+        return Plan(initial=traj, trajectory=traj, prediction=None,
+                    time_s=time.perf_counter() - t0,
+                    extras={"failed": failed, "message": message})
 
 
 def _extend(traj: np.ndarray, steps: int, dt_s: float) -> np.ndarray:

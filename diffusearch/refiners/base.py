@@ -25,8 +25,9 @@ class Refiner(Protocol):
                objectives: ObjectiveSet, budget: Budget) -> Refinement:
         """Refine ``prediction.ego`` ([T, 4], map frame, steps 1..T after ``context.ego_state0``).
 
-        Returns a :class:`Refinement` with ``trajectory`` [T, 4], ``actions`` [T, 2] and ``info``
-        (at least ``reward``, ``breakdown``, ``time_s``, ``failed``, ``message``).
+        Returns a :class:`Refinement`: ``trajectory`` [T, 4], ``actions`` [T, 2], ``reward``,
+        ``breakdown``, ``time_s``, ``status`` (:class:`~diffusearch.types.RefineStatus`),
+        ``message`` and refiner-specific ``extras``.
         """
         ...
 

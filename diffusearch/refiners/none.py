@@ -9,7 +9,7 @@ import numpy as np
 
 from diffusearch import objectives as obj
 from diffusearch.dynamics import actions_from_trajectory
-from diffusearch.types import Budget, PlanningContext, Prediction, Refinement
+from diffusearch.types import Budget, PlanningContext, Prediction, Refinement, RefineStatus
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,15 +33,16 @@ class NoneRefiner:
 
     def refine(self, prediction: Prediction, context: PlanningContext, objectives,
                budget: Budget) -> Refinement:
-        """Return the proposal; ``info`` has its reward and breakdown when ``config.score``."""
+        """Return the proposal (status ``SKIPPED``); its ``reward`` and ``breakdown`` when
+        ``config.score`` (else NaN and empty). No ``extras``."""
         t0 = time.perf_counter()
         ego = np.asarray(prediction.ego, np.float64)
         actions = actions_from_trajectory(context.ego_state0[None], ego[None], context.vehicle,
                                           context.dt_s)[0]
-        info = {"failed": False, "message": ""}
+        reward, parts = float("nan"), {}
         if self.config.score and objectives is not None:
-            info["reward"] = float(obj.mcts_reward(objectives, context)(ego[None])[0])
-            info["breakdown"] = {k: float(v[0]) for k, v in
-                                 obj.breakdown(objectives, context, ego[None]).items()}
-        info["time_s"] = time.perf_counter() - t0
-        return Refinement(trajectory=ego.copy(), actions=actions, info=info)
+            reward = float(obj.mcts_reward(objectives, context)(ego[None])[0])
+            parts = {k: float(v[0]) for k, v in
+                     obj.breakdown(objectives, context, ego[None]).items()}
+        return Refinement(trajectory=ego.copy(), actions=actions, reward=reward, breakdown=parts,
+                          time_s=time.perf_counter() - t0, status=RefineStatus.SKIPPED)

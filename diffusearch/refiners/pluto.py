@@ -21,7 +21,7 @@ As PLUTO (``src/post_processing/trajectory_evaluator.py``) post-processes its le
 deadline, only the proposal's speed scalings are evaluated (no lateral offsets).
 
 The scorer needs the map, so ``context.scene`` must be set (``objectives.planning_context`` does);
-without it, or if anything fails, the proposal is returned with ``info["failed"] = True``.
+without it, or if anything fails, the proposal is returned with status ``FAILED``.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 
@@ -36,7 +37,8 @@ from diffusearch import objectives as obj
 from diffusearch.dynamics import actions_from_trajectory, rollout
 from diffusearch.scoring import score_candidates
 from diffusearch.tracker import track
-from diffusearch.types import AgentType, Budget, PlanningContext, Prediction, Refinement
+from diffusearch.types import (AgentType, Budget, PlanningContext, Prediction, Refinement,
+                               RefineStatus)
 
 __all__ = ["PlutoConfig", "PlutoRefiner", "perturb_candidates"]
 
@@ -93,14 +95,21 @@ class PlutoRefiner:
         Args:
             prediction: proposal (ego [T, 4]) and the agents' predicted speeds/types.
             context: planning context; ``context.scene`` provides the map for the scorer.
-            objectives: the shared ObjectiveSet (only reported in ``info``, not optimised).
+            objectives: the shared ObjectiveSet (only reported in ``reward`` and ``breakdown``,
+                not optimised).
             budget: ``deadline_s``: when a full call is estimated (running average of the
                 previous ones) to take longer, only the proposal and its speed scalings
                 (no lateral offsets) are evaluated; ``simulations`` is not used.
         Returns:
-            Refinement (trajectory [T, 4] = the winning candidate, actions [T, 2]); info has
-            ``score`` (winner), ``proposal_score``, ``candidate``, ``lateral_offset_m``,
-            ``speed_scale``, ``reward``, ``breakdown``, ``failed``.
+            Refinement (trajectory [T, 4] = the winning candidate, actions [T, 2]) with the
+            shared objective's ``reward`` and ``breakdown`` (NaN / empty without objectives),
+            ``status`` ``KEPT_PROPOSAL`` when the proposal (candidate 0) won, ``OK`` when
+            another candidate did, ``FAILED`` (the proposal, ``message`` says why) when the
+            selection raised. ``extras`` (empty when it failed): ``candidate`` (index of the
+            winner, 0 = the proposal), ``num_candidates``, ``score`` (winner),
+            ``proposal_score``, ``lateral_offset_m``, ``speed_scale`` (of the winner),
+            ``score_terms`` ({scorer term: value} of the winner, read-only),
+            ``reduced_candidates`` (the deadline left only the speed scalings).
         """
         t0 = time.perf_counter()
         proposal = np.asarray(prediction.ego, np.float64)
@@ -115,18 +124,23 @@ class PlutoRefiner:
             reduced = (deadline is not None and self._full_s is not None
                        and self._full_s > deadline)
             offsets = (0.0,) if reduced else self.config.lateral_offsets_m
-            traj, actions, info = self._select(proposal, state0, prediction, context, offsets)
-            info["reduced_candidates"] = bool(reduced)
+            traj, actions, extras = self._select(proposal, state0, prediction, context, offsets)
+            extras["reduced_candidates"] = bool(reduced)
+            status = (RefineStatus.KEPT_PROPOSAL if extras["candidate"] == 0
+                      else RefineStatus.OK)
+            message = ""
         except Exception as exc:  # noqa: BLE001 -- never raise into the planning loop
             traj = proposal.copy()
             actions = actions_from_trajectory(state0[None], proposal[None], context.vehicle)[0]
-            info = {"failed": True, "message": f"PlutoRefiner: kept the proposal: {exc!r}"}
-        _add_objective_info(info, objectives, context, traj)
-        info["time_s"] = time.perf_counter() - t0
-        if not info["failed"] and not info.get("reduced_candidates"):
+            extras, status = {}, RefineStatus.FAILED
+            message = f"PlutoRefiner: kept the proposal: {exc!r}"
+        reward, parts, error = _objective_info(objectives, context, traj)
+        time_s = time.perf_counter() - t0
+        if status is not RefineStatus.FAILED and not extras.get("reduced_candidates"):
             f = self._full_s
-            self._full_s = info["time_s"] if f is None else f + 0.3 * (info["time_s"] - f)
-        return Refinement(trajectory=traj, actions=actions, info=info)
+            self._full_s = time_s if f is None else f + 0.3 * (time_s - f)
+        return Refinement(trajectory=traj, actions=actions, reward=reward, breakdown=parts,
+                          time_s=time_s, status=status, message=message + error, extras=extras)
 
     def _select(self, proposal, state0, prediction, context, offsets):
         cfg = self.config
@@ -153,11 +167,12 @@ class PlutoRefiner:
                                           context.dt_s)[0]
         traj = proposal.copy() if best == 0 else rollout(state0[None], actions[None],
                                                          context.vehicle, context.dt_s)[0]
-        info = {"failed": False, "message": "", "candidate": best, "num_candidates": k, "score": float(total[best]),
-                "proposal_score": float(total[0]), "lateral_offset_m": float(offsets[best]),
-                "speed_scale": float(scales[best]),
-                "score_terms": {n: float(np.asarray(v)[best]) for n, v in scores.terms.items()}}
-        return traj, actions, info
+        extras = {"candidate": best, "num_candidates": k, "score": float(total[best]),
+                  "proposal_score": float(total[0]), "lateral_offset_m": float(offsets[best]),
+                  "speed_scale": float(scales[best]),
+                  "score_terms": MappingProxyType({n: float(np.asarray(v)[best])
+                                                   for n, v in scores.terms.items()})}
+        return traj, actions, extras
 
 
 def perturb_candidates(state0: np.ndarray, proposal: np.ndarray, offsets_m, scales,
@@ -228,15 +243,18 @@ def _agent_speed_type(prediction: Prediction, context: PlanningContext):
     return speed, np.full(m, int(AgentType.CAR), np.int8)
 
 
-def _add_objective_info(info: dict, objectives, context, traj: np.ndarray) -> None:
-    """The shared objective's reward and breakdown of the result (for comparison tables)."""
+def _objective_info(objectives, context, traj: np.ndarray) -> tuple[float, dict, str]:
+    """The shared objective's (reward, breakdown) of the result (for comparison tables) and
+    the message suffix when scoring failed (NaN, {} without objectives or on failure)."""
     if objectives is None:
-        return
+        return float("nan"), {}, ""
+    reward = float("nan")
     try:
         tctx = obj.torch_context(context)  # built once for both calls
-        reward = obj.mcts_reward(objectives, tctx, compile=False)(traj[None])
-        info["reward"] = float(np.asarray(reward).reshape(-1)[0])
-        info["breakdown"] = {k: float(np.asarray(v).reshape(-1)[0])
-                             for k, v in obj.breakdown(objectives, tctx, traj[None]).items()}
+        r = obj.mcts_reward(objectives, tctx, compile=False)(traj[None])
+        reward = float(np.asarray(r).reshape(-1)[0])
+        parts = {k: float(np.asarray(v).reshape(-1)[0])
+                 for k, v in obj.breakdown(objectives, tctx, traj[None]).items()}
     except Exception as exc:  # noqa: BLE001
-        info["message"] = (info.get("message", "") + f"; objective scoring failed: {exc!r}")
+        return reward, {}, f"; objective scoring failed: {exc!r}"
+    return reward, parts, ""

@@ -3,7 +3,7 @@
 At 10 Hz, for up to 15 s: at every step ``i`` the planner receives the current
 :class:`~diffusearch.types.Scene` (2 s of history: the *executed* ego history and the agents
 as observed; every column after the present is invalid, so a planner cannot peek at the
-log), returns a :class:`~diffusearch.types.Plan`, and its ``refined`` trajectory is executed
+log), returns a :class:`~diffusearch.types.Plan`, and its ``trajectory`` is executed
 for one step by the LQR tracker + kinematic bicycle (:func:`diffusearch.tracker.track`,
 ``steps=1``, carrying acceleration and steering). The agents then advance (log replay or
 IDM, :mod:`diffusearch.sim.agents`) seeing the ego of step ``i``. As in nuPlan the history
@@ -130,12 +130,12 @@ def observe(scene: Scene, buf: _Buffer, col: int, history: int = HISTORY_STEPS,
 
 
 def _check_plan(plan: Any, scene_name: str, step: int) -> np.ndarray:
-    traj = np.asarray(getattr(plan, "refined", plan), dtype=np.float64)
+    traj = np.asarray(getattr(plan, "trajectory", plan), dtype=np.float64)
     if traj.ndim != 2 or traj.shape[1] != 4 or traj.shape[0] < 1:
-        raise ValueError(f"planner returned Plan.refined of shape {traj.shape} at step {step} "
+        raise ValueError(f"planner returned Plan.trajectory of shape {traj.shape} at step {step} "
                          f"of {scene_name!r}; expected [T, 4]")
     if not np.all(np.isfinite(traj)):
-        raise ValueError(f"planner returned a non-finite Plan.refined at step {step} of {scene_name!r}")
+        raise ValueError(f"planner returned a non-finite Plan.trajectory at step {step} of {scene_name!r}")
     return traj
 
 

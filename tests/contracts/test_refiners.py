@@ -2,24 +2,26 @@
 
 A refiner whose module does not exist yet is skipped with the reason. Every refiner must:
 return finite [T, 4] / [T, 2] arrays whose actions reproduce the trajectory through the
-kinematic bicycle model and stay within the vehicle limits, fill the common ``info`` keys,
+kinematic bicycle model and stay within the vehicle limits, fill the common typed fields,
 be deterministic, and honour a wall-clock deadline.
 """
 
 import dataclasses
 import time
+from types import MappingProxyType
 
 import numpy as np
 import pytest
 
 from diffusearch import refiners
 from diffusearch.dynamics import rollout
-from diffusearch.types import Budget, Refinement
+from diffusearch.types import Budget, Refinement, RefineStatus
 
 from diffusearch import objectives  # noqa: E402
 import diffusearch.synthetic  # noqa: E402,F401
 
-COMMON_INFO = {"reward": float, "time_s": float, "failed": bool, "message": str}
+COMMON_FIELDS = {"reward": float, "time_s": float, "failed": bool, "message": str,
+                 "status": RefineStatus}
 # violations this suite found, reported to the refiner's owner; non-strict xfail, so a fix
 # shows up as XPASS and the entry can go
 KNOWN_VIOLATIONS: dict[tuple[str, str], str] = {}  # (test, refiner) -> reason, marked xfail
@@ -81,13 +83,18 @@ def test_shapes_limits_and_dynamics(name, case, results):
 
 
 @pytest.mark.parametrize("name", refiners.names())
-def test_common_info(name, case, results):
-    info = _refined(name, case, results).info
-    for key, typ in COMMON_INFO.items():
-        assert key in info, f"{name}: info lacks {key!r}"
-        ok = isinstance(info[key], typ) or (typ is float and np.isscalar(info[key]))
-        assert ok, (name, key, info[key])
-    assert info["reward"] <= 0.0 and info["time_s"] >= 0.0
+def test_common_fields(name, case, results):
+    out = _refined(name, case, results)
+    for key, typ in COMMON_FIELDS.items():
+        value = getattr(out, key)
+        ok = isinstance(value, typ) or (typ is float and np.isscalar(value))
+        assert ok, (name, key, value)
+    assert out.reward <= 0.0 and out.time_s >= 0.0
+    assert isinstance(out.breakdown, MappingProxyType) and isinstance(out.extras, MappingProxyType)
+    with pytest.raises(TypeError):
+        out.extras["x"] = 1  # read-only
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.reward = 0.0
 
 
 @pytest.mark.parametrize("name", refiners.names())

@@ -24,7 +24,7 @@ from diffusearch.refiners.casadi import ocp as _ocp
 from diffusearch.refiners.casadi import world as _world
 from diffusearch.refiners.casadi.config import CasadiConfig
 from diffusearch.types import (Budget, EsdfGrid, PlanningContext, Prediction, Refinement,
-    VehicleParams)
+    RefineStatus, VehicleParams)
 
 _OK = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "SOLVER_RET_SUCCESS"}
 
@@ -81,10 +81,20 @@ class CasadiRefiner:
             objectives: the ObjectiveSet to lower (the problem is built for it).
             budget: ``deadline_s`` stops the solver early; ``simulations`` is not used.
         Returns:
-            Refinement with trajectory [T, 4], actions [T, 2] and info keys ``reward``,
-            ``breakdown``, ``time_s``, ``failed``, ``message``, ``status`` (the solver's return
-            status; "skipped" when the proposal's objective is already 0), ``iterations``,
-            ``solve_s`` (the solver call alone), ``kept_proposal``.
+            Refinement with trajectory [T, 4], actions [T, 2], ``reward`` (minus the shared
+            objective; NaN when it could not be scored), ``breakdown``, ``time_s``,
+            ``message`` and ``status``: ``SKIPPED`` when the proposal's objective is already 0
+            (no solve), ``FAILED`` when the solver did not converge (its status is not optimal
+            or acceptable: iteration limit, deadline, ...) or raised, ``KEPT_PROPOSAL`` when
+            it converged without improving on the proposal, else ``OK``. A ``FAILED`` solve
+            still returns its solution if that lowers the objective.
+
+            ``extras``: ``solver_status`` (the solver's return status string, or "skipped",
+            "Deadline_Reached" when no time was left for the solve, "exception"),
+            ``iterations`` (both starts), ``solve_s`` (the solver call alone),
+            ``kept_proposal`` (the trajectory is the proposal; also for ``FAILED``), and, when
+            the solver ran to the end, ``starts`` (1, or 2 when it was restarted from the
+            proposal's path driven slower).
         """
         t_start = time.perf_counter()
         proposal = np.asarray(prediction.ego, np.float64)
@@ -250,7 +260,7 @@ def _check_agents(context: PlanningContext, t: int) -> None:
 class _Scorer:
     """The shared objective of one planning context (the MCTS reward's terms, torch); the
     trajectories scored last are remembered (the proposal's and the solution's scores are
-    used twice: decision and ``info``)."""
+    used twice: decision and the result)."""
 
     def __init__(self, objectives, context):
         self._objs, self._tctx, self._breakdown = objectives, torch_context(context), breakdown
@@ -280,7 +290,7 @@ class _Scorer:
 
 def _finish(result: dict, proposal, cost_prop: float, state0, vehicle, scorer: _Scorer,
             t_start: float, cfg: CasadiConfig) -> Refinement:
-    """Keep the proposal unless the solution improves it, fill ``info``."""
+    """Keep the proposal unless the solution improves it; the typed result."""
     traj, actions, cost_ref = result["traj"], result["actions"], result["cost"]
     kept = not cost_ref < cost_prop - max(1e-9, cfg.min_improvement * cost_prop)
     message = f"{cfg.solver}: {result['status']} after {result['iterations']} iterations"
@@ -291,12 +301,11 @@ def _finish(result: dict, proposal, cost_prop: float, state0, vehicle, scorer: _
         actions = _proposal_actions(proposal, state0, vehicle)
         message += (f"; solution cost {cost_ref:.4g} is no improvement on the proposal's "
                     f"{cost_prop:.4g}: kept the proposal")
-    out = _refinement(traj, actions, scorer, t_start, failed=not result["success"],
-                      message=message, status=result["status"],
-                      iterations=result["iterations"], solve_s=result["solve_s"],
-                      kept_proposal=kept, cost=min(cost_ref, cost_prop))
-    out.info["starts"] = result["starts"]
-    return out
+    return _refinement(traj, actions, scorer, t_start, failed=not result["success"],
+                       message=message, status=result["status"],
+                       iterations=result["iterations"], solve_s=result["solve_s"],
+                       kept_proposal=kept, cost=min(cost_ref, cost_prop),
+                       starts=result["starts"])
 
 
 def _proposal_actions(proposal, state0, vehicle) -> np.ndarray:
@@ -315,20 +324,29 @@ def _fallback(proposal, state0, vehicle, scorer, t_start, message) -> Refinement
 
 
 def _refinement(traj, actions, scorer: _Scorer | None, t_start, *, failed, message, status,
-                iterations, solve_s, kept_proposal, cost) -> Refinement:
-    info: dict = {"failed": bool(failed), "message": message, "status": status,
-                  "iterations": int(iterations), "solve_s": float(solve_s),
-                  "kept_proposal": bool(kept_proposal)}
+                iterations, solve_s, kept_proposal, cost, starts=None) -> Refinement:
+    extras: dict = {"solver_status": status, "iterations": int(iterations),
+                    "solve_s": float(solve_s), "kept_proposal": bool(kept_proposal)}
+    if starts is not None:
+        extras["starts"] = starts
+    parts: dict = {}
     if scorer is not None:
         try:
-            traj_cost, info["breakdown"] = scorer.evaluate(np.asarray(traj))
+            traj_cost, parts = scorer.evaluate(np.asarray(traj))
             cost = traj_cost if cost is None else cost
         except Exception as exc:  # noqa: BLE001
-            info["message"] += f"; scoring failed: {exc!r}"
-    info["reward"] = -float(cost) if cost is not None else float("nan")
-    info["time_s"] = time.perf_counter() - t_start
+            message += f"; scoring failed: {exc!r}"
+    if failed:
+        kind = RefineStatus.FAILED
+    elif status == "skipped":
+        kind = RefineStatus.SKIPPED
+    else:
+        kind = RefineStatus.KEPT_PROPOSAL if kept_proposal else RefineStatus.OK
     return Refinement(trajectory=np.asarray(traj, np.float64),
-                      actions=np.asarray(actions, np.float64), info=info)
+                      actions=np.asarray(actions, np.float64),
+                      reward=-float(cost) if cost is not None else float("nan"),
+                      breakdown=parts, time_s=time.perf_counter() - t_start, status=kind,
+                      message=message, extras=extras)
 
 
 def _objectives_key(objectives) -> Any:

@@ -12,7 +12,8 @@ from diffusearch import objectives as obj
 from diffusearch.dynamics import actions_from_trajectory
 from diffusearch.refiners.mcts.actions import ActionGrid, make_grid
 from diffusearch.refiners.mcts.search import RewardFn, SearchResult, search
-from diffusearch.types import Budget, PlanningContext, Prediction, Refinement, VehicleParams
+from diffusearch.types import (Budget, PlanningContext, Prediction, Refinement, RefineStatus,
+                               VehicleParams)
 
 _STEER_STEP_RAD = 0.015
 DEFAULT_ACCEL_GRID_MPS2: tuple[float, ...] = (-6.0, -4.0, -2.0, 0.0, 2.0)
@@ -182,14 +183,18 @@ class MCTSRefiner:
                budget: Budget) -> Refinement:
         """Refine ``prediction.ego`` by MCTS under ``objectives``' MCTS reward within ``budget``.
 
-        ``info``: ``reward``, ``proposal_reward`` (bicycle replay of the proposal),
-        ``proposal_self_reward`` (of ``prediction.ego`` itself), ``kept_proposal`` (the search
-        found nothing better than the proposal: the plan is ``prediction.ego`` itself when that
-        scores at least as well as the search's plan and the replay, else the replay; the
-        actions are the replay's),
-        ``best_reward``, ``breakdown``, ``visits`` (root children), ``simulations``,
-        ``trajectories``, ``reward_calls``, ``reward_time_s``, ``search_time_s``, ``time_s``,
-        ``depth`` (of the plan's tree prefix), ``failed``, ``message``.
+        ``status``: ``SKIPPED`` when the proposal's reward is already 0 (the best possible: the
+        search is not run), ``KEPT_PROPOSAL`` when the search found nothing better than the
+        proposal (the plan is ``prediction.ego`` itself when that scores at least as well as
+        the search's plan and the replay, else the replay; the actions are the replay's),
+        else ``OK``; never ``FAILED`` (bad inputs raise). ``reward`` is the plan's MCTS reward;
+        ``breakdown`` is not reported (empty).
+
+        ``extras``: ``proposal_reward`` (bicycle replay of the proposal),
+        ``proposal_self_reward`` (of ``prediction.ego`` itself), ``best_reward``, ``visits``
+        (read-only int array: visits of the root's children), ``simulations``,
+        ``trajectories``, ``reward_calls``, ``reward_time_s``, ``search_time_s``, ``depth``
+        (of the plan's tree prefix).
         """
         t0 = time.perf_counter()
         c = self.config
@@ -197,7 +202,8 @@ class MCTSRefiner:
         reward_fn = obj.mcts_reward(objectives, context, compile=c.compile_reward)
         # the proposal itself (not its replay): at least as good -> return it unchanged
         self_reward = float(reward_fn(np.asarray(prediction.ego, np.float64)[None])[0])
-        if self_reward >= 0.0:  # rewards are <= 0: nothing can beat a perfect proposal
+        perfect = self_reward >= 0.0  # rewards are <= 0: nothing can beat a perfect proposal
+        if perfect:
             res = self._perfect_proposal(context, prediction.ego, t0)
         else:
             res = self.search(context.ego_state0, prediction.ego, reward_fn, context.vehicle,
@@ -207,18 +213,19 @@ class MCTSRefiner:
         if self_reward >= reward:
             traj, acts = np.array(prediction.ego, np.float64), res.proposal_actions
             reward, kept = self_reward, True
-        info = {
-            "reward": reward, "proposal_reward": res.proposal_reward,
-            "proposal_self_reward": self_reward, "kept_proposal": kept,
-            "best_reward": res.best_reward, "visits": (res.root_visits.copy() if res.tree is not None
-                                        else np.zeros(0, np.int64)),
+        visits = (res.root_visits.copy() if res.tree is not None else np.zeros(0, np.int64))
+        visits.setflags(write=False)
+        extras = {
+            "proposal_reward": res.proposal_reward, "proposal_self_reward": self_reward,
+            "best_reward": res.best_reward, "visits": visits,
             "simulations": res.simulations, "trajectories": res.trajectories,
             "reward_calls": res.reward_calls, "reward_time_s": res.reward_time_s,
             "search_time_s": res.time_s, "depth": len(res.principal_variation) - 1,
-            "failed": False, "message": "",
         }
-        info["time_s"] = time.perf_counter() - t0
-        return Refinement(trajectory=traj, actions=acts, info=info)
+        status = (RefineStatus.SKIPPED if perfect else
+                  RefineStatus.KEPT_PROPOSAL if kept else RefineStatus.OK)
+        return Refinement(trajectory=traj, actions=acts, reward=reward,
+                          time_s=time.perf_counter() - t0, status=status, extras=extras)
 
 
 def smooth_actions(actions: np.ndarray, window: int) -> np.ndarray:
