@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from diffusearch import map_index
-from diffusearch.provenance import code_version, machine_line
+from diffusearch.provenance import code_version, machine_line, write_section
 
 STAGES = ("proposal", "context", "refine", "emergency_brake")
 
@@ -250,6 +250,8 @@ def main() -> int:
     ap.add_argument("--isolated", action="store_true",
                     help="only time plan() repeated on each scene (1 thread, no closed loop)")
     ap.add_argument("--md", default=None, help="append a markdown fragment to this file")
+    ap.add_argument("--section", default=None,
+                    help="with --md: replace this generated section of the file instead")
     args = ap.parse_args()
     if args.isolated:
         rows = isolated_rows(args.planners.split(","), args.synthetic, args.real)
@@ -273,7 +275,9 @@ def main() -> int:
     if any(r["planner"] == "pdm_closed" for r in rows):
         md += "\n" + ratio_markdown(rows)
     print(md)
-    if args.md:
+    if args.md and args.section:
+        write_section(Path(args.md), args.section, md)
+    elif args.md:
         Path(args.md).parent.mkdir(parents=True, exist_ok=True)
         with open(args.md, "a") as f:
             f.write(md + "\n")

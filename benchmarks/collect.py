@@ -24,6 +24,7 @@ TOPICS = (
     ("OBJECTIVES.md", "Objective registry: MCTS reward and guidance speed"),
     ("MODEL.md", "Joint diffusion model: open-loop quality and speed"),
     ("MCTS.md", "MCTS refiner and planning cycle speed"),
+    ("SPEED.md", "Planning-cycle speed: ratio to PDM-Closed, profile split, throughput"),
     ("CONSISTENCY.md", "Refiner trajectory consistency (examples/consistency.py)"),
     ("METRICS.md", "nuPlan metrics and PDM/PLUTO scorer"),
     ("CLOSED_LOOP.md", "Closed-loop benchmark"),
