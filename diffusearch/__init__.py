@@ -11,9 +11,9 @@ One set of driving objectives, compiled three ways, guides every stage::
   Rollout ─metrics.run_metrics→ {metric: value} ─metrics.aggregate→ CLS tables
 
 Public entry points (imported lazily so that ``import diffusearch`` stays cheap):
-``Planner``, ``ObjectiveSet``, ``objective``, ``get_refiner``, ``DiffusionModel``,
-``simulate``, ``run_metrics``, ``synthetic_suite``, ``load_scenes`` and the data types in
-:mod:`diffusearch.types`.
+``Planner`` (its options: ``PlannerConfig``), ``ObjectiveSet``, ``objective``, ``get_refiner``,
+``DiffusionModel``, ``simulate``, ``run_metrics``, ``synthetic_suite``, ``load_scenes`` and the
+data types in :mod:`diffusearch.types`.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ __version__ = "0.1.0"
 
 _LAZY = {
     "Planner": ("diffusearch.planner", "Planner"),
+    "PlannerConfig": ("diffusearch.planner", "PlannerConfig"),
     "ObjectiveSet": ("diffusearch.objectives", "ObjectiveSet"),
     "objective": ("diffusearch.objectives", "objective"),
     "get_refiner": ("diffusearch.refiners", "get_refiner"),

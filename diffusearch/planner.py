@@ -2,6 +2,10 @@
 
     planner = Planner(refiner="mcts", proposal="model")     # or Planner.from_pretrained()
     plan = planner.plan(scene)                   # Plan(initial, trajectory, prediction, ...)
+    Planner(config=PlannerConfig(route_proposal=True, seed=3), refiner="mcts")  # the same options
+
+The planner's options are one frozen, validated :class:`PlannerConfig` (``planner.config``);
+keyword arguments of ``Planner(...)`` are a convenience that builds (or overrides) it.
 
 ``objectives`` (the refiner's reward) and ``guidance_objectives`` (the diffusion guidance;
 default: the same set, as in the paper) are independent ``ObjectiveSet`` s, so a user objective
@@ -21,7 +25,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Callable
+from collections.abc import Mapping
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import shapely
@@ -34,7 +39,7 @@ from diffusearch.model.guidance import GuidanceConfig
 from diffusearch.objectives import ObjectiveSet
 from diffusearch.proposals import (complete_prediction, constant_velocity_prediction,
                                    expert_prediction, with_constant_velocity_agents)
-from diffusearch.refiners.base import Refiner, emergency_brake
+from diffusearch.refiners.base import Refiner, RefinerConfig, emergency_brake
 from diffusearch.refiners.none import NoneRefiner
 from diffusearch.refiners.registry import get_refiner, refiner_class
 from diffusearch.tracker import track
@@ -66,26 +71,27 @@ def _check_positive(name: str, value, allow_inf: bool = False) -> None:
         raise ValueError(f"Planner.{name}: must be {kind}, got {value!r}")
 
 
-class Planner:
-    """``plan(scene) -> Plan``: proposal, context, refinement, emergency brake.
+def _floats(value) -> tuple[float, ...]:
+    return tuple(float(x) for x in np.asarray(value, np.float64).reshape(-1))
 
-    Args:
-        refiner: registered refiner name (``refiners.names()``) or a :class:`Refiner` object.
-        objectives: refiner objective set (``ObjectiveSet``, list of names, or None = default).
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """The :class:`Planner`'s options (validated on construction; errors name ``Planner.<option>``).
+
+    Attributes:
         guidance: apply the objective guidance while sampling the diffusion proposal.
-        proposal: "model" (the shipped ``DiffusionModel``), "constant_velocity", "expert"
-            (recorded future; tests only) or a callable ``scene -> Prediction``.
         budget: simulations of the refiner and/or a deadline for the whole ``plan()``: the
-            refiner gets what the proposal and the context left of it (see ``_refine_budget``).
-        refiner_config: options of the refiner's ``Config`` (dict).
-        guidance_objectives: guidance objective set (None = same as ``objectives``).
-        seed: diffusion noise seed and the refiner's ``seed`` option (if it has one).
-        model: a loaded ``DiffusionModel`` (default: loaded on first use for proposal="model").
+            refiner gets what the proposal and the context left of it (see
+            ``Planner._refine_budget``). Needs ``simulations`` or ``deadline_s``.
+        seed: diffusion noise seed and the refiner's ``seed`` option (if it has one and the
+            refiner config is given as a dict).
+        sampling_steps: diffusion solver steps (int >= 1).
+        esdf_resolution_m: grid spacing of the drivable-area ESDF in the context [m].
         emergency_horizon_s, emergency_decel_mps2: the emergency brake, the one brake stage,
             run after every refiner (refiners do not brake).
-        max_offroad_m: largest distance of the current ego position from the drivable area.
-        sampling_steps: diffusion solver steps.
-        esdf_resolution_m: grid spacing of the drivable-area ESDF in the context [m].
+        max_offroad_m: largest distance of the current ego position from the drivable area
+            (inf: no check).
         num_threads: torch intra-op threads during ``plan`` (restored afterwards; None leaves
             the caller's). 1 by default: the cycle is batch-1 / small-batch work, where two
             threads stalled it to seconds per cycle on the 2-core machine (docs/MCTS.md).
@@ -96,57 +102,98 @@ class Planner:
             prior); the refiner starts from whichever proposal the shared objectives rate
             best (the diffusion proposal on ties).
         route_speed_fractions, route_offsets_m: the route proposals (with ``route_proposal``):
-            IDM target speeds as fractions of the route's speed limit times lateral offsets of
-            the centre line [m] (left > 0), as PDM-Closed's proposal set; default one, the
-            centre line at the limit.
-        guidance_config: the model's guidance settings for this planner (default: those
-            shipped with the weights).
+            IDM target speeds as fractions of the route's speed limit (each in (0, 2]) times
+            lateral offsets of the centre line [m] (left > 0), as PDM-Closed's proposal set;
+            default one, the centre line at the limit. Stored as tuples of floats.
+        guidance_config: the model's guidance settings for this planner (None: those shipped
+            with the weights).
     """
 
-    def __init__(self, refiner: str | Refiner = "mcts", objectives=None, guidance: bool = True,
-                 proposal: str | ProposalFn = "model", budget: Budget = Budget(),
-                 refiner_config: dict | None = None, guidance_objectives=None, seed: int = 0, *,
-                 model=None, emergency_horizon_s: float = 3.0, emergency_decel_mps2: float = 6.0,
-                 max_offroad_m: float = 5.0, sampling_steps: int = 10,
-                 esdf_resolution_m: float = 0.25, num_threads: int | None = 1,
-                 cv_agents: bool = False, route_proposal: bool = False,
-                 route_speed_fractions=(1.0,), route_offsets_m=(0.0,),
-                 guidance_config: GuidanceConfig | None = None):
+    guidance: bool = True
+    budget: Budget = Budget()
+    seed: int = 0
+    sampling_steps: int = 10
+    esdf_resolution_m: float = 0.25
+    emergency_horizon_s: float = 3.0
+    emergency_decel_mps2: float = 6.0
+    max_offroad_m: float = 5.0
+    num_threads: int | None = 1
+    cv_agents: bool = False
+    route_proposal: bool = False
+    route_speed_fractions: tuple[float, ...] = (1.0,)
+    route_offsets_m: tuple[float, ...] = (0.0,)
+    guidance_config: GuidanceConfig | None = None
+
+    def __post_init__(self):
+        b = self.budget
+        if b.simulations is None and b.deadline_s is None:
+            raise ValueError("Planner.budget: needs simulations or deadline_s "
+                             "(else it never stops)")
+        for name in ("max_offroad_m", "esdf_resolution_m", "emergency_horizon_s",
+                     "emergency_decel_mps2"):
+            _check_positive(name, getattr(self, name), allow_inf=name == "max_offroad_m")
+        steps = self.sampling_steps
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+            raise ValueError(f"Planner.sampling_steps: must be an int >= 1, got {steps!r}")
+        fractions = np.asarray(self.route_speed_fractions, np.float64).reshape(-1)
+        offsets = np.asarray(self.route_offsets_m, np.float64).reshape(-1)
+        if (fractions.size == 0 or offsets.size == 0 or not np.all(np.isfinite(offsets))
+                or not np.all((fractions > 0) & (fractions <= 2))):
+            raise ValueError("Planner.route_speed_fractions / route_offsets_m: need at least one "
+                             "speed fraction in (0, 2] and one finite offset, got "
+                             f"{self.route_speed_fractions!r} / {self.route_offsets_m!r}")
+        object.__setattr__(self, "route_speed_fractions", _floats(fractions))
+        object.__setattr__(self, "route_offsets_m", _floats(offsets))
+
+
+_OPTIONS = frozenset(f.name for f in dataclasses.fields(PlannerConfig))
+
+
+class Planner:
+    """``plan(scene) -> Plan``: proposal, context, refinement, emergency brake.
+
+    Args:
+        refiner: registered refiner name (``refiners.names()``) or a :class:`Refiner` object.
+        objectives: refiner objective set (``ObjectiveSet``, list of names, or None = default).
+        proposal: "model" (the shipped ``DiffusionModel``), "constant_velocity", "expert"
+            (recorded future; tests only) or a callable ``scene -> Prediction``.
+        config: the options (:class:`PlannerConfig`; default ``PlannerConfig()``).
+        refiner_config: the refiner's ``Config``: a dict of its options (its ``seed``, if it
+            has one, defaults to ``config.seed``) or a ``Config`` instance (used as given).
+            Only with a refiner name.
+        guidance_objectives: guidance objective set (None = same as ``objectives``).
+        model: a loaded ``DiffusionModel`` (default: loaded on first use for proposal="model").
+        **options: :class:`PlannerConfig` fields, a convenience: they build the config, or
+            override the fields of ``config`` (``Planner(refiner="mcts", route_proposal=True)``).
+
+    The options are read only through ``self.config`` (frozen: build a new planner, or use
+    ``dataclasses.replace(planner.config, ...)``, to change them).
+    """
+
+    def __init__(self, refiner: str | Refiner = "mcts",
+                 objectives: ObjectiveSet | Sequence[str] | None = None,
+                 proposal: str | ProposalFn = "model", *, config: PlannerConfig | None = None,
+                 refiner_config: Mapping[str, Any] | RefinerConfig | None = None,
+                 guidance_objectives=None,
+                 model: DiffusionModel | None = None, **options):
         if not (callable(proposal) or proposal in ("model", *_SCRIPTED)):
             raise ValueError(f"Planner.proposal: {proposal!r}; expected 'model', "
                              f"{', '.join(map(repr, _SCRIPTED))} or a callable scene -> Prediction")
-        if budget.simulations is None and budget.deadline_s is None:
-            raise ValueError("Planner.budget: needs simulations or deadline_s "
-                             "(else it never stops)")
-        for name, value in (("max_offroad_m", max_offroad_m), ("esdf_resolution_m", esdf_resolution_m),
-                            ("emergency_horizon_s", emergency_horizon_s),
-                            ("emergency_decel_mps2", emergency_decel_mps2)):
-            _check_positive(name, value, allow_inf=name == "max_offroad_m")
-        if isinstance(sampling_steps, bool) or not isinstance(sampling_steps, (int, np.integer)) \
-                or sampling_steps < 1:
-            raise ValueError(f"Planner.sampling_steps: must be an int >= 1, got {sampling_steps!r}")
+        unknown = sorted(set(options) - _OPTIONS)
+        if unknown:
+            raise TypeError(f"Planner: unknown option(s) {unknown}; PlannerConfig has "
+                            f"{sorted(_OPTIONS)}")
+        if config is not None and not isinstance(config, PlannerConfig):
+            raise TypeError(f"Planner.config: needs a PlannerConfig, got {type(config).__name__}")
+        base = config if config is not None else PlannerConfig()
+        self.config: PlannerConfig = (dataclasses.replace(base, **options) if options
+                                      else base)
         self.objectives = _objective_set(objectives)
         self.guidance_objectives = (self.objectives if guidance_objectives is None
                                     else _objective_set(guidance_objectives))
-        self.guidance, self.proposal, self.budget, self.seed = guidance, proposal, budget, seed
-        self.model, self.sampling_steps = model, sampling_steps
-        self.emergency_horizon_s = emergency_horizon_s
-        self.emergency_decel_mps2 = emergency_decel_mps2
-        self.max_offroad_m, self.esdf_resolution_m = max_offroad_m, esdf_resolution_m
-        self.num_threads = num_threads
-        self.cv_agents = cv_agents
-        self.route_proposal = route_proposal
-        self.route_speed_fractions = np.asarray(route_speed_fractions, np.float64).reshape(-1)
-        self.route_offsets_m = np.asarray(route_offsets_m, np.float64).reshape(-1)
-        if (self.route_speed_fractions.size == 0 or self.route_offsets_m.size == 0
-                or not np.all(np.isfinite(self.route_offsets_m))
-                or not np.all((self.route_speed_fractions > 0) & (self.route_speed_fractions <= 2))):
-            raise ValueError("Planner.route_speed_fractions / route_offsets_m: need at least one "
-                             "speed fraction in (0, 2] and one finite offset, got "
-                             f"{route_speed_fractions!r} / {route_offsets_m!r}")
-        self.guidance_config = guidance_config
+        self.proposal, self.model = proposal, model
         self._paths: dict = {}
-        self.refiner = self._make_refiner(refiner, dict(refiner_config or {}), seed)
+        self.refiner = self._make_refiner(refiner, refiner_config, self.config.seed)
 
     @classmethod
     def from_pretrained(cls, path=None, **kw) -> "Planner":
@@ -154,43 +201,45 @@ class Planner:
         return cls(proposal="model", model=DiffusionModel.from_pretrained(path), **kw)
 
     @staticmethod
-    def _make_refiner(refiner, cfg: dict, seed: int) -> Refiner:
+    def _make_refiner(refiner, cfg, seed: int) -> Refiner:
         if not isinstance(refiner, str):
             return refiner
-        cfg_type = getattr(refiner_class(refiner), "Config", None)
-        if cfg_type is not None and "seed" in {f.name for f in dataclasses.fields(cfg_type)}:
-            cfg.setdefault("seed", seed)
-        return get_refiner(refiner, **cfg)
+        if cfg is None or isinstance(cfg, Mapping):
+            cfg = dict(cfg or {})
+            cfg_type = getattr(refiner_class(refiner), "Config", None)
+            if cfg_type is not None and "seed" in {f.name for f in dataclasses.fields(cfg_type)}:
+                cfg.setdefault("seed", seed)
+        return get_refiner(refiner, cfg)
 
     # ------------------------------------------------------------------ the planning cycle
     def plan(self, scene: Scene) -> Plan:
         """One planning cycle (see the module docstring for errors on bad input)."""
-        with obj.torch_threads(self.num_threads):
+        with obj.torch_threads(self.config.num_threads):
             return self._plan(scene)
 
     def _plan(self, scene: Scene) -> Plan:
-        clock = _Clock()
+        clock, cfg = _Clock(), self.config
         self.check_scene(scene)
         # 1. Proposal: guided joint diffusion (or a scripted one); unpredicted agents by CV
         prediction = complete_prediction(scene, self.propose(scene, self._proposal_deadline(clock)))
         clock.lap("proposal")
         # 2. Context: agent boxes, ESDF, route and speed limit shared by all objectives
-        world = with_constant_velocity_agents(scene, prediction) if self.cv_agents else prediction
-        ctx = obj.planning_context(scene, world, esdf_resolution_m=self.esdf_resolution_m)
-        if self.route_proposal:
+        world = with_constant_velocity_agents(scene, prediction) if cfg.cv_agents else prediction
+        ctx = obj.planning_context(scene, world, esdf_resolution_m=cfg.esdf_resolution_m)
+        if cfg.route_proposal:
             prediction = self._best_prior(scene, prediction, ctx)
         clock.lap("context")
         # 3. Refine: search around the proposal with the SAME objectives as a reward, in what
         #    is left of the deadline (which covers the whole cycle)
         budget = self._refine_budget(clock.total())
         refiner = self.refiner if budget is not None else NoneRefiner()
-        ref = refiner.refine(prediction, ctx, self.objectives, budget or self.budget)
+        ref = refiner.refine(prediction, ctx, self.objectives, budget or cfg.budget)
         clock.lap("refine")
         # 4. Emergency brake (the only brake stage) if the plan collides with the predicted
         #    agents soon and braking postpones or avoids it
         traj, _, braked = emergency_brake(ref.trajectory, ref.actions, ctx,
-                                          int(round(self.emergency_horizon_s / ctx.dt_s)),
-                                          self.emergency_decel_mps2)
+                                          int(round(cfg.emergency_horizon_s / ctx.dt_s)),
+                                          cfg.emergency_decel_mps2)
         clock.lap("emergency_brake")
         parts = obj.breakdown(self.objectives, ctx, traj[None])
         scored = not (braked or np.isnan(ref.reward))
@@ -205,7 +254,7 @@ class Planner:
         """When the model's solver must stop: after :data:`PROPOSAL_SHARE` of the cycle's
         deadline, so the context, the refiner and the brake check get the rest (None without
         a deadline)."""
-        d = self.budget.deadline_s
+        d = self.config.budget.deadline_s
         return None if d is None else clock.t0 + PROPOSAL_SHARE * d
 
     def _refine_budget(self, elapsed_s: float) -> Budget | None:
@@ -216,7 +265,7 @@ class Planner:
         the refiner gets the rest minus :data:`EMERGENCY_RESERVE_S` for the brake check; with
         less than :data:`MIN_REFINE_S` left the proposal is the plan.
         """
-        b = self.budget
+        b = self.config.budget
         if b.deadline_s is None:
             return b
         left = b.deadline_s - elapsed_s - EMERGENCY_RESERVE_S
@@ -233,10 +282,12 @@ class Planner:
         proposals), so they start where the ego is instead of jumping onto the centre line.
         """
         steps = prediction.ego.shape[0]
+        fractions = np.asarray(self.config.route_speed_fractions, np.float64)
+        offsets_m = np.asarray(self.config.route_offsets_m, np.float64)
         path = reference_path(scene, cache=self._paths)
         v = target_speed(scene, path, float(path.project(scene.ego_state[:2])[0]))
-        speeds = np.repeat(self.route_speed_fractions * v, self.route_offsets_m.size)
-        offsets = np.tile(self.route_offsets_m, self.route_speed_fractions.size)
+        speeds = np.repeat(fractions * v, offsets_m.size)
+        offsets = np.tile(offsets_m, fractions.size)
         lines = idm_rollout(scene, path, speeds, offsets, steps=steps, dt_s=scene.dt_s)
         k = lines.shape[0]
         a0, d0 = actuators_from_history(scene)
@@ -263,9 +314,9 @@ class Planner:
         shapely.prepare(area)
         if not shapely.contains_xy(area, xy[0], xy[1]):
             d = float(area.distance(shapely.Point(xy)))
-            if d > self.max_offroad_m:
+            if d > self.config.max_offroad_m:
                 raise ValueError(f"Scene({scene.name}): ego outside the map: {d:.1f} m from the "
-                                 f"drivable area (max_offroad_m={self.max_offroad_m})")
+                                 f"drivable area (max_offroad_m={self.config.max_offroad_m})")
 
     def propose(self, scene: Scene, deadline: float | None = None) -> Prediction:
         """Stage 1: the joint prediction from the configured proposal source (validated).
@@ -277,10 +328,11 @@ class Planner:
         elif self.proposal == "model":
             if self.model is None:
                 self.model = DiffusionModel.from_pretrained()
+            cfg = self.config
             pred = self.model.propose(scene, objectives=self.guidance_objectives,
-                                      guidance=self.guidance, seed=self.seed,
-                                      steps=self.sampling_steps,
-                                      guidance_config=self.guidance_config, deadline=deadline)
+                                      guidance=cfg.guidance, seed=cfg.seed,
+                                      steps=cfg.sampling_steps,
+                                      guidance_config=cfg.guidance_config, deadline=deadline)
         else:
             pred = _SCRIPTED[self.proposal](scene, HORIZON_STEPS)
         ego = np.asarray(pred.ego)

@@ -120,14 +120,14 @@ def test_constant_velocity_hypotheses_cover_agents_ahead_not_behind():
 def test_benchmark_rows_use_the_closed_loop_settings_and_the_paper_row_does_not():
     ds = rows.make_planner("diffusearch")
     paper = rows.make_planner("diffusearch_paper")
-    assert ds.route_proposal and not paper.route_proposal
+    assert ds.config.route_proposal and not paper.config.route_proposal
     assert ds.objectives.params["drivable"].margin_m == rows.CLOSED_LOOP_DRIVABLE_MARGIN_M
     assert paper.objectives.params["drivable"].margin_m == 0.0
-    assert ds.guidance_config.accel_cap_mps2 == rows.CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2
-    assert paper.guidance_config is None and paper.model.guidance.accel_cap_mps2 is None
-    assert not rows.make_planner("diffusion_only").route_proposal
-    assert rows.make_planner("diffusion_mcts").route_proposal
-    assert tuple(ds.route_offsets_m) == rows.CLOSED_LOOP_ROUTE_OFFSETS_M
-    assert tuple(ds.route_speed_fractions) == rows.CLOSED_LOOP_ROUTE_SPEED_FRACTIONS
-    assert tuple(paper.route_offsets_m) == (0.0,)
+    assert ds.config.guidance_config.accel_cap_mps2 == rows.CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2
+    assert paper.config.guidance_config is None and paper.model.guidance.accel_cap_mps2 is None
+    assert not rows.make_planner("diffusion_only").config.route_proposal
+    assert rows.make_planner("diffusion_mcts").config.route_proposal
+    assert ds.config.route_offsets_m == rows.CLOSED_LOOP_ROUTE_OFFSETS_M
+    assert ds.config.route_speed_fractions == rows.CLOSED_LOOP_ROUTE_SPEED_FRACTIONS
+    assert paper.config.route_offsets_m == (0.0,)
 

@@ -232,7 +232,7 @@ def test_deadline_covers_the_whole_cycle(free_road):
     left = planner._refine_budget(0.01)
     assert left.deadline_s == pytest.approx(0.03 - EMERGENCY_RESERVE_S) and left.simulations is None
     unbounded = _planner(budget=Budget(simulations=8))
-    assert unbounded._refine_budget(10.0) is unbounded.budget  # no deadline: the budget as given
+    assert unbounded._refine_budget(10.0) is unbounded.config.budget  # no deadline: the budget as given
 
 
 @pytest.mark.parametrize("option, value", [
@@ -246,4 +246,46 @@ def test_bad_planner_options_are_rejected_naming_the_option(option, value):
 
 
 def test_infinite_offroad_limit_is_an_explicit_off_switch():
-    assert _planner(max_offroad_m=float("inf")).max_offroad_m == float("inf")
+    assert _planner(max_offroad_m=float("inf")).config.max_offroad_m == float("inf")
+
+
+def test_planner_config_is_frozen_validated_and_built_from_keywords():
+    from diffusearch.planner import PlannerConfig
+    from diffusearch.refiners.mcts.refiner import MCTSConfig
+
+    cfg = PlannerConfig(route_proposal=True, route_offsets_m=[-1, 0, 1], seed=3)
+    assert cfg.route_offsets_m == (-1.0, 0.0, 1.0)  # stored as a tuple of floats
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.seed = 4
+    with pytest.raises(ValueError, match="Planner.sampling_steps"):
+        PlannerConfig(sampling_steps=0)
+    p = Planner(config=cfg, proposal="constant_velocity")
+    assert p.config is cfg and p.refiner.config.seed == 3  # the dict default takes config.seed
+    # keywords build the config, or override the fields of a given one
+    assert Planner(route_proposal=True, proposal="constant_velocity").config == \
+        PlannerConfig(route_proposal=True)
+    assert Planner(config=cfg, seed=5, proposal="constant_velocity").config.seed == 5
+    with pytest.raises(TypeError, match="unknown option"):
+        Planner(proposal="constant_velocity", bogus=1)
+    # the refiner's Config instance is used as given
+    mine = MCTSConfig(c_puct=2.0)
+    assert Planner(config=cfg, refiner_config=mine, proposal="constant_velocity").refiner.config \
+        is mine
+    with pytest.raises(TypeError, match="MCTSConfig"):
+        Planner(refiner_config=object(), proposal="constant_velocity")
+
+
+def test_every_refiner_is_built_from_its_config_the_same_way():
+    from diffusearch import refiners
+
+    for name in ("none", "mcts", "pluto"):
+        cls = refiners.refiner_class(name)
+        default = cls.Config()
+        assert refiners.get_refiner(name).config == default
+        assert refiners.get_refiner(name, default).config is default
+        assert refiners.get_refiner(name, {}).config == default
+        assert cls(default).config is default
+        with pytest.raises(ValueError, match="unknown config fields"):
+            cls(bogus=1)
+        with pytest.raises(TypeError, match="unknown option"):
+            refiners.get_refiner(name, {"bogus": 1})

@@ -3,11 +3,17 @@
 A refiner turns a joint prediction (ego proposal + agents) into a refined ego plan under an
 :class:`~diffusearch.objectives.ObjectiveSet` and a :class:`~diffusearch.types.Budget`; the
 name registry is :mod:`diffusearch.refiners.registry`.
+
+Every registered refiner is built the same way: a class with a frozen ``Config`` dataclass
+(:class:`RefinerConfig`: its options, ``validate()`` raising ValueError naming the field) and
+``__init__(self, config=None, **overrides)``, which builds its config with :func:`make_config`
+(defaults, then the overrides; validated).
 """
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+import dataclasses
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -30,6 +36,43 @@ class Refiner(Protocol):
         ``message`` and refiner-specific ``extras``.
         """
         ...
+
+
+@runtime_checkable
+class RefinerConfig(Protocol):
+    """A refiner's options: a frozen dataclass whose ``validate()`` raises ValueError naming
+    the field that is out of range."""
+
+    def validate(self) -> None:
+        ...
+
+
+C = TypeVar("C")
+
+
+def make_config(cfg_type: type[C], config: C | None = None, overrides: dict[str, Any] | None = None,
+                owner: str = "") -> C:
+    """The validated ``cfg_type`` of a refiner: ``config`` (None: the defaults) with
+    ``overrides`` (field -> value) replaced.
+
+    Raises:
+        TypeError: ``config`` is not a ``cfg_type``.
+        ValueError: an override that ``cfg_type`` has no field for ("unknown config fields"),
+            or a value out of range (``cfg_type.validate``).
+    """
+    owner = owner or cfg_type.__name__
+    if config is None:
+        config = cfg_type()
+    elif not isinstance(config, cfg_type):
+        raise TypeError(f"{owner}: config must be a {cfg_type.__name__}, "
+                        f"got {type(config).__name__}")
+    if overrides:
+        unknown = set(overrides) - {f.name for f in dataclasses.fields(cfg_type)}
+        if unknown:
+            raise ValueError(f"{owner}: unknown config fields {sorted(unknown)}")
+        config = dataclasses.replace(config, **overrides)
+    config.validate()
+    return config
 
 
 # ----------------------------------------------------------------------------- emergency brake

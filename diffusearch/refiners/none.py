@@ -9,6 +9,8 @@ import numpy as np
 
 from diffusearch import objectives as obj
 from diffusearch.dynamics import actions_from_trajectory
+from diffusearch.objectives import ObjectiveSet
+from diffusearch.refiners.base import make_config
 from diffusearch.types import Budget, PlanningContext, Prediction, Refinement, RefineStatus
 
 
@@ -22,17 +24,20 @@ class NoneConfig:
 
     score: bool = True
 
+    def validate(self) -> None:
+        """Nothing to check (one boolean option)."""
+
 
 class NoneRefiner:
     """Returns ``prediction.ego`` as the plan (actions by inverting the bicycle model)."""
 
     Config = NoneConfig
 
-    def __init__(self, config: NoneConfig | None = None):
-        self.config = config or NoneConfig()
+    def __init__(self, config: NoneConfig | None = None, **overrides):
+        self.config = make_config(NoneConfig, config, overrides, "NoneRefiner")
 
-    def refine(self, prediction: Prediction, context: PlanningContext, objectives,
-               budget: Budget) -> Refinement:
+    def refine(self, prediction: Prediction, context: PlanningContext,
+               objectives: ObjectiveSet | None, budget: Budget) -> Refinement:
         """Return the proposal (status ``SKIPPED``); its ``reward`` and ``breakdown`` when
         ``config.score`` (else NaN and empty). No ``extras``."""
         t0 = time.perf_counter()

@@ -26,7 +26,6 @@ without it, or if anything fails, the proposal is returned with status ``FAILED`
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -35,6 +34,8 @@ import numpy as np
 
 from diffusearch import objectives as obj
 from diffusearch.dynamics import actions_from_trajectory, rollout
+from diffusearch.objectives import ObjectiveSet
+from diffusearch.refiners.base import make_config
 from diffusearch.scoring import score_candidates
 from diffusearch.tracker import track
 from diffusearch.types import (AgentType, Budget, PlanningContext, Prediction, Refinement,
@@ -81,15 +82,11 @@ class PlutoRefiner:
     name = "pluto"
 
     def __init__(self, config: PlutoConfig | None = None, **overrides):
-        cfg = config or PlutoConfig()
-        if overrides:
-            cfg = dataclasses.replace(cfg, **overrides)
-        cfg.validate()
-        self.config = cfg
+        self.config = make_config(PlutoConfig, config, overrides, "PlutoRefiner")
         self._full_s: float | None = None  # running estimate of a full-set call [s]
 
-    def refine(self, prediction: Prediction, context: PlanningContext, objectives,
-               budget: Budget = Budget()) -> Refinement:
+    def refine(self, prediction: Prediction, context: PlanningContext,
+               objectives: ObjectiveSet | None, budget: Budget = Budget()) -> Refinement:
         """Select the best tracked candidate around ``prediction.ego``.
 
         Args:

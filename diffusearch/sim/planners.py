@@ -22,9 +22,11 @@ departures from the library's paper-literal defaults (docs/CLOSED_LOOP.md):
 ``CLOSED_LOOP_DRIVABLE_MARGIN_M`` (the drivable objective starts this far inside the road edge,
 in guidance and MCTS alike), ``CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2`` (guidance may not move the
 plan's point k steps ahead by more than a * (k dt)^2 / 2) and, for the MCTS rows, route-following
-priors (``Planner(route_proposal=True)``): PDM-Closed's proposal set, IDM along the centre line
-at ``CLOSED_LOOP_ROUTE_SPEED_FRACTIONS`` of the limit times ``CLOSED_LOOP_ROUTE_OFFSETS_M``
-beside it; the search starts from the best of these and the diffusion proposal.
+priors (``PlannerConfig(route_proposal=True)``): PDM-Closed's proposal set, IDM along the centre
+line at ``CLOSED_LOOP_ROUTE_SPEED_FRACTIONS`` of the limit times ``CLOSED_LOOP_ROUTE_OFFSETS_M``
+beside it; the search starts from the best of these and the diffusion proposal. Each row's
+options are one :class:`~diffusearch.planner.PlannerConfig` (the guidance cap included, as its
+``guidance_config``).
 
 A row whose pieces are missing raises :class:`PlannerUnavailable` (one line: what is missing).
 """
@@ -35,10 +37,11 @@ import dataclasses
 from typing import Callable
 
 from diffusearch.baselines import ExpertPlanner, IDMPlanner, PDMClosedPlanner
+from diffusearch.model import DiffusionModel
 from diffusearch.objectives import ObjectiveSet
 from diffusearch.peers import PEERS_EXTRA_HINT
 from diffusearch.peers.reactive import ReactivePlannerPeer
-from diffusearch.planner import Planner
+from diffusearch.planner import Planner, PlannerConfig
 
 BASELINES = ("expert", "idm", "pdm_closed", "cv_mcts")
 PEERS = ("reactive_planner",)
@@ -75,8 +78,8 @@ def _pdm():
 
 def _cv_mcts():
     """The Planner without the model: constant-velocity proposal refined by MCTS."""
-    return Planner(refiner="mcts", guidance=False, proposal="constant_velocity",
-                   max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
+    config = PlannerConfig(guidance=False, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
+    return Planner(refiner="mcts", proposal="constant_velocity", config=config)
 
 
 def _reactive():
@@ -98,21 +101,22 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
                  paper: bool = False):
     """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``."""
     objectives = ObjectiveSet.default().without(*without)
-    kw = dict(refiner=refiner, guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
+    options = dict(guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
     if not paper:
         objectives = objectives.with_params(drivable={"margin_m": CLOSED_LOOP_DRIVABLE_MARGIN_M})
         if refiner != "none":
-            kw.update(route_proposal=True, route_speed_fractions=CLOSED_LOOP_ROUTE_SPEED_FRACTIONS,
-                      route_offsets_m=CLOSED_LOOP_ROUTE_OFFSETS_M)
-    kw["objectives"] = objectives
+            options.update(route_proposal=True,
+                           route_speed_fractions=CLOSED_LOOP_ROUTE_SPEED_FRACTIONS,
+                           route_offsets_m=CLOSED_LOOP_ROUTE_OFFSETS_M)
     try:
-        planner = Planner.from_pretrained(**kw)
-        if not paper and guidance:
-            planner.guidance_config = dataclasses.replace(
-                planner.model.guidance, accel_cap_mps2=CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2)
-        return planner
+        model = DiffusionModel.from_pretrained()
     except Exception as e:  # noqa: BLE001 - a missing model/weights file
-        raise PlannerUnavailable(f"Planner.from_pretrained failed ({type(e).__name__}: {e})")
+        raise PlannerUnavailable(f"DiffusionModel.from_pretrained failed ({type(e).__name__}: {e})")
+    if not paper and guidance:
+        options["guidance_config"] = dataclasses.replace(
+            model.guidance, accel_cap_mps2=CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2)
+    return Planner(refiner=refiner, objectives=objectives, proposal="model", model=model,
+                   config=PlannerConfig(**options))
 
 
 def names(include_ablations: bool = True) -> tuple[str, ...]:

@@ -22,6 +22,7 @@ from diffusearch.dynamics import actions_from_trajectory
 from diffusearch.objectives import ObjectiveSet, breakdown, torch_context
 from diffusearch.refiners.casadi import ocp as _ocp
 from diffusearch.refiners.casadi import world as _world
+from diffusearch.refiners.base import make_config
 from diffusearch.refiners.casadi.config import CasadiConfig
 from diffusearch.types import (Budget, EsdfGrid, PlanningContext, Prediction, Refinement,
     RefineStatus, VehicleParams)
@@ -35,31 +36,29 @@ class CasadiRefiner:
     Args:
         config: a :class:`CasadiConfig`; keyword arguments override its fields
             (``get_refiner("casadi", max_iter=50)``).
-        objectives: objective set to build the problem for eagerly (default
-            ``ObjectiveSet.default()``); other sets passed to :meth:`refine` are built on first
-            use and cached (the world and the vehicle are parameters: one problem serves every
-            scene).
+
+    The problem of ``ObjectiveSet.default()`` is built in the constructor; other sets passed
+    to :meth:`refine` are built on first use (or ahead of it with :meth:`prepare`) and cached
+    (the world and the vehicle are parameters: one problem serves every scene).
     """
 
     Config = CasadiConfig
     name = "casadi"
 
-    def __init__(self, config: CasadiConfig | None = None, objectives=None, **overrides):
-        cfg = config or CasadiConfig()
-        if overrides:
-            unknown = set(overrides) - {f.name for f in dataclasses.fields(CasadiConfig)}
-            if unknown:
-                raise ValueError(f"CasadiRefiner: unknown config fields {sorted(unknown)}")
-            cfg = dataclasses.replace(cfg, **overrides)
-        cfg.validate()
+    def __init__(self, config: CasadiConfig | None = None, **overrides):
+        cfg = make_config(CasadiConfig, config, overrides, "CasadiRefiner")
         self.config = cfg
         self._ocps: dict[Any, _ocp.Ocp] = {}
         # running estimates [s] for a deadline: one solver iteration, the work after the solve
         self._iter_s, self._finish_s = _Ema(0.005), _Ema(0.01)
 
-        self._get_ocp(objectives or ObjectiveSet.default(), cfg.horizon_steps)
+        self.prepare(ObjectiveSet.default())
 
-    def _get_ocp(self, objectives, horizon: int) -> _ocp.Ocp:
+    def prepare(self, objectives: ObjectiveSet, horizon: int | None = None) -> None:
+        """Build (and cache) the problem of ``objectives`` now rather than on first use."""
+        self._get_ocp(objectives, self.config.horizon_steps if horizon is None else horizon)
+
+    def _get_ocp(self, objectives: ObjectiveSet, horizon: int) -> _ocp.Ocp:
         """The problem of this objective set and horizon (built once, then cached)."""
         key = (_objectives_key(objectives), horizon)
         if key not in self._ocps:
@@ -71,7 +70,7 @@ class CasadiRefiner:
             _warm_up(self._ocps[key])
         return self._ocps[key]
 
-    def refine(self, prediction: Prediction, context: PlanningContext, objectives,
+    def refine(self, prediction: Prediction, context: PlanningContext, objectives: ObjectiveSet,
                budget: Budget = Budget()) -> Refinement:
         """Solve the problem warm-started from ``prediction.ego``.
 

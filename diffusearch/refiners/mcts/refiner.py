@@ -10,6 +10,8 @@ import numpy as np
 
 from diffusearch import objectives as obj
 from diffusearch.dynamics import actions_from_trajectory
+from diffusearch.objectives import ObjectiveSet
+from diffusearch.refiners.base import make_config
 from diffusearch.refiners.mcts.actions import ActionGrid, make_grid
 from diffusearch.refiners.mcts.search import RewardFn, SearchResult, search
 from diffusearch.types import (Budget, PlanningContext, Prediction, Refinement, RefineStatus,
@@ -120,9 +122,8 @@ class MCTSRefiner:
 
     Config = MCTSConfig
 
-    def __init__(self, config: MCTSConfig | None = None):
-        self.config = config or MCTSConfig()
-        self.config.validate()
+    def __init__(self, config: MCTSConfig | None = None, **overrides):
+        self.config = make_config(MCTSConfig, config, overrides, "MCTSRefiner")
         self._grids: dict[VehicleParams, ActionGrid] = {}
 
     def grid(self, vehicle: VehicleParams) -> ActionGrid:
@@ -179,7 +180,7 @@ class MCTSRefiner:
             trajectories=1, reward_calls=1, reward_time_s=0.0,
             time_s=time.perf_counter() - t_start)
 
-    def refine(self, prediction: Prediction, context: PlanningContext, objectives,
+    def refine(self, prediction: Prediction, context: PlanningContext, objectives: ObjectiveSet,
                budget: Budget) -> Refinement:
         """Refine ``prediction.ego`` by MCTS under ``objectives``' MCTS reward within ``budget``.
 
