@@ -24,8 +24,10 @@ from diffusearch.objectives.context import (DEFAULT_SPEED_LIMIT_MPS, TorchContex
                                             planning_context, torch_context)
 from diffusearch.objectives.casadi_context import (CasadiContext, SymContext, casadi_context,
                                                    sym_inputs)
-from diffusearch.objectives.compile import (breakdown, casadi_breakdown, casadi_cost,
-                                            guidance_loss, mcts_reward, torch_threads)
+from diffusearch.objectives.compile import (CompilePolicy, breakdown, casadi_breakdown,
+                                            casadi_cost, compile_policy, guidance_loss,
+                                            mcts_reward, reset_compile_state,
+                                            scored_trajectories, torch_threads)
 
 # the paper's four terms register on import (order = registration order)
 from diffusearch.objectives.collision import CollisionParams  # noqa: E402
@@ -39,5 +41,6 @@ __all__ = [
     "DEFAULT_SPEED_LIMIT_MPS", "TorchContext", "planning_context", "torch_context",
     "CasadiContext", "SymContext", "casadi_context", "sym_inputs", "xp", "breakdown",
     "casadi_breakdown", "casadi_cost", "guidance_loss", "mcts_reward", "torch_threads",
+    "CompilePolicy", "compile_policy", "reset_compile_state", "scored_trajectories",
     "CollisionParams", "DrivableParams", "ProgressParams", "ComfortParams",
 ]

@@ -12,11 +12,32 @@
 Every term is the same registered function in every torch stage, so guidance and reward cannot
 drift apart; the CasADi forms are checked against them by the contract suite
 (:mod:`diffusearch.objectives.testing`).
+
+Compile policy (process-wide, explicit; :class:`CompilePolicy`). ``mcts_reward(...,
+compile=None)`` runs eager until one ObjectiveSet has scored ``after_trajectories`` trajectories
+(default 20 000) in calls of at least ``min_batch`` (default 256) trajectories each in this
+process, then switches that set to ``torch.compile``; smaller batches always run eager. Small
+workloads (tests, a few planning calls) and small batches, where compiling measured no gain
+(docs/OBJECTIVES.md), stay eager; a closed-loop run of large batches pays the compile (20-80 s
+on the 2-core machine) once. Only when a kernel is actually compiled is dynamo's global
+``cache_size_limit`` raised (to at least ``dynamo_cache_size_limit``, default 64); importing this
+module or scoring eagerly leaves dynamo alone. Precedence: ``compile=True/False`` of the call,
+then env ``DIFFUSEARCH_COMPILE=0/1`` (read at every call: forces it off/on), then the policy.
+
+    objectives.compile_policy()                              # the current policy
+    objectives.compile_policy(after_trajectories=0)          # compile from the first large batch
+    objectives.compile_policy(objectives.CompilePolicy())    # back to the defaults
+    objectives.reset_compile_state()                         # counters to 0 (e.g. per scene)
+
+The per-set counters are process state: a long run's eager/compiled switch depends on what it
+scored before; :func:`reset_compile_state` resets them so a test or a run can make it
+deterministic (compiled kernels are kept unless ``kernels=True``).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import logging
 import os
@@ -34,13 +55,34 @@ from diffusearch.types import PlanningContext
 
 log = logging.getLogger(__name__)
 
-# mcts_reward compiles its kernel (torch.compile, inductor) once one ObjectiveSet has scored this
-# many trajectories in calls of at least COMPILE_MIN_BATCH each, in this process: small workloads
-# (tests, a few planning calls) and small batches (where compiling measured no gain, see
-# docs/OBJECTIVES.md) stay eager; a closed-loop run of large batches pays the compile (20-80 s on
-# the 2-core machine) once. DIFFUSEARCH_COMPILE=0/1 forces it off/on.
+# the defaults of CompilePolicy (module docstring)
 COMPILE_AFTER_TRAJECTORIES = 20_000
 COMPILE_MIN_BATCH = 256
+DYNAMO_CACHE_SIZE_LIMIT = 64
+
+
+@dataclasses.dataclass(frozen=True)
+class CompilePolicy:
+    """When ``mcts_reward(compile=None)`` switches an ObjectiveSet to ``torch.compile``.
+
+    Attributes:
+        after_trajectories: trajectories one set must have scored (in calls of at least
+            ``min_batch``) in this process before it compiles (0: at its first such call).
+        min_batch: smaller calls run eager and are not counted.
+        dynamo_cache_size_limit: dynamo's ``cache_size_limit`` is raised to at least this when
+            the first kernel is compiled (never before; never lowered).
+    """
+
+    after_trajectories: int = COMPILE_AFTER_TRAJECTORIES
+    min_batch: int = COMPILE_MIN_BATCH
+    dynamo_cache_size_limit: int = DYNAMO_CACHE_SIZE_LIMIT
+
+    def __post_init__(self):
+        for name, low in (("after_trajectories", 0), ("min_batch", 1),
+                          ("dynamo_cache_size_limit", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+                raise ValueError(f"CompilePolicy.{name}: must be an int >= {low}, got {v!r}")
 
 
 @contextlib.contextmanager
@@ -149,8 +191,45 @@ def breakdown(objs: ObjectiveSet, ctx: PlanningContext | TorchContext,
 
 # ----------------------------------------------------------------------------- MCTS reward
 _COMPILED: dict = {}  # ObjectiveSet.key() -> compiled _terms (or None after a failed compile)
-_SCORED: dict = {}  # ObjectiveSet.key() -> trajectories scored so far
+_SCORED: dict = {}  # ObjectiveSet.key() -> trajectories scored so far (calls >= min_batch)
 _LOCK = threading.Lock()
+_POLICY = CompilePolicy()
+
+
+def compile_policy(policy: CompilePolicy | None = None, **changes) -> CompilePolicy:
+    """The process's compile policy (module docstring); with arguments, set it first.
+
+    Args:
+        policy: the new policy (None: the current one).
+        changes: fields of :class:`CompilePolicy` to replace (``after_trajectories=0``).
+    Returns:
+        The policy in force after the call.
+    """
+    global _POLICY
+    if policy is not None and not isinstance(policy, CompilePolicy):
+        raise TypeError(f"compile_policy: needs a CompilePolicy, got {type(policy).__name__}")
+    with _LOCK:
+        new = policy if policy is not None else _POLICY
+        if changes:
+            new = dataclasses.replace(new, **changes)
+        _POLICY = new
+        return new
+
+
+def reset_compile_state(kernels: bool = False) -> None:
+    """Reset every set's scored-trajectory counter to 0 (so the eager/compiled switch no longer
+    depends on what this process scored before); ``kernels``: also drop the compiled kernels
+    and the record of failed compiles (the next compile starts from scratch)."""
+    with _LOCK:
+        _SCORED.clear()
+        if kernels:
+            _COMPILED.clear()
+
+
+def scored_trajectories(objs: ObjectiveSet) -> int:
+    """Trajectories ``objs`` has scored towards the policy's ``after_trajectories``."""
+    with _LOCK:
+        return _SCORED.get(objs.key(), 0)
 
 
 def _compile_wanted(key: tuple, batch: int, compile: bool | None) -> bool:
@@ -159,11 +238,12 @@ def _compile_wanted(key: tuple, batch: int, compile: bool | None) -> bool:
         compile = env == "1"
     if compile is not None:
         return compile
-    if batch < COMPILE_MIN_BATCH:
-        return False
     with _LOCK:
+        policy = _POLICY
+        if batch < policy.min_batch:
+            return False
         _SCORED[key] = _SCORED.get(key, 0) + batch
-        return _SCORED[key] >= COMPILE_AFTER_TRAJECTORIES
+        return _SCORED[key] >= policy.after_trajectories
 
 
 def _compiled_terms(key: tuple, items: tuple):
@@ -172,7 +252,10 @@ def _compiled_terms(key: tuple, items: tuple):
         try:
             import torch._dynamo  # lazy: ~2.5 s to import, only once compiling starts
 
-            torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 64)
+            # compiling is switched on: dynamo's (global) cache limit as the policy asks
+            limit = _POLICY.dynamo_cache_size_limit
+            torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit,
+                                                        limit)
             _COMPILED[key] = torch.compile(functools.partial(_terms, items), dynamic=True)
         except Exception as e:  # pragma: no cover - platform without a compiler
             log.warning("torch.compile unavailable (%s); MCTS reward stays eager", e)
@@ -186,9 +269,9 @@ def mcts_reward(objs: ObjectiveSet, ctx: PlanningContext | TorchContext, *,
 
     Reward = ``-sum_k w_k O_k`` (the one place where the sign flips). Evaluated under
     ``torch.no_grad`` in float32 in the ego-local frame. ``compile``: True/False forces
-    ``torch.compile`` on/off; None (default) compiles once this set has scored
-    :data:`COMPILE_AFTER_TRAJECTORIES` trajectories in calls of >= :data:`COMPILE_MIN_BATCH`
-    (env ``DIFFUSEARCH_COMPILE`` overrides); smaller batches always run eager. A failing compile
+    ``torch.compile`` on/off; None (default) follows env ``DIFFUSEARCH_COMPILE``, else the
+    process's :func:`compile_policy` (default: compiles once this set has scored 20 000
+    trajectories in calls of >= 256; smaller batches always run eager). A failing compile
     logs a warning and falls back to eager. ``num_threads``: torch threads while scoring
     (:func:`torch_threads`; None leaves the caller's setting).
     """

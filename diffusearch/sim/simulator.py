@@ -13,6 +13,15 @@ step is discarded.
 The ego starts from the logged state (its acceleration and steering estimated from the log);
 the logged ego over the same span is the expert. Only a planner with ``wants_log = True``
 (the expert baseline) is handed the original scene via ``planner.set_log(scene)``.
+
+Randomness: the simulator itself draws none (tracker, bicycle and the log / IDM agents are
+deterministic; ``seed`` is handed to the agents, which draw nothing: an agent model that does
+must use a local generator seeded from it). By
+default (``reseed_global_rngs=True``) python's ``random``, numpy's global RNG and torch's
+global RNG are re-seeded with ``seed * 100003 + step`` before every planning call, so a planner
+that draws from those global generators gets reproducible draws per step whatever ran before
+it in the process. The shipped planners do not need it (the diffusion sampler and the MCTS use
+their own seeded generators); ``reseed_global_rngs=False`` leaves the global generators alone.
 """
 
 from __future__ import annotations
@@ -60,7 +69,8 @@ def sim_steps(scene: Scene, duration_s: float = 15.0, min_duration_s: float = 8.
 
 
 def _seed_all(seed: int) -> None:
-    """Seed python, numpy and (if imported) torch global generators for one planning call."""
+    """Seed python, numpy and (if imported) torch global generators for one planning call
+    (``simulate(reseed_global_rngs=True)``, the module docstring)."""
     random.seed(seed)
     np.random.seed(seed % (2**32))
     if "torch" in sys.modules:
@@ -148,7 +158,7 @@ def _fit_horizon(traj: np.ndarray, horizon: int) -> np.ndarray:
 
 def simulate(scene: Scene, planner, agents: str = "log", duration_s: float = 15.0,
              seed: int = 0, min_duration_s: float = 8.0, planner_name: str | None = None,
-             horizon: int = HORIZON_STEPS) -> Rollout:
+             horizon: int = HORIZON_STEPS, reseed_global_rngs: bool = True) -> Rollout:
     """Run one closed-loop simulation of ``planner`` on ``scene``.
 
     Args:
@@ -156,19 +166,24 @@ def simulate(scene: Scene, planner, agents: str = "log", duration_s: float = 15.
         planner: any object with ``plan(scene) -> Plan``.
         agents: "log" (non-reactive, CLS-NR) or "idm" (reactive, CLS-R).
         duration_s: wanted length [s] (15 in nuPlan); shorter if the log ends earlier.
-        seed: seeds python/numpy/torch before every planning call (``seed * 100003 + step``).
+        seed: the simulation's seed: the agents' and, with ``reseed_global_rngs``, the
+            global generators' before every planning call (``seed * 100003 + step``).
         min_duration_s: a scene with less logged ego future raises :class:`ScenarioTooShort`.
         planner_name: recorded in ``Rollout.info`` (default: the planner's class name).
         horizon: steps of each stored plan (``Rollout.plans`` is ``[T, horizon, 4]``).
+        reseed_global_rngs: re-seed python's ``random``, numpy's and torch's global RNGs
+            before every planning call, so planners that draw from global RNGs get
+            reproducible draws per step (the module docstring); False leaves them alone.
     Returns:
         A :class:`~diffusearch.types.Rollout` of T samples (index 0 = the start).
     """
     with _blas_one_thread():
         return _simulate(scene, planner, agents, duration_s, seed, min_duration_s,
-                         planner_name, horizon)
+                         planner_name, horizon, reseed_global_rngs)
 
 
-def _simulate(scene, planner, agents, duration_s, seed, min_duration_s, planner_name, horizon):
+def _simulate(scene, planner, agents, duration_s, seed, min_duration_s, planner_name, horizon,
+              reseed_global_rngs=True):
     if agents not in AGENT_MODES:
         raise ValueError(f"agents={agents!r}: unknown agent mode, expected one of {AGENT_MODES}")
     check_scene_type(scene, "simulate")
@@ -193,7 +208,8 @@ def _simulate(scene, planner, agents, duration_s, seed, min_duration_s, planner_
         buf.set_ego(c + i, state)
         buf.set_agents(c + i, world.states(i))
         obs = observe(scene, buf, c + i, horizon=horizon)
-        _seed_all(seed * 100003 + i)
+        if reseed_global_rngs:
+            _seed_all(seed * 100003 + i)
         t0 = time.perf_counter()
         plan = planner.plan(obs)
         runtime[i] = time.perf_counter() - t0
