@@ -131,3 +131,7 @@ def test_benchmark_rows_use_the_closed_loop_settings_and_the_paper_row_does_not(
     assert ds.config.route_speed_fractions == rows.CLOSED_LOOP_ROUTE_SPEED_FRACTIONS
     assert paper.config.route_offsets_m == (0.0,)
 
+    one = rows.make_planner("diffusearch_one_prior").config
+    assert one.route_proposal and one.route_offsets_m == (0.0,)
+    assert one.route_speed_fractions == (1.0,)
+    assert one.guidance_config == ds.config.guidance_config

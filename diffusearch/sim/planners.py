@@ -15,6 +15,7 @@ diffusion_mcts         off        mcts
 diffusearch            on         mcts
 diffusearch_no_<obj>   on         mcts, objective <obj> removed from guidance and MCTS
 diffusearch_paper      on         mcts, the paper's literal settings (below)
+diffusearch_one_prior  on         mcts, one route prior (the centre line) instead of PDM's set
 ===================== ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
@@ -46,7 +47,7 @@ from diffusearch.planner import Planner, PlannerConfig
 BASELINES = ("expert", "idm", "pdm_closed", "cv_mcts")
 PEERS = ("reactive_planner",)
 DIFFUSEARCH_ROWS = ("diffusion_only", "diffusion_guidance", "diffusion_mcts", "diffusearch",
-                    "diffusearch_paper")
+                    "diffusearch_paper", "diffusearch_one_prior")
 _ABLATION_PREFIX = "diffusearch_no_"
 
 
@@ -98,16 +99,19 @@ _REGISTRY: dict[str, Callable[[], object]] = {"expert": _expert, "idm": _idm, "p
 
 
 def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
-                 paper: bool = False):
-    """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``."""
+                 paper: bool = False, one_prior: bool = False):
+    """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``;
+    ``one_prior``: the library's single route prior (centre line at the limit) instead of
+    PDM-Closed's set."""
     objectives = ObjectiveSet.default().without(*without)
     options = dict(guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
     if not paper:
         objectives = objectives.with_params(drivable={"margin_m": CLOSED_LOOP_DRIVABLE_MARGIN_M})
         if refiner != "none":
-            options.update(route_proposal=True,
-                           route_speed_fractions=CLOSED_LOOP_ROUTE_SPEED_FRACTIONS,
-                           route_offsets_m=CLOSED_LOOP_ROUTE_OFFSETS_M)
+            options["route_proposal"] = True
+            if not one_prior:
+                options.update(route_speed_fractions=CLOSED_LOOP_ROUTE_SPEED_FRACTIONS,
+                               route_offsets_m=CLOSED_LOOP_ROUTE_OFFSETS_M)
     try:
         model = DiffusionModel.from_pretrained()
     except Exception as e:  # noqa: BLE001 - a missing model/weights file
@@ -146,6 +150,8 @@ def make_planner(name: str):
         return _diffusearch(True, "mcts")
     if name == "diffusearch_paper":
         return _diffusearch(True, "mcts", paper=True)
+    if name == "diffusearch_one_prior":
+        return _diffusearch(True, "mcts", one_prior=True)
     if name.startswith(_ABLATION_PREFIX):
         return _diffusearch(True, "mcts", without=(name[len(_ABLATION_PREFIX):],))
     raise KeyError(f"unknown planner row {name!r}; known: {', '.join(names())}")
