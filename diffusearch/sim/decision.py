@@ -344,7 +344,9 @@ def _run(args: argparse.Namespace, benchmark) -> int:
     md = report(rows, datasets, planners, modes, renders)
     n_hard = sum(1 for s in {r["scenario"]: r.get("hard") for r in rows}.values() if s)
     limit = f" --max-scenes {args.max_scenes}" if args.max_scenes else ""
-    head = (f"Command: `diffusearch decide --split {args.split} --per-dataset {args.per_dataset} "
+    rows_arg = ("" if args.planners == ",".join(DECISION_ROWS) else f" --planners {args.planners}")
+    head = (f"Command: `diffusearch decide{rows_arg} --split {args.split} "
+            f"--per-dataset {args.per_dataset} "
             f"--hard {args.hard}{limit} --workers {args.workers} --out {args.out}`  \n"
             f"Tabulated: {started:%Y-%m-%d %H:%M} UTC  \n"
             f"Machine: {machine_line()}; load average {load:.1f} at the start; "
