@@ -127,11 +127,11 @@ def test_benchmark_rows_use_the_closed_loop_settings_and_the_paper_row_does_not(
     assert paper.config.guidance_config is None and paper.model.guidance.accel_cap_mps2 is None
     assert not rows.make_planner("diffusion_only").config.route_proposal
     assert rows.make_planner("diffusion_mcts").config.route_proposal
-    assert ds.config.route_offsets_m == rows.CLOSED_LOOP_ROUTE_OFFSETS_M
-    assert ds.config.route_speed_fractions == rows.CLOSED_LOOP_ROUTE_SPEED_FRACTIONS
+    assert ds.config.route_offsets_m == (0.0,) and ds.config.route_speed_fractions == (1.0,)
     assert paper.config.route_offsets_m == (0.0,)
-
-    one = rows.make_planner("diffusearch_one_prior").config
-    assert one.route_proposal and one.route_offsets_m == (0.0,)
-    assert one.route_speed_fractions == (1.0,)
-    assert one.guidance_config == ds.config.guidance_config
+    for name in ("diffusearch_route_set", "diffusion_mcts_route_set"):
+        alt = rows.make_planner(name).config
+        assert alt.route_proposal and alt.route_offsets_m == rows.CLOSED_LOOP_ROUTE_OFFSETS_M
+        assert alt.route_speed_fractions == rows.CLOSED_LOOP_ROUTE_SPEED_FRACTIONS
+    assert rows.make_planner("diffusearch_route_set").config.guidance_config == \
+        ds.config.guidance_config

@@ -15,7 +15,7 @@ diffusion_mcts         off        mcts
 diffusearch            on         mcts
 diffusearch_no_<obj>   on         mcts, objective <obj> removed from guidance and MCTS
 diffusearch_paper      on         mcts, the paper's literal settings (below)
-diffusearch_one_prior  on         mcts, one route prior (the centre line) instead of PDM's set
+<row>_route_set        as <row>   mcts, PDM-Closed's 15 route priors instead of one (below)
 ===================== ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
@@ -47,7 +47,7 @@ from diffusearch.planner import Planner, PlannerConfig
 BASELINES = ("expert", "idm", "pdm_closed", "cv_mcts")
 PEERS = ("reactive_planner",)
 DIFFUSEARCH_ROWS = ("diffusion_only", "diffusion_guidance", "diffusion_mcts", "diffusearch",
-                    "diffusearch_paper", "diffusearch_one_prior")
+                    "diffusearch_paper", "diffusion_mcts_route_set", "diffusearch_route_set")
 _ABLATION_PREFIX = "diffusearch_no_"
 
 
@@ -99,17 +99,16 @@ _REGISTRY: dict[str, Callable[[], object]] = {"expert": _expert, "idm": _idm, "p
 
 
 def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
-                 paper: bool = False, one_prior: bool = False):
+                 paper: bool = False, route_set: bool = False):
     """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``;
-    ``one_prior``: the library's single route prior (centre line at the limit) instead of
-    PDM-Closed's set."""
+    ``route_set``: PDM-Closed's proposal set as route priors instead of the centre line."""
     objectives = ObjectiveSet.default().without(*without)
     options = dict(guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
     if not paper:
         objectives = objectives.with_params(drivable={"margin_m": CLOSED_LOOP_DRIVABLE_MARGIN_M})
         if refiner != "none":
             options["route_proposal"] = True
-            if not one_prior:
+            if route_set:
                 options.update(route_speed_fractions=CLOSED_LOOP_ROUTE_SPEED_FRACTIONS,
                                route_offsets_m=CLOSED_LOOP_ROUTE_OFFSETS_M)
     try:
@@ -150,8 +149,10 @@ def make_planner(name: str):
         return _diffusearch(True, "mcts")
     if name == "diffusearch_paper":
         return _diffusearch(True, "mcts", paper=True)
-    if name == "diffusearch_one_prior":
-        return _diffusearch(True, "mcts", one_prior=True)
+    if name == "diffusion_mcts_route_set":
+        return _diffusearch(False, "mcts", route_set=True)
+    if name == "diffusearch_route_set":
+        return _diffusearch(True, "mcts", route_set=True)
     if name.startswith(_ABLATION_PREFIX):
         return _diffusearch(True, "mcts", without=(name[len(_ABLATION_PREFIX):],))
     raise KeyError(f"unknown planner row {name!r}; known: {', '.join(names())}")
