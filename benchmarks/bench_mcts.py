@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from diffusearch.provenance import code_version, machine_line
+
 
 def _timed(fn, repeats: int):
     """Median wall and CPU seconds of ``fn()`` over ``repeats`` runs, and the last result."""
@@ -158,10 +160,9 @@ def main(argv=None) -> int:
     if planner is None:
         rows.append(f"| `Planner.plan` with the model | - | - | {label} |")
 
-    cpu = _cpu_name()
     head = [f"Command: `python benchmarks/bench_mcts.py --repeats {n} --compile {args.compile}`",
-            f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; machine: 2-core KVM Xeon "
-            f"({cpu}), 24 GB, no GPU; python {platform.python_version()}, "
+            f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; commit {code_version()}; "
+            f"machine: {machine_line()}; python {platform.python_version()}, "
             f"torch {torch.__version__}, "
             f"1 torch thread; load average at start {_load()}",
             f"Scene: synthetic stopped_vehicle seed 5, {ctx.agent_boxes.shape[0]} agents x "
@@ -174,16 +175,6 @@ def main(argv=None) -> int:
     if args.md is not None:
         _write_block(args.md, text)
     return 0
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _load() -> str:
