@@ -33,10 +33,18 @@ TOPICS = (
 _OPEN = re.compile(r"<!--\s*([\w\-:]+)\s*-->")
 
 
+def _demote(body: str) -> str:
+    """Headings three levels down (below this file's "### doc / section"), at most level 6."""
+    return re.sub(r"(?m)^(#+) ", lambda m: "#" * min(6, len(m.group(1)) + 3) + " ", body)
+
+
 def sections(text: str) -> list[tuple[str, str]]:
-    """(name, body) of every marked section of a document, in order (headings demoted)."""
-    out = []
+    """(name, body) of every marked section of a document, in order (headings demoted); a
+    section inside another one is copied once, with the outer one."""
+    out, copied_to = [], -1
     for m in _OPEN.finditer(text):
+        if m.start() < copied_to:
+            continue
         name = m.group(1)
         base, _, kind = name.rpartition(":")
         if kind in ("start", "begin"):
@@ -47,8 +55,8 @@ def sections(text: str) -> list[tuple[str, str]]:
             close = rf"<!--\s*/{re.escape(name)}\s*-->"
         c = re.compile(close).search(text, m.end())
         if c:
-            body = text[m.end():c.start()].strip()
-            out.append((name, re.sub(r"(?m)^(#+) ", r"###\1 ", body)))
+            out.append((name, _demote(text[m.end():c.start()].strip())))
+            copied_to = c.end()
     return out
 
 
