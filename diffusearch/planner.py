@@ -32,8 +32,8 @@ import numpy as np
 import shapely
 
 from diffusearch import objectives as obj
-from diffusearch.baselines.idm_planner import idm_rollout, reference_path, target_speed
-from diffusearch.baselines.pdm_closed import actuators_from_history
+from diffusearch.baselines.idm_planner import reference_path, target_speed
+from diffusearch.baselines.pdm_closed import proposal_set, track_from_current
 from diffusearch.model import DiffusionModel
 from diffusearch.model.guidance import GuidanceConfig
 from diffusearch.objectives import ObjectiveSet
@@ -42,7 +42,6 @@ from diffusearch.proposals import (complete_prediction, constant_velocity_predic
 from diffusearch.refiners.base import Refiner, RefinerConfig, emergency_brake
 from diffusearch.refiners.none import NoneRefiner
 from diffusearch.refiners.registry import get_refiner, refiner_class
-from diffusearch.tracker import track
 from diffusearch.types import HORIZON_STEPS, Budget, Plan, Prediction, Scene, check_scene_type
 
 ProposalFn = Callable[[Scene], Prediction]
@@ -281,19 +280,11 @@ class Planner:
         executed from the current state by the LQR tracker (as PDM-Closed scores its
         proposals), so they start where the ego is instead of jumping onto the centre line.
         """
-        steps = prediction.ego.shape[0]
-        fractions = np.asarray(self.config.route_speed_fractions, np.float64)
-        offsets_m = np.asarray(self.config.route_offsets_m, np.float64)
         path = reference_path(scene, cache=self._paths)
         v = target_speed(scene, path, float(path.project(scene.ego_state[:2])[0]))
-        speeds = np.repeat(fractions * v, offsets_m.size)
-        offsets = np.tile(offsets_m, fractions.size)
-        lines = idm_rollout(scene, path, speeds, offsets, steps=steps, dt_s=scene.dt_s)
-        k = lines.shape[0]
-        a0, d0 = actuators_from_history(scene)
-        routes = np.asarray(track(np.repeat(scene.ego_state[None], k, 0), lines, scene.vehicle,
-                                  steps=steps, dt_s=scene.dt_s, accel0=np.repeat(a0, k),
-                                  steer0=np.repeat(d0, k)).states, np.float64)
+        lines = proposal_set(scene, path, v, np.asarray(self.config.route_speed_fractions),
+                             np.asarray(self.config.route_offsets_m), prediction.ego.shape[0])
+        routes = track_from_current(scene, lines)
         reward = obj.mcts_reward(self.objectives, ctx)(np.concatenate([prediction.ego[None],
                                                                         routes]))
         best = int(np.argmax(reward[1:]))

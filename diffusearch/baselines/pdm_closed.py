@@ -52,6 +52,25 @@ def actuators_from_history(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     return np.array([acc]), np.array([steer])
 
 
+def proposal_set(scene: Scene, path, v_limit: float, fractions: np.ndarray,
+                 offsets_m: np.ndarray, steps: int) -> np.ndarray:
+    """PDM-Closed's proposals: IDM along ``path`` at every ``fractions x v_limit`` target speed
+    times every lateral offset ``offsets_m`` (speed-major) -> [K, steps, 4]."""
+    vt = np.repeat(np.asarray(fractions, float) * v_limit, np.size(offsets_m))
+    off = np.tile(np.asarray(offsets_m, float), np.size(fractions))
+    return idm_rollout(scene, path, vt, off, steps=steps, dt_s=scene.dt_s)
+
+
+def track_from_current(scene: Scene, plans: np.ndarray) -> np.ndarray:
+    """Plans [K, T, 4] executed from the current ego state by the LQR tracker, starting from
+    the actuator state of the last observed samples -> executed states [K, T, 4]."""
+    k, t = plans.shape[:2]
+    a0, d0 = actuators_from_history(scene)
+    sim = track(np.repeat(scene.ego_state[None], k, 0), plans, scene.vehicle, steps=t,
+                dt_s=scene.dt_s, accel0=np.repeat(a0, k), steer0=np.repeat(d0, k))
+    return np.asarray(sim.states, float)
+
+
 class PDMClosedPlanner:
     """Centreline + IDM proposals, tracked, scored by the PDM scorer; best one executed."""
 
@@ -77,15 +96,10 @@ class PDMClosedPlanner:
         s_e, _ = path.project(scene.ego_state[:2])
         v_lim = target_speed(scene, path, float(s_e))
         # 2. proposals: target speeds x lateral offsets, IDM over the full horizon
-        vt = np.repeat(self.fractions * v_lim, self.offsets.size)
-        off = np.tile(self.offsets, self.fractions.size)
-        props = idm_rollout(scene, path, vt, off, steps=self.horizon, dt_s=scene.dt_s)  # [K, H, 4]
+        props = proposal_set(scene, path, v_lim, self.fractions, self.offsets, self.horizon)
         # 3. forward-simulate the scored part with the tracker, all proposals at once
-        k, ts = props.shape[0], self.score_steps
-        a0, d0 = actuators_from_history(scene)
-        sim = track(np.repeat(scene.ego_state[None], k, 0), props[:, :ts], scene.vehicle,
-                    steps=ts, dt_s=scene.dt_s, accel0=np.repeat(a0, k), steer0=np.repeat(d0, k))
-        sim_states = np.asarray(sim.states, float)
+        ts = self.score_steps
+        sim_states = track_from_current(scene, props[:, :ts])
         # 4. constant-velocity forecast and 5. PDM score
         boxes, valid, speed, types = constant_velocity_forecast(scene, ts)
         res = score_candidates(sim_states, scene, boxes, valid, speed, types, variant=self.variant)
