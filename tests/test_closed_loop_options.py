@@ -59,16 +59,17 @@ def test_accel_cap_bounds_the_near_future_displacement_of_guidance():
         GuidanceConfig(accel_cap_mps2=0.0)
 
 
+def _drifting(sc):
+    """A proposal that drifts off the right road edge (6 m by its end)."""
+    pred = constant_velocity_prediction(sc)
+    ego = pred.ego.copy()
+    ego[:, 1] -= np.linspace(0.0, 6.0, ego.shape[0])
+    return dataclasses.replace(pred, ego=ego, source="drifting")
+
+
 def test_route_prior_replaces_a_proposal_that_leaves_the_road():
     scene = road_scene([])
-
-    def drifting(sc):  # a proposal that drifts off the right road edge
-        pred = constant_velocity_prediction(sc)
-        ego = pred.ego.copy()
-        ego[:, 1] -= np.linspace(0.0, 6.0, ego.shape[0])
-        return dataclasses.replace(pred, ego=ego, source="drifting")
-
-    kw = dict(refiner="none", proposal=drifting, budget=Budget(simulations=8))
+    kw = dict(refiner="none", proposal=_drifting, budget=Budget(simulations=8))
     off = Planner(**kw).plan(scene)
     on = Planner(route_proposal=True, **kw).plan(scene)
     assert off.proposal_source == "drifting"
@@ -83,13 +84,7 @@ def test_route_prior_replaces_a_proposal_that_leaves_the_road():
 def test_route_proposal_set_reaches_idm_and_the_best_candidate_is_taken():
     scene = road_scene([])
 
-    def drifting(sc):
-        pred = constant_velocity_prediction(sc)
-        ego = pred.ego.copy()
-        ego[:, 1] -= np.linspace(0.0, 6.0, ego.shape[0])
-        return dataclasses.replace(pred, ego=ego, source="drifting")
-
-    kw = dict(refiner="none", proposal=drifting, route_proposal=True)
+    kw = dict(refiner="none", proposal=_drifting, route_proposal=True)
     slow_left = Planner(route_speed_fractions=(0.5,), route_offsets_m=(1.0,), **kw).plan(scene)
     assert slow_left.proposal_source == "drifting+route"
     assert abs(slow_left.trajectory[-1, 1] - 1.0) < 0.3  # the offset reaches the centre line
