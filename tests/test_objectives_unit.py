@@ -307,3 +307,19 @@ def test_planning_context_grid_holds_a_motorway_proposal():
     exact = -road.map.drivable_area.exterior.distance(shapely.Point(*near_edge))
     assert exact < -0.3
     assert abs(float(ctx.esdf.lookup(near_edge)) - exact) < 0.05
+
+
+def test_route_keeping_is_the_squared_offset_beyond_the_margin():
+    """On the straight route y = 0: zero within 0.5 m, (offset - 0.5)^2 beyond, on every backend
+    (guidance loss, MCTS reward, CasADi cost), and opt-in (not in the paper's default set)."""
+    assert "route_keeping" not in ob.ObjectiveSet.default().names
+    objs = ob.ObjectiveSet.from_names(["route_keeping"])
+    base = PRED.ego.copy()
+    trajs = np.stack([base + [0, y, 0, 0] for y in (0.0, 0.4, 1.5, -2.5)])
+    cost = ob.breakdown(objs, CTX, trajs)["route_keeping"]
+    np.testing.assert_allclose(cost, [0.0, 0.0, 1.0, 4.0], atol=1e-6)
+    loss = ob.guidance_loss(objs, CTX)(torch.tensor(trajs, dtype=torch.float64)).detach().numpy()
+    np.testing.assert_allclose(loss, 10.0 * cost, rtol=1e-6, atol=1e-9)
+    reward = ob.mcts_reward(objs, CTX, compile=False)(trajs)
+    np.testing.assert_allclose(reward, -10.0 * cost, rtol=1e-6, atol=1e-9)
+    assert ob.casadi_breakdown(objs, CTX, trajs[2])["route_keeping"] == pytest.approx(1.0, rel=1e-4)

@@ -34,6 +34,8 @@ from diffusearch.objectives.collision import CollisionParams  # noqa: E402
 from diffusearch.objectives.drivable import DrivableParams  # noqa: E402
 from diffusearch.objectives.progress import ProgressParams  # noqa: E402
 from diffusearch.objectives.comfort import ComfortParams  # noqa: E402
+# opt-in terms (not in ObjectiveSet.default())
+from diffusearch.objectives.route import RouteKeepingParams  # noqa: E402
 
 __all__ = [
     "PAPER_OBJECTIVES", "Backend", "BackendMissingError", "ObjectiveHandle", "ObjectiveParams",
@@ -42,5 +44,5 @@ __all__ = [
     "CasadiContext", "SymContext", "casadi_context", "sym_inputs", "xp", "breakdown",
     "casadi_breakdown", "casadi_cost", "guidance_loss", "mcts_reward", "torch_threads",
     "CompilePolicy", "compile_policy", "reset_compile_state", "scored_trajectories",
-    "CollisionParams", "DrivableParams", "ProgressParams", "ComfortParams",
+    "CollisionParams", "DrivableParams", "ProgressParams", "ComfortParams", "RouteKeepingParams",
 ]

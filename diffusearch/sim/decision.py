@@ -42,7 +42,10 @@ HARD_PER_DATASET = 6
 BOOTSTRAP = 2000
 # compared beside every row vs pdm_closed (when both rows are in the run)
 PAIRS = (("diffusearch", "diffusion_mcts"), ("diffusion_mcts_route_set", "diffusion_mcts"),
-         ("diffusearch_route_set", "diffusearch"))
+         ("diffusearch_route_set", "diffusearch"), ("diffusion_mcts_cv_agents", "diffusion_mcts"),
+         ("diffusearch_cv_agents", "diffusearch"),
+         ("diffusion_mcts_route_keeping", "diffusion_mcts"),
+         ("diffusearch_route_keeping", "diffusearch"))
 _SHORT = {"no_ego_at_fault_collisions": "NC", "drivable_area_compliance": "DAC",
           "driving_direction_compliance": "DDC", "ego_is_making_progress": "MP",
           "ego_progress_along_expert_route": "EP", "time_to_collision_within_bound": "TTC",

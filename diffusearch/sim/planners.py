@@ -16,6 +16,8 @@ diffusearch            on         mcts
 diffusearch_no_<obj>   on         mcts, objective <obj> removed from guidance and MCTS
 diffusearch_paper      on         mcts, the paper's literal settings (below)
 <row>_route_set        as <row>   mcts, PDM-Closed's 15 route priors instead of one (below)
+<row>_cv_agents        as <row>   mcts, agents ahead also kept at constant velocity (below)
+<row>_route_keeping    as <row>   mcts, + the route_keeping objective (below)
 ===================== ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
@@ -28,6 +30,13 @@ line at ``CLOSED_LOOP_ROUTE_SPEED_FRACTIONS`` of the limit times ``CLOSED_LOOP_R
 beside it; the search starts from the best of these and the diffusion proposal. Each row's
 options are one :class:`~diffusearch.planner.PlannerConfig` (the guidance cap included, as its
 ``guidance_config``).
+
+The ``_cv_agents`` rows add to the refiner's world a constant-velocity future of every agent
+not behind the ego (``PlannerConfig(cv_agents=True)``): the plan is scored against agents that
+do not yield as well as against the joint prediction, which assumes they react.
+The ``_route_keeping`` rows add the registered ``route_keeping`` objective (the ego centre
+within ``margin_m`` of the route's centre line, :mod:`diffusearch.objectives.route`) to the
+paper's four, in guidance and MCTS alike.
 
 A row whose pieces are missing raises :class:`PlannerUnavailable` (one line: what is missing).
 """
@@ -47,7 +56,9 @@ from diffusearch.planner import Planner, PlannerConfig
 BASELINES = ("expert", "idm", "pdm_closed", "cv_mcts")
 PEERS = ("reactive_planner",)
 DIFFUSEARCH_ROWS = ("diffusion_only", "diffusion_guidance", "diffusion_mcts", "diffusearch",
-                    "diffusearch_paper", "diffusion_mcts_route_set", "diffusearch_route_set")
+                    "diffusearch_paper", "diffusion_mcts_route_set", "diffusearch_route_set",
+                    "diffusion_mcts_cv_agents", "diffusearch_cv_agents",
+                    "diffusion_mcts_route_keeping", "diffusearch_route_keeping")
 _ABLATION_PREFIX = "diffusearch_no_"
 
 
@@ -99,10 +110,13 @@ _REGISTRY: dict[str, Callable[[], object]] = {"expert": _expert, "idm": _idm, "p
 
 
 def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
-                 paper: bool = False, route_set: bool = False):
+                 paper: bool = False, route_set: bool = False, cv_agents: bool = False,
+                 adding: tuple[str, ...] = ()):
     """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``;
-    ``route_set``: PDM-Closed's proposal set as route priors instead of the centre line."""
-    objectives = ObjectiveSet.default().without(*without)
+    ``route_set``: PDM-Closed's proposal set as route priors instead of the centre line;
+    ``cv_agents``: constant-velocity hypotheses of the agents ahead in the refiner's world;
+    ``adding``: registered objectives added to the paper's four (guidance and MCTS alike)."""
+    objectives = ObjectiveSet.default().without(*without).including(*adding)
     options = dict(guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
     if not paper:
         objectives = objectives.with_params(drivable={"margin_m": CLOSED_LOOP_DRIVABLE_MARGIN_M})
@@ -111,6 +125,7 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
             if route_set:
                 options.update(route_speed_fractions=CLOSED_LOOP_ROUTE_SPEED_FRACTIONS,
                                route_offsets_m=CLOSED_LOOP_ROUTE_OFFSETS_M)
+            options["cv_agents"] = cv_agents
     try:
         model = DiffusionModel.from_pretrained()
     except Exception as e:  # noqa: BLE001 - a missing model/weights file
@@ -153,6 +168,14 @@ def make_planner(name: str):
         return _diffusearch(False, "mcts", route_set=True)
     if name == "diffusearch_route_set":
         return _diffusearch(True, "mcts", route_set=True)
+    if name == "diffusion_mcts_cv_agents":
+        return _diffusearch(False, "mcts", cv_agents=True)
+    if name == "diffusearch_cv_agents":
+        return _diffusearch(True, "mcts", cv_agents=True)
+    if name == "diffusion_mcts_route_keeping":
+        return _diffusearch(False, "mcts", adding=("route_keeping",))
+    if name == "diffusearch_route_keeping":
+        return _diffusearch(True, "mcts", adding=("route_keeping",))
     if name.startswith(_ABLATION_PREFIX):
         return _diffusearch(True, "mcts", without=(name[len(_ABLATION_PREFIX):],))
     raise KeyError(f"unknown planner row {name!r}; known: {', '.join(names())}")
