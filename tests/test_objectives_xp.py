@@ -18,7 +18,7 @@ from diffusearch.objectives.xp import Sym
 
 
 def _load_example():
-    """examples/custom_objective.py (registers lane_margin; the contract suite loads it alike)."""
+    """examples/custom_objective.py (registers over_speed; the contract suite loads it alike)."""
     name = "diffusearch_example_custom_objective"
     if name not in sys.modules:
         path = pathlib.Path(__file__).resolve().parents[1] / "examples" / "custom_objective.py"
@@ -82,10 +82,12 @@ def _shifted(ctx, dx: float, dy: float):
 
 
 def test_casadi_form_is_in_the_ego_local_frame_like_torch():
-    """An xp term sees the same frame on both backends: translating the world changes neither."""
+    """An xp term sees the same frame on both backends: translating the world changes neither.
+
+    route_keeping (library) on the off-centre case, over_speed (the example) on the fast one."""
     _load_example()
-    objs = ob.ObjectiveSet.from_names(["progress", "comfort", "lane_margin"])
-    for kind in ("off_centre", "jerky", "slow"):
+    objs = ob.ObjectiveSet.from_names(["progress", "comfort", "route_keeping", "over_speed"])
+    for kind in ("off_centre", "jerky", "slow", "fast"):
         ctx, traj = testing.violations()[kind]
         far, traj_far = _shifted(ctx, 1500.0, -700.0), traj + [1500.0, -700.0, 0, 0]
         here = ob.casadi_breakdown(objs, ctx, traj)
@@ -94,6 +96,10 @@ def test_casadi_form_is_in_the_ego_local_frame_like_torch():
         for n in objs.names:
             assert there[n] == pytest.approx(here[n], rel=1e-9, abs=1e-12), (kind, n)
             assert there[n] == pytest.approx(float(torch_there[n][0]), rel=1e-3, abs=1e-6)
+        if kind == "off_centre":
+            assert here["route_keeping"] > 0 and here["over_speed"] == 0
+        if kind == "fast":
+            assert here["over_speed"] > 0 and here["route_keeping"] == 0
 
 
 def test_sym_context_has_the_torch_context_layout():

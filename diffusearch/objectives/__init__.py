@@ -10,9 +10,11 @@ Public API::
     opti.minimize(casadi_cost(objs, X, cctx))      # X: [T, 4] MX
     breakdown(objs, ctx, ego)                      # {name: [B]} unweighted
 
-New terms: decorate a torch cost ``fn(ego [B,T,4], tctx, params) -> [B]`` with
-``@objective(name, weight=..., params=...)`` and attach ``@fn.casadi``
-(see examples/custom_objective.py). Terms register when their module is imported.
+New terms: decorate ``fn(ego [B,T,4], ctx, params) -> [B]`` with
+``@objective(name, weight=..., params=..., xp=True)`` and write it once with the array
+namespace :mod:`~diffusearch.objectives.xp` (torch and compiled CasADi; see the ``over_speed``
+term in examples/custom_objective.py), or write a torch cost (``xp=False``) and attach
+``@fn.casadi``. Terms register when their module is imported.
 """
 
 from diffusearch.objectives import xp

@@ -4,16 +4,18 @@ A term written with the array namespace :mod:`diffusearch.objectives.xp` is ONE 
 serves every backend (torch guidance and MCTS reward, the CasADi cost)::
 
     @dataclass(frozen=True)
-    class MarginParams(ObjectiveParams):
-        margin_m: float = 0.5
+    class OverSpeedParams(ObjectiveParams):
+        tolerance: float = 0.05
 
-    @objective("lane_margin", weight=1.0, params=MarginParams, xp=True)
-    def lane_margin(ego, ctx, p):   # ego [B, T, 4], ctx fields: docs/OBJECTIVES.md -> [B] >= 0
-        ...                         # xp.* functions, arithmetic and indexing only
+    @objective("over_speed", weight=1.0, params=OverSpeedParams, xp=True)
+    def over_speed(ego, ctx, p):    # ego [B, T, 4], ctx fields: docs/OBJECTIVES.md -> [B] >= 0
+        v_max = (1.0 + p.tolerance) * ctx.speed_limit_mps   # xp.* functions, arithmetic and
+        return xp.mean(xp.square(xp.relu(ego[..., 3] - v_max)), -1)   # indexing only
 
-A torch-only term (``xp=False``, the default) may attach a hand-written CasADi form with
-``@lane_margin.casadi``; an xp term may replace its compiled CasADi form the same way (the
-exception: terms that need a smooth approximation inside the NLP, e.g. collision).
+(examples/custom_objective.py). A torch-only term (``xp=False``, the default) may attach a
+hand-written CasADi form with ``@over_speed.casadi``; an xp term may replace its compiled CasADi
+form the same way (the exception: terms that need a smooth approximation inside the NLP, e.g.
+collision).
 
 Weights and parameters travel in an :class:`ObjectiveSet`, the ONE object that guidance, MCTS
 reward and CasADi cost are compiled from (:mod:`diffusearch.objectives.compile`).

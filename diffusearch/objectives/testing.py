@@ -1,13 +1,13 @@
 """The objective contract checks, runnable on any registered term (a user's included)::
 
     from diffusearch.objectives import testing
-    testing.check("lane_margin")   # AssertionError naming the failing check, else the checks run
+    testing.check("over_speed")   # AssertionError naming the failing check, else the checks run
 
 World: a straight two-lane road along +x (lanes at y = 0 and y = 3.5 m, 3.5 m wide, limit
 15 m/s), the ego at the origin driving 10 m/s in lane 1; ``CTX_FREE`` has traffic far away,
 ``CTX_BUSY`` a stopped car 50 m ahead in the ego lane. ``IDEAL`` is lane-centred at 10 m/s;
-``VIOLATIONS`` holds one trajectory per kind of violation (colliding, off-centre, off-road,
-slow, jerky).
+:func:`violations` holds one trajectory per kind of violation (colliding, off-centre, off-road,
+slow, jerky, fast).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ CHECKS: tuple[str, ...] = ("zero_on_ideal", "positive_on_violation", "finite_non
 
 # the violation the contract uses for each built-in term (others: the first one that violates)
 BUILTIN_VIOLATION = {"collision": "colliding", "drivable": "off_road", "progress": "slow",
-                     "comfort": "jerky"}
+                     "comfort": "jerky", "route_keeping": "off_centre"}
 
 
 # ----------------------------------------------------------------------------- tiny world
@@ -107,7 +107,8 @@ def violations() -> dict:
     jerky[:, 0] += 0.3 * np.sin(2 * np.pi * k / 0.8)  # jerk amplitude 0.3 (2 pi / 0.8)^3 ~ 145
     return {"colliding": (busy, line(0.0, 0.0, 10.0, T, start=1)),  # into the stopped car
             "off_centre": (free, off_centre), "off_road": (free, off_road),
-            "slow": (free, line(0.0, 0.0, 2.0, T, start=1)), "jerky": (free, jerky)}
+            "slow": (free, line(0.0, 0.0, 2.0, T, start=1)), "jerky": (free, jerky),
+            "fast": (free, line(0.0, 0.0, 18.0, T, start=1))}  # 1.2 x the 15 m/s limit
 
 
 # ----------------------------------------------------------------------------- helpers

@@ -44,9 +44,9 @@ def test_contract(name, check):
 
 
 def test_single_definition_terms_have_a_compiled_casadi_form():
-    """progress, comfort and the example's lane_margin are one xp function each; collision and
-    drivable keep hand-written smooth CasADi forms (the exception)."""
-    for name in ("progress", "comfort", "lane_margin"):
+    """progress, comfort, route_keeping and the example's over_speed are one xp function each;
+    collision and drivable keep hand-written smooth CasADi forms (the exception)."""
+    for name in ("progress", "comfort", "route_keeping", "over_speed"):
         spec = ob.get(name)
         assert spec.xp and spec.casadi_compiled, name
     for name in ("collision", "drivable"):
