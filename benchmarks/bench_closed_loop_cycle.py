@@ -85,7 +85,7 @@ def run(planners: list[str], n_syn: int, n_real: int, duration: float, agents: s
     outer, row inner) so that the machine's state is shared fairly by all rows."""
     import torch
 
-    from diffusearch.sim.planners import make_planner
+    from diffusearch.rows import make_planner
     from diffusearch.sim.simulator import simulate
 
     if torch_threads > 0:  # 0: torch's default (what a plain caller of simulate gets)
@@ -194,7 +194,7 @@ def isolated_rows(planners: list[str], n_syn: int, n_real: int, repeats: int = 1
     """Median ``plan`` time of the same scene repeated (no closed loop; after one warm-up)."""
     import torch
 
-    from diffusearch.sim.planners import make_planner
+    from diffusearch.rows import make_planner
 
     torch.set_num_threads(1)
     rows = []

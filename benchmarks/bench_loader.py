@@ -22,7 +22,7 @@ from diffusearch.provenance import machine_line
 
 def _write_section(path: Path, body: str) -> None:
     """Replace the bench_loader section of ``path`` (docs/DATA.md), or append it."""
-    from diffusearch.data.stats import BENCH_END, BENCH_START
+    from diffusearch.experiments.data_stats import BENCH_END, BENCH_START
 
     block = f"{BENCH_START}\n{body}\n{BENCH_END}"
     old = path.read_text() if path.exists() else ""

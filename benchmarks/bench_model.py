@@ -18,7 +18,7 @@ import torch
 
 from diffusearch.model import DiffusionModel
 from diffusearch.model import data as md
-from diffusearch.model.train import diffusion_loss
+from diffusearch.model.loss import diffusion_loss
 from diffusearch.provenance import code_version, write_section
 from diffusearch.scene import features as ft
 

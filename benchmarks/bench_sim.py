@@ -33,9 +33,9 @@ def main() -> int:
     ap.add_argument("--md", default=None, help="write a markdown fragment here")
     args = ap.parse_args()
 
-    from diffusearch.sim.benchmark import Job, RunConfig, run_jobs
-    from diffusearch.sim.scenes import benchmark_scenes, hard_reason
-    from diffusearch.sim.store import ResultStore
+    from diffusearch.experiments.benchmark import Job, RunConfig, run_jobs
+    from diffusearch.experiments.scenes import benchmark_scenes, hard_reason
+    from diffusearch.experiments.store import ResultStore
 
     scenes, _ = benchmark_scenes(args.split, max_per_dataset=args.scenes, duration_s=args.duration)
     hard = [hard_reason(s, args.duration) for s in scenes]

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from diffusearch.provenance import code_version, machine_line, write_section
-from diffusearch.sim.benchmark import run_on_scenes
-from diffusearch.sim.decision import decision_scenes
+from diffusearch.experiments.benchmark import run_on_scenes
+from diffusearch.experiments.decision import decision_scenes
 
 
 def measure(planners: str, agents: str, n_scenes: int, duration_s: float,

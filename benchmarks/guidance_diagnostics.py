@@ -30,7 +30,7 @@ from diffusearch.model.guidance import guide_x0, local_to_map_states
 from diffusearch.proposals import complete_prediction
 from diffusearch.provenance import machine_line, write_section
 from diffusearch.scene import features as ft
-from diffusearch.sim.decision import decision_scenes
+from diffusearch.experiments.decision import decision_scenes
 
 CONFIGS = {"shipped (peak step)": {}, "peak + cap 2 m/s^2 (closed-loop rows)": {"accel_cap_mps2": 2.0},
            "polyak step": {"step_rule": "polyak"}}

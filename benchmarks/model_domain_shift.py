@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from diffusearch.model import DiffusionModel
 from diffusearch.model import data as md
-from diffusearch.model.evaluate import constant_velocity
+from diffusearch.experiments.openloop import constant_velocity
 from diffusearch.provenance import machine_line, write_section
 from diffusearch.scene import features as ft
 

@@ -47,8 +47,8 @@ def worker(planners: list[str], n_scenes: int, duration_s: float, out: Path) -> 
     """Simulate every row on the first scenes (planned once first) and write the step counts."""
     import torch
 
-    from diffusearch.sim.decision import decision_scenes
-    from diffusearch.sim.planners import make_planner
+    from diffusearch.experiments.decision import decision_scenes
+    from diffusearch.rows import make_planner
     from diffusearch.sim.simulator import simulate
 
     torch.set_num_threads(1)

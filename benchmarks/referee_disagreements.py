@@ -1,7 +1,7 @@
 """Diagnose each referee disagreement of a benchmark run (needs ``--save-rollouts``).
 
 For every (rollout, question) where our metrics and commonroad-drivability-checker differ
-(:func:`diffusearch.sim.agreement.disagreements`) it prints the facts that usually explain it and
+(:func:`diffusearch.experiments.agreement.disagreements`) it prints the facts that usually explain it and
 renders a PNG at the disputed step:
 
 - collision: per agent, the smallest exact signed distance to the ego (SAT, our geometry) over the
@@ -49,8 +49,8 @@ def main() -> int:
     args = ap.parse_args()
 
     from diffusearch.sim import load_rollout
-    from diffusearch.sim.agreement import disagreements
-    from diffusearch.sim.store import ResultStore
+    from diffusearch.experiments.agreement import disagreements
+    from diffusearch.experiments.store import ResultStore
 
     root = Path(args.out)
     rows = ResultStore(root / "results.jsonl").latest()
@@ -74,7 +74,7 @@ def main() -> int:
                   f"{o['max_dac_violation_m']:.3f} m, first violation step {o['first_dac_violation_step']}")
             frame = d["referee_step"] if d["referee"] else o["first_dac_violation_step"]
         if args.png and frame is not None and frame >= 0:
-            from diffusearch.sim.render import draw_frame
+            from diffusearch.experiments.render import draw_frame
 
             Path(args.png).mkdir(parents=True, exist_ok=True)
             png = Path(args.png) / f"{i:02d}.png"

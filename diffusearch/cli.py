@@ -13,12 +13,15 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     # name: (module, one-line help)
     "render-synthetic": ("diffusearch.synthetic.render", "render synthetic scenarios to PNG"),
-    "data-stats": ("diffusearch.data.stats", "summarise the CommonRoad recordings (docs/DATA.md)"),
-    "train": ("diffusearch.model.train", "train the joint diffusion model on the CPU"),
-    "eval-openloop": ("diffusearch.model.evaluate", "open-loop ADE/FDE and safety of the model"),
-    "benchmark": ("diffusearch.sim.benchmark", "closed-loop nuPlan-style benchmark"),
-    "decide": ("diffusearch.sim.decision", "the decision benchmark: 6 rows, CIs, failure taxonomy"),
-    "render": ("diffusearch.sim.render", "PNG and animation of a closed-loop run"),
+    "data-stats": ("diffusearch.experiments.data_stats",
+                   "summarise the CommonRoad recordings (docs/DATA.md)"),
+    "train": ("diffusearch.experiments.train", "train the joint diffusion model on the CPU"),
+    "eval-openloop": ("diffusearch.experiments.openloop",
+                      "open-loop ADE/FDE and safety of the model"),
+    "benchmark": ("diffusearch.experiments.benchmark", "closed-loop nuPlan-style benchmark"),
+    "decide": ("diffusearch.experiments.decision",
+               "the decision benchmark: 6 rows, CIs, failure taxonomy"),
+    "render": ("diffusearch.experiments.render", "PNG and animation of a closed-loop run"),
     "solve": ("diffusearch.commonroad_io.solver", "plan a CommonRoad file, write + check solution"),
 }
 

@@ -6,10 +6,10 @@ import json
 import pytest
 from test_sim_world import busy_scene, road_scene
 
-from diffusearch.sim import planners as reg
-from diffusearch.sim.benchmark import Job, RunConfig, add_arguments, run, run_jobs
-from diffusearch.sim.store import ResultStore
-from diffusearch.sim.tables import report
+from diffusearch import rows as reg
+from diffusearch.experiments.benchmark import Job, RunConfig, add_arguments, run, run_jobs
+from diffusearch.experiments.store import ResultStore
+from diffusearch.experiments.tables import report
 
 CFG = RunConfig(duration_s=2.0, min_duration_s=2.0)
 
@@ -115,7 +115,7 @@ def test_cli_synthetic_resume(tmp_path):
 
 
 def test_hard_split_is_reproducible():
-    from diffusearch.sim.scenes import hard_reason, select
+    from diffusearch.experiments.scenes import hard_reason, select
 
     scenes = [busy_scene("cut_in-3"), busy_scene("free_road-1")]
     assert hard_reason(scenes[0]) == "cut_in" and hard_reason(scenes[1]) is None

@@ -9,10 +9,10 @@ import pytest
 from test_sim_world import const_speed, road_scene
 
 from diffusearch.peers import PEERS_EXTRA_HINT
-from diffusearch.sim import agreement
-from diffusearch.sim import planners as reg
-from diffusearch.sim.benchmark import Job, RunConfig, add_arguments, run, run_jobs
-from diffusearch.sim.store import ResultStore
+from diffusearch.experiments import agreement
+from diffusearch import rows as reg
+from diffusearch.experiments.benchmark import Job, RunConfig, add_arguments, run, run_jobs
+from diffusearch.experiments.store import ResultStore
 
 pytest.importorskip("commonroad_dc", reason="the referee needs the peers extra")
 

@@ -19,9 +19,9 @@ from pathlib import Path
 import pytest
 from test_sim_world import busy_scene, road_scene
 
-from diffusearch.sim import decision
-from diffusearch.sim import planners as reg
-from diffusearch.sim.benchmark import (
+from diffusearch.experiments import decision
+from diffusearch import rows as reg
+from diffusearch.experiments.benchmark import (
     Job,
     RunConfig,
     add_arguments,
@@ -30,7 +30,7 @@ from diffusearch.sim.benchmark import (
     run_jobs,
     run_on_scenes,
 )
-from diffusearch.sim.store import ResultStore
+from diffusearch.experiments.store import ResultStore
 
 CFG = RunConfig(duration_s=2.0, min_duration_s=2.0)
 TESTS = Path(__file__).resolve().parent
@@ -110,7 +110,7 @@ def _parser(module=None) -> argparse.ArgumentParser:
 def test_second_run_on_one_out_folder_stops_naming_the_holder_and_a_dead_holder_blocks_nothing(
         tmp_path):
     out = tmp_path / "bench"
-    code = ("import sys, time\nfrom diffusearch.sim.benchmark import out_lock\n"
+    code = ("import sys, time\nfrom diffusearch.experiments.benchmark import out_lock\n"
             "with out_lock(sys.argv[1]):\n    print('locked', flush=True)\n    time.sleep(120)\n")
     holder = subprocess.Popen([sys.executable, "-c", code, str(out)], stdout=subprocess.PIPE,
                               text=True)
@@ -255,8 +255,8 @@ def test_pool_workers_die_with_the_benchmark_process(tmp_path):
     pid_file = tmp_path / "worker.pid"
     code = (f"import sys\nsys.path.insert(0, {str(TESTS)!r})\n"
             "import test_benchmark_robustness as t\n"
-            "from diffusearch.sim.benchmark import Job, run_jobs\n"
-            "from diffusearch.sim.store import ResultStore\n"
+            "from diffusearch.experiments.benchmark import Job, run_jobs\n"
+            "from diffusearch.experiments.store import ResultStore\n"
             "run_jobs([Job('test_hangs', 'log', 0, 'slow_c')], [t.road_scene([], name='slow_c')],"
             f" ResultStore({str(tmp_path / 'r.jsonl')!r}), t.CFG, workers=1, progress=False)\n")
     with open(tmp_path / "main.err", "w") as err:

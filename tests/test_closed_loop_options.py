@@ -13,7 +13,7 @@ from diffusearch.model import GuidanceConfig
 from diffusearch.model.guidance import guide_x0
 from diffusearch.planner import Planner
 from diffusearch.proposals import constant_velocity_prediction, with_constant_velocity_agents
-from diffusearch.sim import planners as rows
+from diffusearch import rows as rows
 from diffusearch.types import DT_S, Budget
 
 

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from diffusearch.metrics.nuplan import MULTIPLIERS, WEIGHTS, scenario_score
-from diffusearch.sim import decision
+from diffusearch.experiments import decision
 
 
 def _row(planner, scenario, score, mode="log", dataset="highD", hard=None, **metrics):

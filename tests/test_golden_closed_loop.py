@@ -2,11 +2,11 @@
 scores them, against stored values in ``tests/golden/closed_loop.json``.
 
 Each case simulates one synthetic scene (:func:`diffusearch.synthetic.make_scenario`, fixed seed)
-with one planner row (:func:`diffusearch.sim.planners.make_planner`: "idm", "pdm_closed",
+with one planner row (:func:`diffusearch.rows.make_planner`: "idm", "pdm_closed",
 "cv_mcts"; no trained model needed) in closed loop
 (:func:`diffusearch.sim.simulator.simulate`, log-replay agents, and reactive IDM agents on one
 scene), scores it with :func:`diffusearch.metrics.evaluate` (``.scores``, as
-``diffusearch.sim.benchmark._run_job`` does) and compares every nuPlan metric and the scenario
+``diffusearch.experiments.benchmark._run_job`` does) and compares every nuPlan metric and the scenario
 score (abs 1e-6) and the final ego state x, y, heading, speed (abs 1e-4) to the goldens. Any
 change of closed-loop behaviour (planner, tracker, simulator, agents, metrics) fails here.
 
@@ -33,7 +33,7 @@ import numpy as np
 import pytest
 
 from diffusearch.metrics import evaluate
-from diffusearch.sim.planners import make_planner
+from diffusearch.rows import make_planner
 from diffusearch.sim.simulator import simulate
 from diffusearch.synthetic import make_scenario
 

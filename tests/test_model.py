@@ -11,7 +11,7 @@ from diffusearch.model import data as md
 from diffusearch.model.denoiser import timestep_embedding, trim_padding
 from diffusearch.model.sampler import sample
 from diffusearch.model.scheduler import step
-from diffusearch.model.train import diffusion_loss
+from diffusearch.model.loss import diffusion_loss
 from diffusearch.scene import features as ft
 
 torch.set_num_threads(1)
@@ -236,7 +236,7 @@ def test_truncate_lanes_cuts_windows_ahead_only():
 
 
 def test_ship_writes_the_lineage_and_notes_into_the_card(tmp_path):
-    from diffusearch.model.train import lineage, ship
+    from diffusearch.experiments.train import lineage, ship
 
     torch.manual_seed(0)
     root = DiffusionModel(JointModel(SMALL), info={"steps": 11, "train_scenes": 5, "lr": 1e-3,
@@ -268,7 +268,7 @@ def test_train_cli_runs_validates_and_continues_from_a_checkpoint(tmp_path):
     import shutil
 
     from diffusearch.cli import main
-    from diffusearch.model.train import lineage
+    from diffusearch.experiments.train import lineage
 
     common = ["--max-real", "0", "--max-val", "0", "--synthetic", "6", "--threads", "1",
               "--d-model", "32", "--dit-layers", "1", "--encoder-layers", "1",

@@ -4,7 +4,7 @@ import dataclasses
 
 import numpy as np
 
-from diffusearch.model.evaluate import lane_following
+from diffusearch.experiments.openloop import lane_following
 from diffusearch.synthetic.maps import LANE_WIDTH_M, straight_road
 from diffusearch.types import Scene, Tracks
 
@@ -54,7 +54,7 @@ def test_evaluate_scenes_baselines_are_exact_on_constant_velocity_traffic():
     from test_model_scenes import toy_scene
 
     from diffusearch.model import DiffusionModel, JointModel, ModelConfig
-    from diffusearch.model.evaluate import evaluate_scenes, markdown
+    from diffusearch.experiments.openloop import evaluate_scenes, markdown
 
     torch.manual_seed(0)
     model = DiffusionModel(JointModel(ModelConfig(d_model=32, heads=2, encoder_layers=1,

@@ -4,8 +4,8 @@ local process pool's (and the in-process run's)."""
 import pytest
 from test_sim_world import busy_scene, road_scene
 
-from diffusearch.sim.benchmark import Job, RunConfig, run_jobs
-from diffusearch.sim.store import ResultStore
+from diffusearch.experiments.benchmark import Job, RunConfig, run_jobs
+from diffusearch.experiments.store import ResultStore
 
 ray = pytest.importorskip("ray")
 

@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 
 from _crxml import scenario_xml, straight_car, write
 from diffusearch.data import ScenarioFormatError, load_file, load_recordings, load_scenes
-from diffusearch.sim.store import ResultStore
+from diffusearch.experiments.store import ResultStore
 from diffusearch.types import (EGO_SPEED_MAX_MPS, EGO_SPEED_MIN_MPS, Budget, Scene,
                                check_scene_type, ego_speed_tolerance)
 from test_sim_world import const_speed, road_scene, tracks

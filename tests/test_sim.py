@@ -149,7 +149,7 @@ def test_diffusearch_planner_runs_in_closed_loop():
 def test_real_scene_expert_replay_and_idm_agents(data_dir):
     """On a recorded val scene: the expert under log agents tracks its log, the ego does not
     depend on the agent mode, and IDM agents start where they were recorded."""
-    from diffusearch.sim.scenes import benchmark_scenes
+    from diffusearch.experiments.scenes import benchmark_scenes
 
     scenes, _ = benchmark_scenes("val", datasets=["exiD"], data_dir=data_dir, max_per_dataset=1)
     assert scenes, "no exiD val scene"

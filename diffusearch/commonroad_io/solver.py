@@ -47,7 +47,7 @@ from diffusearch.commonroad_io.problem import (
 from diffusearch.commonroad_io.reader import ScenarioInput, SolveInputError, read_scenario
 from diffusearch.commonroad_io.render import render_drive
 from diffusearch.metrics import BREAKDOWN, evaluate
-from diffusearch.sim.planners import PlannerUnavailable, make_planner
+from diffusearch.rows import PlannerUnavailable, make_planner
 from diffusearch.types import DT_S, HISTORY_STEPS, Tracks, VehicleParams
 
 DEFAULT_PLANNER = "pdm_closed"
@@ -160,7 +160,7 @@ def solve(path: str | Path, planner: str = DEFAULT_PLANNER, out: str | Path | No
 
     Args:
         path: CommonRoad scenario (2020a or 2018b, ``.xml`` or ``.xml.gz``).
-        planner: a planner row of :func:`diffusearch.sim.planners.make_planner`.
+        planner: a planner row of :func:`diffusearch.rows.make_planner`.
         out: output folder (default ``out/solve/<benchmark id>``).
         vehicle_model: "KS" or "PM" (what the solution states and the checker tests).
         vehicle_type: CommonRoad vehicle type ("BMW_320i", "FORD_ESCORT", "VW_VANAGON").

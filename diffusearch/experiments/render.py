@@ -18,7 +18,7 @@ import numpy as np
 
 from diffusearch.data import load_scenes
 from diffusearch.sim import load_rollout, save_rollout, simulate
-from diffusearch.sim.planners import make_planner
+from diffusearch.rows import make_planner
 from diffusearch.sim.simulator import rollout_scene
 from diffusearch.synthetic import SCENARIO_KINDS, make_scenario, suite
 from diffusearch.types import Rollout

@@ -1,6 +1,6 @@
 """Referee agreement: our collision / drivable-area metrics vs commonroad-drivability-checker.
 
-Rows come from the benchmark store (:mod:`diffusearch.sim.benchmark`); each simulated row holds
+Rows come from the benchmark store (:mod:`diffusearch.experiments.benchmark`); each simulated row holds
 ``ours`` (from :func:`diffusearch.metrics.evaluate` details) and ``referee`` (from
 :func:`diffusearch.peers.referee.referee_rollout`). Three binary questions per rollout:
 
@@ -15,7 +15,7 @@ off road             drivable_area_compliance == 0            first_offroad_step
 
 from __future__ import annotations
 
-from diffusearch.sim.tables import markdown, to_csv
+from diffusearch.experiments.tables import markdown, to_csv
 
 QUESTIONS = (  # (label, ours(row) -> bool, referee(row) -> bool)
     ("collision (any)", lambda r: r["ours"]["first_collision_step"] is not None,

@@ -1,4 +1,4 @@
-"""Summarise the CommonRoad recordings into docs/DATA.md (``python -m diffusearch.data.stats``).
+"""Summarise the CommonRoad recordings into docs/DATA.md (``python -m diffusearch.experiments.data_stats``).
 
 Also the CLI command ``diffusearch data-stats``. Every number in the generated file comes from
 this script (recordings, vehicle-hours, usable scenes, agent mix, repairs, seams, splits and the
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diffusearch.data._datamd import NOTES as static
+from diffusearch.experiments._datamd import NOTES as static
 from diffusearch.data.loader import load_recordings
 from diffusearch.data.roundtrip import roundtrip_errors, summarize
 from diffusearch.data.scenes import load_scenes, scene_specs
@@ -163,7 +163,7 @@ def run(args) -> int:
     rt = roundtrip_by_dataset(args.data, args.roundtrip_scenes, not args.no_cache)
     out = Path(args.out)
     old = out.read_text() if out.exists() else ""
-    text = render(stats, rt, load, "python -m diffusearch.data.stats")
+    text = render(stats, rt, load, "python -m diffusearch.experiments.data_stats")
 
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text + "\n" + static + "\n## Loader timing\n\n" + _keep_bench(old) + "\n")
@@ -172,7 +172,7 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m diffusearch.data.stats", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m diffusearch.experiments.data_stats", description=__doc__.splitlines()[0])
     add_arguments(p)
     return run(p.parse_args(argv))
 

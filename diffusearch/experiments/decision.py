@@ -29,11 +29,11 @@ import numpy as np
 
 from diffusearch.metrics.nuplan import MULTIPLIERS, WEIGHTS
 from diffusearch.provenance import code_version, machine_line, write_section
-from diffusearch.sim import benchmark
-from diffusearch.sim.render import render
+from diffusearch.experiments import benchmark
+from diffusearch.experiments.render import render
 from diffusearch.sim.rollout_io import load_rollout
-from diffusearch.sim.scenes import DATASETS, benchmark_scenes
-from diffusearch.sim.tables import MODE_LABEL, markdown
+from diffusearch.experiments.scenes import DATASETS, benchmark_scenes
+from diffusearch.experiments.tables import MODE_LABEL, markdown
 
 DECISION_ROWS = ("idm", "pdm_closed", "diffusion_only", "diffusion_guidance", "diffusion_mcts",
                  "diffusearch")

@@ -4,7 +4,7 @@ Runs on a local process pool (default; torch 1 thread per worker), in-process
 (``--workers 0``) or on Ray (``--workers ray``: ``ray.init(address=--ray-address)`` joins an
 existing cluster, otherwise a local one is started), so the same command scales past one
 machine. Every finished simulation is appended to ``<out>/results.jsonl``
-(:class:`~diffusearch.sim.store.ResultStore`); ``--resume`` skips what is there, and a
+(:class:`~diffusearch.experiments.store.ResultStore`); ``--resume`` skips what is there, and a
 simulation that raises is recorded with its error while the run goes on. At the end the
 tables (CLS-NR / CLS-R per dataset, hard split, metric breakdown) are written to
 ``<out>/tables.md``, ``cls.csv`` and ``breakdown.csv``.
@@ -19,7 +19,7 @@ die with the benchmark's process (``PR_SET_PDEATHSIG`` on Linux, else a parent w
 With ``--referee`` (default) every rollout is also checked by commonroad-drivability-checker
 (:func:`diffusearch.peers.referee.referee_rollout`): the row gets ``referee`` (first collision /
 off-road step, build and check times) beside ``ours`` (the same facts from our metrics), and
-``referee.md`` / ``referee.csv`` hold the agreement table (:mod:`diffusearch.sim.agreement`).
+``referee.md`` / ``referee.csv`` hold the agreement table (:mod:`diffusearch.experiments.agreement`).
 Without the ``peers`` extra the referee is skipped with a one-line note.
 
 Example::
@@ -56,14 +56,14 @@ from diffusearch.metrics import evaluate, scenario_score
 from diffusearch.peers import missing_extra
 from diffusearch.peers.referee import referee_rollout
 from diffusearch.provenance import code_version
-from diffusearch.sim import agreement, tables
-from diffusearch.sim import planners as reg
+from diffusearch.experiments import agreement, tables
+from diffusearch import rows as reg
 from diffusearch.sim.agents import AGENT_MODES
-from diffusearch.sim.planners import make_planner
+from diffusearch.rows import make_planner
 from diffusearch.sim.rollout_io import save_rollout
-from diffusearch.sim.scenes import DATASETS, benchmark_scenes, hard_reason
+from diffusearch.experiments.scenes import DATASETS, benchmark_scenes, hard_reason
 from diffusearch.sim.simulator import _blas_one_thread, simulate
-from diffusearch.sim.store import ResultStore, job_key
+from diffusearch.experiments.store import ResultStore, job_key
 from diffusearch.types import Scene
 
 
@@ -677,7 +677,7 @@ def _check(value, parse, flag: str):
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--planners", type=_planner_list, default="expert,idm,pdm_closed",
-                   help="comma-separated rows (diffusearch.sim.planners.names())")
+                   help="comma-separated rows (diffusearch.rows.names())")
     p.add_argument("--agents", type=_agent_list, default="log,idm",
                    help="log (CLS-NR) and/or idm (CLS-R)")
     p.add_argument("--split", default="val", help="val | train | val-hard | synthetic")
