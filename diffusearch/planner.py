@@ -42,7 +42,8 @@ from diffusearch.proposals import (complete_prediction, constant_velocity_predic
 from diffusearch.refiners.base import Refiner, RefinerConfig, emergency_brake
 from diffusearch.refiners.none import NoneRefiner
 from diffusearch.refiners.registry import get_refiner, refiner_class
-from diffusearch.types import HORIZON_STEPS, Budget, Plan, Prediction, Scene, check_scene_type
+from diffusearch.types import (HORIZON_STEPS, Budget, Plan, PlanningContext, Prediction, Scene,
+                               check_scene_type)
 
 ProposalFn = Callable[[Scene], Prediction]
 _SCRIPTED = {"constant_velocity": constant_velocity_prediction, "expert": expert_prediction}
@@ -219,12 +220,21 @@ class Planner:
     def _plan(self, scene: Scene) -> Plan:
         clock, cfg = _Clock(), self.config
         self.check_scene(scene)
-        # 1. Proposal: guided joint diffusion (or a scripted one); unpredicted agents by CV
-        prediction = complete_prediction(scene, self.propose(scene, self._proposal_deadline(clock)))
+        # 1. Proposal: guided joint diffusion (or a scripted one); unpredicted agents by CV.
+        #    The cycle's one context is built here when guidance needs it: route, speed limit
+        #    and an ESDF around a constant-velocity stand-in (guidance puts in the model's
+        #    own agent estimates)
+        base = (obj.planning_context(scene, constant_velocity_prediction(scene))
+                if self.proposal == "model" and cfg.guidance else None)
+        prediction = complete_prediction(
+            scene, self.propose(scene, self._proposal_deadline(clock), context=base))
         clock.lap("proposal")
-        # 2. Context: agent boxes, ESDF, route and speed limit shared by all objectives
+        # 2. Context: the prediction's agent boxes and an ESDF around its ego plan, shared by
+        #    all objectives of the refiner
         world = with_constant_velocity_agents(scene, prediction) if cfg.cv_agents else prediction
-        ctx = obj.planning_context(scene, world, esdf_resolution_m=cfg.esdf_resolution_m)
+        ctx = (obj.with_prediction(base, world, esdf_resolution_m=cfg.esdf_resolution_m)
+               if base is not None
+               else obj.planning_context(scene, world, esdf_resolution_m=cfg.esdf_resolution_m))
         if cfg.route_proposal:
             prediction = self._best_prior(scene, prediction, ctx)
         clock.lap("context")
@@ -309,11 +319,13 @@ class Planner:
                 raise ValueError(f"Scene({scene.name}): ego outside the map: {d:.1f} m from the "
                                  f"drivable area (max_offroad_m={self.config.max_offroad_m})")
 
-    def propose(self, scene: Scene, deadline: float | None = None) -> Prediction:
+    def propose(self, scene: Scene, deadline: float | None = None,
+                context: PlanningContext | None = None) -> Prediction:
         """Stage 1: the joint prediction from the configured proposal source (validated).
 
         ``deadline`` (``time.perf_counter()`` time) stops the model's solver early; scripted
-        and callable sources ignore it."""
+        and callable sources ignore it. ``context``: the guidance context (None: the model
+        builds one from a constant-velocity stand-in)."""
         if callable(self.proposal):
             pred = self.proposal(scene)
         elif self.proposal == "model":
@@ -323,7 +335,8 @@ class Planner:
             pred = self.model.propose(scene, objectives=self.guidance_objectives,
                                       guidance=cfg.guidance, seed=cfg.seed,
                                       steps=cfg.sampling_steps,
-                                      guidance_config=cfg.guidance_config, deadline=deadline)
+                                      guidance_config=cfg.guidance_config, deadline=deadline,
+                                      context=context)
         else:
             pred = _SCRIPTED[self.proposal](scene, HORIZON_STEPS)
         ego = np.asarray(pred.ego)

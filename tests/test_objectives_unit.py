@@ -3,6 +3,7 @@ approximations' error bounds, planning_context and ObjectiveSet."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -323,3 +324,23 @@ def test_route_keeping_is_the_squared_offset_beyond_the_margin():
     reward = ob.mcts_reward(objs, CTX, compile=False)(trajs)
     np.testing.assert_allclose(reward, -10.0 * cost, rtol=1e-6, atol=1e-9)
     assert ob.casadi_breakdown(objs, CTX, trajs[2])["route_keeping"] == pytest.approx(1.0, rel=1e-4)
+
+
+def test_with_prediction_equals_a_context_built_from_it():
+    """Giving the cycle's context a new prediction is the same as building one from it."""
+    from diffusearch.proposals import constant_velocity_prediction
+    moved = dataclasses.replace(PRED, ego=PRED.ego + [30.0, 0.0, 0.0, 0.0],
+                                agents=PRED.agents[:2], agent_ids=PRED.agent_ids[:2],
+                                agent_size=PRED.agent_size[:2], agent_type=PRED.agent_type[:2],
+                                agent_valid=PRED.agent_valid[:2])
+    base = ob.planning_context(SCENE, constant_velocity_prediction(SCENE))
+    for res in (None, 1.0):
+        got = ob.with_prediction(base, moved, esdf_resolution_m=res)
+        want = ob.planning_context(SCENE, moved, esdf_resolution_m=res)
+        for f in ("ego_state0", "agent_boxes", "agent_valid", "route_centerline"):
+            np.testing.assert_array_equal(getattr(got, f), getattr(want, f))
+        assert got.speed_limit_mps == want.speed_limit_mps
+        np.testing.assert_array_equal(got.esdf.values, want.esdf.values)
+        np.testing.assert_array_equal(got.esdf.origin_xy, want.esdf.origin_xy)
+    with pytest.raises(ValueError, match="no scene"):
+        ob.with_prediction(dataclasses.replace(base, scene=None), moved)

@@ -194,6 +194,23 @@ def test_model_proposal(free_road):
     assert plan.timings_s["proposal"] > 0
 
 
+def test_one_planning_context_per_guided_cycle(free_road, monkeypatch):
+    """The guided model proposal and the refiner share the cycle's one context: built once
+    (before the proposal, for guidance), then given the prediction (``with_prediction``)."""
+    from diffusearch.objectives import context as context_module
+
+    built, given = [], []  # planner and model reach both through the objectives package
+    real_build, real_give = context_module.planning_context, context_module.with_prediction
+    monkeypatch.setattr(objectives, "planning_context",
+                        lambda *a, **k: built.append(1) or real_build(*a, **k))
+    monkeypatch.setattr(objectives, "with_prediction",
+                        lambda *a, **k: given.append(1) or real_give(*a, **k))
+    planner = Planner.from_pretrained(esdf_resolution_m=1.0, budget=Budget(simulations=8))
+    plan = planner.plan(free_road)
+    assert built == [1] and given == [1]
+    assert np.isfinite(plan.trajectory).all()
+
+
 def test_plan_runs_on_one_torch_thread_and_restores_the_callers(free_road):
     """Two intra-op threads stalled the cycle to seconds on the 2-core machine (docs/MCTS.md)."""
     import torch

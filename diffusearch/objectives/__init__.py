@@ -23,7 +23,7 @@ from diffusearch.objectives.registry import (PAPER_OBJECTIVES, Backend, BackendM
                                              ObjectiveSpec, get, names, objective, register,
                                              unregister)
 from diffusearch.objectives.context import (DEFAULT_SPEED_LIMIT_MPS, TorchContext,
-                                            planning_context, torch_context)
+                                            planning_context, torch_context, with_prediction)
 from diffusearch.objectives.casadi_context import (CasadiContext, SymContext, casadi_context,
                                                    sym_inputs)
 from diffusearch.objectives.compile import (CompilePolicy, breakdown, casadi_breakdown,
@@ -43,6 +43,7 @@ __all__ = [
     "PAPER_OBJECTIVES", "Backend", "BackendMissingError", "ObjectiveHandle", "ObjectiveParams",
     "ObjectiveSet", "ObjectiveSpec", "get", "names", "objective", "register", "unregister",
     "DEFAULT_SPEED_LIMIT_MPS", "TorchContext", "planning_context", "torch_context",
+    "with_prediction",
     "CasadiContext", "SymContext", "casadi_context", "sym_inputs", "xp", "breakdown",
     "casadi_breakdown", "casadi_cost", "guidance_loss", "mcts_reward", "torch_threads",
     "CompilePolicy", "compile_policy", "reset_compile_state", "scored_trajectories",

@@ -60,29 +60,56 @@ def planning_context(scene: Scene, prediction: Prediction, *, esdf_size_m: float
         A :class:`PlanningContext` (speed limit: the ego lane's, else the next route lane's,
         else ``max(DEFAULT_SPEED_LIMIT_MPS, current ego speed)``).
     """
+    s0 = np.asarray(scene.ego_state, np.float64)
+    boxes, valid = _agents(prediction)
+    esdf = _esdf_for(scene, s0, prediction, esdf_size_m, esdf_resolution_m)
+    lane_ids = _ego_lanes(scene)
+    return PlanningContext(
+        ego_state0=s0, vehicle=scene.vehicle, agent_boxes=boxes, agent_valid=valid, esdf=esdf,
+        speed_limit_mps=_speed_limit(scene, lane_ids),
+        route_centerline=_route_centerline(scene, lane_ids), dt_s=prediction.dt_s, scene=scene)
+
+
+def with_prediction(ctx: PlanningContext, prediction: Prediction, *,
+                    esdf_size_m: float | None = None,
+                    esdf_resolution_m: float | None = None) -> PlanningContext:
+    """The cycle's context ``ctx`` given a new joint prediction: its agents, and the ESDF grid
+    that :func:`planning_context` would choose for its ego plan (the same cached tiles when
+    the grid does not move). The route, speed limit and ego state are kept, so
+    ``with_prediction(planning_context(scene, a), b)`` equals ``planning_context(scene, b)``.
+    """
+    if ctx.scene is None:
+        raise ValueError("with_prediction: the context has no scene (built without one)")
+    boxes, valid = _agents(prediction)
+    esdf = _esdf_for(ctx.scene, ctx.ego_state0, prediction, esdf_size_m, esdf_resolution_m)
+    return dataclasses.replace(ctx, agent_boxes=boxes, agent_valid=valid, esdf=esdf,
+                               dt_s=prediction.dt_s)
+
+
+def _agents(prediction: Prediction) -> tuple[np.ndarray, np.ndarray]:
+    """Agent boxes ``[M, T, 5]`` (0 where invalid, never NaN) and validity ``[M, T]``."""
     if prediction.agents.ndim != 3 or prediction.agents.shape[-1] != 4:
         raise ValueError(f"planning_context: prediction.agents must be [M, T, 4], "
                          f"got {prediction.agents.shape}")
     if prediction.agent_valid.shape != prediction.agents.shape[:2]:
         raise ValueError(f"planning_context: prediction.agent_valid {prediction.agent_valid.shape} "
                          f"!= agents {prediction.agents.shape[:2]}")
-    s0 = np.asarray(scene.ego_state, np.float64)
     boxes = prediction.agent_boxes().astype(np.float64)
     valid = prediction.agent_valid.astype(bool) & np.isfinite(boxes).all(-1)
-    boxes = np.where(valid[..., None], boxes, 0.0)  # invalid entries hold 0, never NaN
+    return np.where(valid[..., None], boxes, 0.0), valid
+
+
+def _esdf_for(scene: Scene, s0: np.ndarray, prediction: Prediction, size_m: float | None,
+              resolution_m: float | None) -> EsdfGrid:
+    """The ESDF grid around the ego and its planned path (sizes: :func:`planning_context`)."""
     ego_xy = np.asarray(prediction.ego, np.float64)[:, :2]
-    if esdf_size_m is None:
-        esdf_size_m, auto_res = esdf_size_for(s0[:2], ego_xy)
-        esdf_resolution_m = esdf_resolution_m or auto_res
-    elif esdf_resolution_m is None:
-        esdf_resolution_m = 0.25
-    centre = _esdf_centre(s0[:2], ego_xy, esdf_size_m)
-    esdf = map_index.esdf(scene.map, centre, size_m=esdf_size_m, resolution_m=esdf_resolution_m)
-    lane_ids = _ego_lanes(scene)
-    return PlanningContext(
-        ego_state0=s0, vehicle=scene.vehicle, agent_boxes=boxes, agent_valid=valid, esdf=esdf,
-        speed_limit_mps=_speed_limit(scene, lane_ids),
-        route_centerline=_route_centerline(scene, lane_ids), dt_s=prediction.dt_s, scene=scene)
+    if size_m is None:
+        size_m, auto_res = esdf_size_for(s0[:2], ego_xy)
+        resolution_m = resolution_m or auto_res
+    elif resolution_m is None:
+        resolution_m = 0.25
+    centre = _esdf_centre(s0[:2], ego_xy, size_m)
+    return map_index.esdf(scene.map, centre, size_m=size_m, resolution_m=resolution_m)
 
 
 def _max_centre_shift(size_m: float) -> float:
