@@ -17,21 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from diffusearch.provenance import machine_line
-
-
-def _write_section(path: Path, body: str) -> None:
-    """Replace the bench_loader section of ``path`` (docs/DATA.md), or append it."""
-    from diffusearch.experiments.data_stats import BENCH_END, BENCH_START
-
-    block = f"{BENCH_START}\n{body}\n{BENCH_END}"
-    old = path.read_text() if path.exists() else ""
-    if BENCH_START in old and BENCH_END in old:
-        pre, rest = old.split(BENCH_START, 1)
-        new = pre + block + rest.split(BENCH_END, 1)[1]
-    else:
-        new = old + ("\n## Loader timing\n\n" if old else "") + block + "\n"
-    path.write_text(new)
+from diffusearch.experiments.data_stats import BENCH_SECTION
+from diffusearch.provenance import machine_line, write_section
 
 
 def main() -> int:
@@ -77,7 +64,8 @@ def main() -> int:
         lines += [f"| {name} | {t:.2f} | {n} |" for name, t, n in rows]
         lines += ["", (f"{res.files} files, {len(res.packed)} recordings. Command: `nice python "
                   f"benchmarks/bench_loader.py --markdown {args.markdown}`; {date}; {machine_line()}.")]
-        _write_section(Path(args.markdown), "\n".join(lines))
+        write_section(args.markdown, BENCH_SECTION, "\n".join(lines), opening="start",
+                      heading="## Loader timing")
     return 0
 
 

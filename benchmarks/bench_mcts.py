@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diffusearch.provenance import code_version, machine_line
+from diffusearch.provenance import code_version, machine_line, write_section
 
 
 def _timed(fn, repeats: int):
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     text = "\n".join(head + rows)
     print(text)
     if args.md is not None:
-        _write_block(args.md, text)
+        write_section(args.md, "bench", text, opening="start")
     return 0
 
 
@@ -182,16 +182,6 @@ def _load() -> str:
         return Path("/proc/loadavg").read_text().split()[0]
     except OSError:
         return "?"
-
-
-def _write_block(path: Path, text: str) -> None:
-    start, end = "<!-- bench:start -->", "<!-- bench:end -->"
-    doc = path.read_text() if path.exists() else f"{start}\n{end}\n"
-    if start not in doc:
-        doc += f"\n{start}\n{end}\n"
-    pre, rest = doc.split(start, 1)
-    post = rest.split(end, 1)[1] if end in rest else ""
-    path.write_text(f"{pre}{start}\n{text}\n{end}{post}")
 
 
 if __name__ == "__main__":

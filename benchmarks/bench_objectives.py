@@ -18,7 +18,6 @@ import argparse
 import datetime
 import os
 import platform
-import re
 import statistics
 import time
 
@@ -29,6 +28,7 @@ from diffusearch import objectives as ob
 from diffusearch.dynamics import rollout
 from diffusearch.geometry import box_signed_distance, box_signed_distance_torch
 from diffusearch.objectives.collision import box_signed_distance_fast
+from diffusearch.provenance import write_section
 from diffusearch.types import Prediction
 
 AGENTS, T = 16, 80
@@ -179,13 +179,7 @@ def main() -> int:
     block = "\n".join(lines)
     print(block)
     if args.write:
-        text = open(args.write).read() if os.path.exists(args.write) else ""
-        new = f"<!-- bench:start -->\n{block}\n<!-- bench:end -->"
-        if "<!-- bench:start -->" in text:
-            text = re.sub(r"<!-- bench:start -->.*?<!-- bench:end -->", lambda _: new, text, flags=re.S)
-        else:
-            text += "\n" + new + "\n"
-        open(args.write, "w").write(text)
+        write_section(args.write, "bench", block, opening="start")
     return 0
 
 

@@ -12,11 +12,12 @@ from __future__ import annotations
 import argparse
 import datetime
 import importlib.util
-import re
 import time
 from pathlib import Path
 
 import numpy as np
+
+from diffusearch.provenance import write_section
 
 CONFIGS = {
     "absolute / replay, no smoothing (old grid and actions)": dict(action_grid="absolute", completion="replay",
@@ -90,11 +91,7 @@ def main() -> int:
     text = "\n".join(lines)
     print(text)
     if args.markdown:
-        path = Path(args.markdown)
-        doc = path.read_text()
-        pat = re.compile(r"<!-- mcts-options:start -->.*?<!-- mcts-options:end -->", re.S)
-        block = f"<!-- mcts-options:start -->\n{text}\n<!-- mcts-options:end -->"
-        path.write_text(pat.sub(lambda m: block, doc) if pat.search(doc) else doc + "\n" + block + "\n")
+        write_section(args.markdown, "mcts-options", text, opening="start")
     return 0
 
 

@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from diffusearch.metrics import evaluate
+from diffusearch.provenance import write_section
 from diffusearch.scoring import score_candidates
 from diffusearch.metrics.map_predicates import lane_index
 from diffusearch.synthetic import suite
@@ -105,23 +106,7 @@ def main() -> None:
                  "|---|---|---|---|---|---|---|"]
         lines += [f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]:.1f} | {r[5]:.1f} | {r[6]:.1f} |" for r in rows]
         lines.append(f"| **median** | | | | {med[0]:.1f} | {med[1]:.1f} | {med[2]:.1f} |")
-        _write_between(args.markdown, "\n".join(lines))
-
-
-def _write_between(path: str, text: str, tag: str = "bench") -> None:
-    """Replace the text between ``<!-- {tag}:start -->`` and ``<!-- {tag}:end -->`` of ``path``
-    (append the block if the markers are missing)."""
-    start, end = f"<!-- {tag}:start -->", f"<!-- {tag}:end -->"
-    try:
-        doc = open(path).read()
-    except FileNotFoundError:
-        doc = ""
-    if start in doc and end in doc:
-        doc = doc[:doc.index(start) + len(start)] + "\n" + text + "\n" + doc[doc.index(end):]
-    else:
-        doc = doc + f"\n{start}\n{text}\n{end}\n"
-    with open(path, "w") as f:
-        f.write(doc)
+        write_section(args.markdown, "bench", "\n".join(lines), opening="start")
 
 
 if __name__ == "__main__":

@@ -39,16 +39,22 @@ def code_version() -> str:
     return (rev + ("+dirty" if dirty else "")) if rev else "unknown"
 
 
-def write_section(path: Path | str, name: str, text: str) -> None:
+def write_section(path: Path | str, name: str, text: str, *, opening: str = "begin",
+                  heading: str | None = None) -> None:
     """Replace (or append) the block between ``<!-- name:begin -->`` and ``<!-- name:end -->``
-    of the markdown file ``path`` (created if missing); the rest of the file is kept."""
+    of the markdown file ``path`` (created if missing); the rest of the file is kept.
+
+    ``opening``: the opening marker's word (``"start"`` for ``<!-- name:start -->`` blocks).
+    ``heading``: a line written before the block when it is appended (not on replace).
+    """
     path = Path(path)
-    b, e = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
+    b, e = f"<!-- {name}:{opening} -->", f"<!-- {name}:end -->"
     path.parent.mkdir(parents=True, exist_ok=True)
     old = path.read_text() if path.is_file() else ""
     block = f"{b}\n{text.rstrip()}\n{e}"
     if b in old and e in old and old.index(b) < old.index(e):
         new = old[:old.index(b)] + block + old[old.index(e) + len(e):]
     else:
-        new = old.rstrip() + ("\n\n" if old else "") + block + "\n"
+        lead = f"{heading}\n\n" if heading else ""
+        new = old.rstrip() + ("\n\n" if old else "") + lead + block + "\n"
     path.write_text(new)

@@ -52,3 +52,14 @@ def test_code_version_is_a_commit_or_unknown():
     v = code_version()
     assert isinstance(v, str) and v
     assert v == "unknown" or re.fullmatch(r"[0-9a-f]{4,40}(\+dirty)?", v), v
+
+
+def test_write_section_start_markers_and_heading_on_append(tmp_path):
+    """The one writer also serves ``<!-- name:start -->`` blocks; a heading goes before an
+    appended block only."""
+    doc = tmp_path / "d.md"
+    doc.write_text("# T\n\n<!-- bench:start -->\nold\n<!-- bench:end -->\nafter\n")
+    write_section(doc, "bench", "new", opening="start", heading="## never")
+    assert doc.read_text() == "# T\n\n<!-- bench:start -->\nnew\n<!-- bench:end -->\nafter\n"
+    write_section(doc, "loader", "x", opening="start", heading="## Loader timing")
+    assert doc.read_text().endswith("## Loader timing\n\n<!-- loader:start -->\nx\n<!-- loader:end -->\n")

@@ -23,7 +23,8 @@ from diffusearch.data.scenes import load_scenes, scene_specs
 from diffusearch.data.splits import split_of
 from diffusearch.types import VEHICLE_TYPES, AgentType
 
-BENCH_START, BENCH_END = "<!-- bench_loader:start -->", "<!-- bench_loader:end -->"
+BENCH_SECTION = "bench_loader"  # benchmarks/bench_loader.py writes it (provenance.write_section)
+BENCH_START, BENCH_END = f"<!-- {BENCH_SECTION}:start -->", f"<!-- {BENCH_SECTION}:end -->"
 DEFAULT_OUT = Path(__file__).resolve().parents[2] / "docs" / "DATA.md"
 
 
