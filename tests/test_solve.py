@@ -243,3 +243,20 @@ def test_shared_recording_diffusion_mcts(data_dir, tmp_path):
     res = solve(src, planner="diffusion_mcts", out=tmp_path / "o", render=False)
     assert res.problems[0].goal_reached and res.valid, res.summary
     assert recheck(res.checked_against, res.solution_file)
+
+
+def test_loop_global_rng_reseeding_is_an_explicit_option(tmp_path, monkeypatch):
+    """The CommonRoad loop re-seeds the global RNGs before each planning call by default (as
+    ``simulate`` does) and leaves them alone with ``reseed_global_rngs=False``."""
+    from diffusearch.commonroad_io import loop
+
+    calls = []
+    monkeypatch.setattr(loop, "seed_global_rngs", calls.append)
+    src = write_scenario(tmp_path / "a.xml", goal_center=(50.0, 0.0))
+    on = solve(src, planner="idm", out=tmp_path / "on", render=False, check=False)
+    assert calls and on.problems[0].goal_reached
+    calls.clear()
+    real_run = loop.run
+    monkeypatch.setattr(loop, "run", lambda *a, **k: real_run(*a, **k, reseed_global_rngs=False))
+    off = solve(src, planner="idm", out=tmp_path / "off", render=False, check=False)
+    assert not calls and off.problems[0].goal_reached

@@ -48,7 +48,7 @@ from diffusearch.sim.simulator import (
     _Buffer,
     _check_plan,
     _fit_horizon,
-    _seed_all,
+    seed_global_rngs,
     observe,
 )
 from diffusearch.tracker import track
@@ -246,13 +246,18 @@ def control_period(dt_file_s: float) -> int:
 
 
 def run(scene: Scene, prob: Problem, planner, planner_name: str, vehicle_type: str,
-        seed: int = 0, horizon: int = 80) -> LoopResult:
-    """Closed loop of ``planner`` on ``scene`` for ``prob`` (see the module docstring)."""
+        seed: int = 0, horizon: int = 80, reseed_global_rngs: bool = True) -> LoopResult:
+    """Closed loop of ``planner`` on ``scene`` for ``prob`` (see the module docstring).
+
+    ``reseed_global_rngs``: as in :func:`diffusearch.sim.simulator.simulate` (python's, numpy's
+    and torch's global generators seeded before every planning call; False leaves them)."""
     with _blas_one_thread():
-        return _run(scene, prob, planner, planner_name, vehicle_type, seed, horizon)
+        return _run(scene, prob, planner, planner_name, vehicle_type, seed, horizon,
+                    reseed_global_rngs)
 
 
-def _run(scene, prob, planner, planner_name, vehicle_type, seed, horizon) -> LoopResult:
+def _run(scene, prob, planner, planner_name, vehicle_type, seed, horizon,
+         reseed_global_rngs) -> LoopResult:
     scene.validate()
     steps = prob.steps
     c, veh = scene.current, scene.vehicle
@@ -286,7 +291,8 @@ def _run(scene, prob, planner, planner_name, vehicle_type, seed, horizon) -> Loo
                 break
         if i % hold == 0:  # a control period starts: plan, and fix its input
             obs = view(observe(scene, buf, c + i, horizon=horizon), prob.t0_s + i * DT_S, state)
-            _seed_all(seed * 100003 + i)
+            if reseed_global_rngs:
+                seed_global_rngs(seed * 100003 + i)
             t0 = time.perf_counter()
             plan = planner.plan(obs)
             runtime[i] = time.perf_counter() - t0

@@ -68,7 +68,7 @@ def sim_steps(scene: Scene, duration_s: float = 15.0, min_duration_s: float = 8.
     return min(want, have)
 
 
-def _seed_all(seed: int) -> None:
+def seed_global_rngs(seed: int) -> None:
     """Seed python, numpy and (if imported) torch global generators for one planning call
     (``simulate(reseed_global_rngs=True)``, the module docstring)."""
     random.seed(seed)
@@ -209,7 +209,7 @@ def _simulate(scene, planner, agents, duration_s, seed, min_duration_s, planner_
         buf.set_agents(c + i, world.states(i))
         obs = observe(scene, buf, c + i, horizon=horizon)
         if reseed_global_rngs:
-            _seed_all(seed * 100003 + i)
+            seed_global_rngs(seed * 100003 + i)
         t0 = time.perf_counter()
         plan = planner.plan(obs)
         runtime[i] = time.perf_counter() - t0
