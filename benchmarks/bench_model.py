@@ -31,8 +31,7 @@ def _scene():
 
         return make_scenario("cut_in", 0), "synthetic cut_in seed 0"
     except Exception:  # noqa: BLE001 - fall back to the analytic test scene
-        spec = importlib.util.spec_from_file_location("test_model_scenes",
-                                                      TESTS / "test_model_scenes.py")
+        spec = importlib.util.spec_from_file_location("worlds", TESTS / "worlds.py")
         scenes = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(scenes)
         return scenes.toy_scene(n_agents=12, stopped_ahead_m=40.0), "toy two-lane road, 12 agents"

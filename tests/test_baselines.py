@@ -1,7 +1,7 @@
 """Baseline planners in closed loop: expert replay, IDM lane following, PDM-Closed."""
 
 import numpy as np
-from test_sim_world import LANE_W, busy_scene, const_speed, road_scene
+from worlds import LANE_W, busy_scene, const_speed, road_scene
 
 from diffusearch.baselines import ExpertPlanner, IDMPlanner, PDMClosedPlanner
 from diffusearch.metrics import run_metrics

@@ -4,7 +4,7 @@ import argparse
 import json
 
 import pytest
-from test_sim_world import busy_scene, road_scene
+from worlds import busy_scene, road_scene
 
 from diffusearch import rows as reg
 from diffusearch.experiments.benchmark import Job, RunConfig, add_arguments, run, run_jobs

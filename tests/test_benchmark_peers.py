@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 import pytest
-from test_sim_world import const_speed, road_scene
+from worlds import const_speed, road_scene
 
 from diffusearch.peers import PEERS_EXTRA_HINT
 from diffusearch.experiments import agreement

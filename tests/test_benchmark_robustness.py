@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_sim_world import busy_scene, road_scene
+from worlds import busy_scene, road_scene
 
 from diffusearch.experiments import decision
 from diffusearch import rows as reg

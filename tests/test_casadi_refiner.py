@@ -1,8 +1,8 @@
 """CasADi refiner: converges, deterministic, never worse than its proposal, exact dynamics and
 bounds, failure flags.
 
-The tiny hand-built road scene below (``road_scene``/``cv_prediction``) is also used by
-tests/test_pluto.py.
+The tiny hand-built road scene (``stopped_car_scene``/``cv_prediction``/``refiner_setup``) is
+in tests/worlds.py (tests/test_pluto.py uses it too).
 """
 
 from __future__ import annotations
@@ -13,85 +13,15 @@ import time
 
 import numpy as np
 import pytest
+from worlds import HORIZON, collides, cv_prediction, refiner_setup, stopped_car_scene
 
-from diffusearch.types import Budget, Lane, Map, Prediction, RefineStatus, Scene, Tracks
-
-T_ALL, CURRENT, HORIZON = 101, 20, 80
-
-
-# ----------------------------------------------------------------------------- tiny world
-def _lane(i: int, y: float, left=None, right=None) -> Lane:
-    xs = np.linspace(-100.0, 400.0, 51)
-    c = np.stack([xs, np.full_like(xs, y)], 1)
-    return Lane(id=i, centerline=c, left=c + [0, 1.75], right=c - [0, 1.75],
-                adjacent_left=left, adjacent_right=right, speed_limit_mps=15.0)
-
-
-def _tracks(ids, states, length=4.7, width=1.9) -> Tracks:
-    st = np.asarray(states, np.float64)
-    n, t = st.shape[:2]
-    return Tracks(ids=np.asarray(ids, np.int64), x=st[..., 0], y=st[..., 1], heading=st[..., 2],
-                  speed=st[..., 3], vx=st[..., 3] * np.cos(st[..., 2]),
-                  vy=st[..., 3] * np.sin(st[..., 2]), length=np.full(n, length),
-                  width=np.full(n, width), agent_type=np.zeros(n, np.int8),
-                  valid=np.ones((n, t), bool))
-
-
-def road_scene(gap_m: float | None = 30.0, ego_speed: float = 10.0) -> Scene:
-    """Straight two-lane road along +x (lanes at y = 0 and 3.5 m, 3.5 m wide, limit 15 m/s);
-    the ego at x = 0 in the right lane; a stopped car ``gap_m`` ahead in its lane (or none)."""
-    import shapely
-
-    lanes = {1: _lane(1, 0.0, left=2), 2: _lane(2, 3.5, right=1)}
-    area = shapely.union_all([ln.polygon() for ln in lanes.values()])
-    t = (np.arange(T_ALL) - CURRENT) * 0.1
-    ego = np.stack([ego_speed * t, 0 * t, 0 * t, np.full_like(t, ego_speed)], -1)[None]
-    if gap_m is None:
-        agents = Tracks.empty(T_ALL)
-    else:
-        agents = _tracks([7], np.stack([np.full_like(t, gap_m), 0 * t, 0 * t, 0 * t], -1)[None])
-    scene = Scene(map=Map(lanes=lanes, drivable_area=area, name="f_road"), agents=agents,
-                  ego=_tracks([0], ego), current=CURRENT, route=(1,), name=f"f_road_{gap_m}")
-    scene.validate()
-    return scene
-
-
-def cv_prediction(scene: Scene, steps: int = HORIZON) -> Prediction:
-    """Constant-velocity ego proposal; agents = their recorded futures."""
-    s0 = scene.ego_state
-    t = np.arange(1, steps + 1) * 0.1
-    ego = np.stack([s0[0] + s0[3] * np.cos(s0[2]) * t, s0[1] + s0[3] * np.sin(s0[2]) * t,
-                    np.full_like(t, s0[2]), np.full_like(t, s0[3])], -1)
-    fut = scene.agents_future(steps)
-    return Prediction(ego=ego, agents=fut.states(), agent_ids=fut.ids,
-                      agent_size=np.stack([fut.length, fut.width], -1),
-                      agent_type=fut.agent_type, agent_valid=fut.valid, source="test_cv")
-
-
-@functools.lru_cache(maxsize=None)
-def setup(gap_m=30.0, ego_speed=10.0):
-    """(scene, constant-velocity prediction, planning context with a 0.5 m ESDF, objectives)."""
-    from diffusearch.objectives import ObjectiveSet, planning_context
-
-    scene = road_scene(gap_m, ego_speed)
-    pred = cv_prediction(scene)
-    ctx = planning_context(scene, pred, esdf_resolution_m=0.5)
-    return scene, pred, ctx, ObjectiveSet.default()
+from diffusearch.types import Budget, RefineStatus
 
 
 def cost(objs, ctx, traj) -> float:
     from diffusearch.objectives import mcts_reward
 
     return float(-np.asarray(mcts_reward(objs, ctx)(np.asarray(traj)[None]))[0])
-
-
-def collides(traj, ctx) -> bool:
-    from diffusearch.geometry import fcl_first_collision
-
-    v = ctx.vehicle
-    ego = np.concatenate([traj[:, :3], np.broadcast_to([v.length_m, v.width_m],
-                                                       (traj.shape[0], 2))], 1)
-    return fcl_first_collision(ego, ctx.agent_boxes, ctx.agent_valid) >= 0
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +51,7 @@ def _check_dynamics_and_bounds(out, ctx, cfg):
 
 
 def test_speeds_up_a_slow_proposal_with_exact_dynamics_and_bounds(refiner):
-    _scene, pred, ctx, objs = setup(gap_m=None, ego_speed=2.0)  # band 7.5-15 m/s
+    _scene, pred, ctx, objs = refiner_setup(gap_m=None, ego_speed=2.0)  # band 7.5-15 m/s
     out = refiner.refine(pred, ctx, objs, Budget())
     assert out.extras["solver_status"] in CONVERGED and not out.failed, out.message
     assert not out.extras["kept_proposal"] and out.status is RefineStatus.OK, out.message
@@ -135,7 +65,7 @@ def test_speeds_up_a_slow_proposal_with_exact_dynamics_and_bounds(refiner):
 def test_keeps_clear_of_a_car_parked_close_to_the_lane(refiner):
     from diffusearch.objectives import breakdown
 
-    _scene, pred, ctx, objs = setup(gap_m=30.0)
+    _scene, pred, ctx, objs = refiner_setup(gap_m=30.0)
     ctx = dataclasses.replace(ctx, agent_boxes=ctx.agent_boxes + [0.0, 2.7, 0.0, 0.0, 0.0])
     before = breakdown(objs, ctx, pred.ego[None])["collision"][0]
     assert before > 0 and not collides(pred.ego, ctx)  # a near miss (gap 0.8 m < radius)
@@ -148,7 +78,7 @@ def test_keeps_clear_of_a_car_parked_close_to_the_lane(refiner):
 
 
 def test_brakes_or_swerves_for_a_stopped_car_it_would_hit(refiner):
-    _scene, pred, ctx, objs = setup(gap_m=30.0)
+    _scene, pred, ctx, objs = refiner_setup(gap_m=30.0)
     assert collides(pred.ego, ctx)  # constant velocity at 10 m/s into the car 30 m ahead
     out = refiner.refine(pred, ctx, objs, Budget())
     assert out.extras["solver_status"] in CONVERGED, out.message
@@ -163,10 +93,10 @@ def test_one_problem_serves_other_vehicles_and_esdf_grids(refiner):
 
     truck = VehicleParams(length_m=8.0, width_m=2.4, wheelbase_m=5.0, rear_axle_to_center_m=2.5,
                           max_accel_mps2=1.5, max_steer_rad=0.4)
-    scene = dataclasses.replace(road_scene(gap_m=None, ego_speed=2.0), vehicle=truck)
+    scene = dataclasses.replace(stopped_car_scene(gap_m=None, ego_speed=2.0), vehicle=truck)
     pred = cv_prediction(scene)
     ctx = planning_context(scene, pred, esdf_size_m=80.0, esdf_resolution_m=0.5)
-    objs = setup(gap_m=None)[3]
+    objs = refiner_setup(gap_m=None)[3]
     built = len(refiner._ocps)
     out = refiner.refine(pred, ctx, objs, Budget())
     assert len(refiner._ocps) == built  # no rebuild: vehicle and world are parameters
@@ -181,13 +111,13 @@ def test_a_motorway_plan_that_leaves_the_road_comes_back(refiner):
     drifts off the road after ~220 m is brought back onto it."""
     from diffusearch.objectives import breakdown, planning_context
 
-    scene = road_scene(gap_m=None, ego_speed=30.0)
+    scene = stopped_car_scene(gap_m=None, ego_speed=30.0)
     pred = cv_prediction(scene)
     x = pred.ego[:, 0]
     y = np.clip(x - 170.0, 0.0, None) * 0.1  # leaves the road (y <= 5.25 m) after ~220 m
     h = np.arctan2(np.gradient(y), np.gradient(x))
     pred = dataclasses.replace(pred, ego=np.stack([x, y, h, pred.ego[:, 3]], -1))
-    objs = setup(gap_m=None)[3]
+    objs = refiner_setup(gap_m=None)[3]
     ctx = planning_context(scene, pred)
     before = breakdown(objs, ctx, pred.ego[None])["drivable"][0]
     out = refiner.refine(pred, ctx, objs, Budget())
@@ -197,7 +127,7 @@ def test_a_motorway_plan_that_leaves_the_road_comes_back(refiner):
 
 
 def test_a_proposal_with_zero_objective_is_returned_unchanged(refiner):
-    _scene, pred, ctx, objs = setup(gap_m=None)  # free road, 10 m/s inside the speed band
+    _scene, pred, ctx, objs = refiner_setup(gap_m=None)  # free road, 10 m/s inside the speed band
     assert cost(objs, ctx, pred.ego) == 0.0
     out = refiner.refine(pred, ctx, objs, Budget())
     assert not out.failed and out.extras["solver_status"] == "skipped"
@@ -242,7 +172,7 @@ def test_converges_on_synthetic_scenes_and_is_never_worse(refiner, kind, seed):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_never_worse_than_the_proposal_on_its_objective(refiner, seed):
     rng = np.random.default_rng(seed)
-    _scene, pred, ctx, objs = setup(gap_m=float(rng.uniform(20, 60)))
+    _scene, pred, ctx, objs = refiner_setup(gap_m=float(rng.uniform(20, 60)))
     t = np.arange(1, HORIZON + 1) * 0.1
     ego = pred.ego.copy()  # a wiggly, slowing proposal
     ego[:, 1] += rng.uniform(0.3, 1.5) * np.sin(rng.uniform(0.5, 2.0) * t)
@@ -282,7 +212,7 @@ def test_two_fresh_refiners_agree_whatever_ran_before_and_however_slow(monkeypat
 def test_iteration_limit_is_flagged_and_returns_the_better_of_iterate_and_proposal():
     from diffusearch.refiners import get_refiner
 
-    _scene, pred, ctx, objs = setup(gap_m=None, ego_speed=2.0)
+    _scene, pred, ctx, objs = refiner_setup(gap_m=None, ego_speed=2.0)
     out = get_refiner("casadi", max_iter=2).refine(pred, ctx, objs, Budget())
     assert out.failed is True
     assert "Maximum_Iterations_Exceeded" in out.message
@@ -297,7 +227,7 @@ def test_deadline_is_respected_and_flagged():
     refiner = get_refiner("casadi", tol=1e-30, acceptable_tol=1e-30, acceptable_iter=1000,
                           max_iter=100_000)
     _scene, pred, ctx = synthetic_case("stopped_vehicle", 0)
-    objs = setup()[3]
+    objs = refiner_setup()[3]
     budget = Budget(deadline_s=0.2)
     refiner.refine(pred, ctx, objs, Budget(deadline_s=0.01))  # the first call: scoring set-up
     refiner.refine(pred, ctx, objs, Budget(deadline_s=0.5))  # builds the deadline's solver
@@ -314,7 +244,7 @@ def test_deadline_is_respected_and_flagged():
 
 def test_infeasible_problem_returns_flagged_result(refiner):
     # the current speed (60 m/s) is above the vehicle's limit (45 m/s): no feasible point
-    _scene, pred, ctx, objs = setup(gap_m=None, ego_speed=60.0)
+    _scene, pred, ctx, objs = refiner_setup(gap_m=None, ego_speed=60.0)
     out = refiner.refine(pred, ctx, objs, Budget())
     assert out.failed is True
     assert np.all(np.isfinite(out.trajectory)) and out.trajectory.shape == (HORIZON, 4)
@@ -322,7 +252,7 @@ def test_infeasible_problem_returns_flagged_result(refiner):
 
 
 def test_broken_context_never_raises(refiner):
-    _scene, pred, ctx, objs = setup(gap_m=30.0)
+    _scene, pred, ctx, objs = refiner_setup(gap_m=30.0)
     bad = dataclasses.replace(ctx, agent_boxes=np.zeros((1, 7, 5)))  # wrong time axis
     out = refiner.refine(pred, bad, objs, Budget())
     assert out.failed is True and "agent_boxes" in out.message
@@ -330,7 +260,7 @@ def test_broken_context_never_raises(refiner):
 
 
 def test_malformed_proposal_raises_naming_the_field(refiner):
-    _scene, pred, ctx, objs = setup(gap_m=30.0)
+    _scene, pred, ctx, objs = refiner_setup(gap_m=30.0)
     ego = pred.ego.copy()
     ego[3, 1] = np.nan
     with pytest.raises(ValueError, match="prediction.ego"):

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from test_sim_world import LANE_W, busy_scene, road_scene
+from worlds import LANE_W, busy_scene, road_scene
 
 from diffusearch import objectives as ob
 from diffusearch.model import GuidanceConfig

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from test_model_scenes import toy_scene, transformed
+from worlds import lane_map, straight_lane, toy_scene, tracks, transformed
 
 from diffusearch.scene import features as ft
 
@@ -72,38 +72,28 @@ def test_to_map_round_trip():
 def test_another_carriageway_is_left_out_of_the_context():
     import dataclasses
 
-    import shapely
-
-    from diffusearch.types import Lane, Map, Scene, Tracks
-
-    xs = np.linspace(-100.0, 300.0, 41)
+    from diffusearch.types import Map, Scene
 
     def lane(i, y, direction, **links):
-        c = np.stack([xs, np.full_like(xs, y)], -1)[::direction]
-        off = np.array([0.0, 1.75 * direction])
-        return Lane(id=i, centerline=c, left=c + off, right=c - off, **links)
+        return straight_lane(i, y, -100.0, 300.0, speed_limit_mps=None, forward=direction > 0,
+                             **links)
 
     # ego carriageway: lanes 1-2 (+x); the other carriageway: lanes 3-4 (-x), no link between them
     lanes = {1: lane(1, 0.0, 1, adjacent_left=2), 2: lane(2, 3.5, 1, adjacent_right=1),
              3: lane(3, 12.0, -1, adjacent_right=4), 4: lane(4, 15.5, -1, adjacent_left=3)}
-    m = Map(lanes=lanes, drivable_area=shapely.union_all([ln.polygon() for ln in lanes.values()]))
+    m = lane_map(lanes)
     T, cur = 101, 20
     t = (np.arange(T) - cur) * 0.1
 
-    def tracks(ids, x0, y0, v):
-        n = len(ids)
-        x = np.array(x0)[:, None] + np.array(v)[:, None] * t
-        z = np.zeros((n, T))
-        return Tracks(ids=np.array(ids), x=x, y=np.repeat(np.array(y0, float)[:, None], T, 1),
-                      heading=np.where(np.array(v)[:, None] < 0, np.pi, 0.0) + z,
-                      speed=np.abs(x * 0 + np.array(v)[:, None]),
-                      vx=x * 0 + np.array(v)[:, None], vy=z, length=np.full(n, 4.5),
-                      width=np.full(n, 1.8), agent_type=np.zeros(n, np.int8),
-                      valid=np.ones((n, T), bool))
+    def cv(ids, x0, y0, v):  # along +x (heading 0) or, for v < 0, along -x (heading pi) at |v|
+        x0, y0, v = (np.array(a, float)[:, None] for a in (x0, y0, v))
+        st = np.stack(np.broadcast_arrays(x0 + v * t, y0, np.where(v < 0, np.pi, 0.0), np.abs(v)),
+                      -1)
+        return tracks(st, ids=ids, length=4.5, width=1.8)
 
-    ego = tracks([0], [0.0], [0.0], [25.0])
+    ego = cv([0], [0.0], [0.0], [25.0])
     # 1: same carriageway; 2: oncoming on the other carriageway; 3: between them, on no lane
-    agents = tracks([1, 2, 3], [30.0, 40.0, 10.0], [3.5, 12.0, 7.5], [25.0, -25.0, 0.0])
+    agents = cv([1, 2, 3], [30.0, 40.0, 10.0], [3.5, 12.0, 7.5], [25.0, -25.0, 0.0])
     sc = Scene(map=m, agents=agents, ego=ego, current=cur, route=(1,), name="two-way")
     st = ft.featurize(sc)
     kept = set(st.agent_ids[st.agents_mask].tolist()) - {-1}

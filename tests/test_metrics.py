@@ -1,7 +1,8 @@
 """CLS metrics on tiny hand-built worlds whose answer is known (spec NUPLAN_METRICS.md 2.x).
 
-World: a straight road along +x, two same-direction lanes (1 | 2, then 11 | 12 after x = 150)
-and one opposite lane (13 then 3) on the left; 3.5 m lanes, speed limit 15 m/s.
+World (tests/worlds.py ``metrics_road``): a straight road along +x, two same-direction lanes
+(1 | 2, then 11 | 12 after x = 150) and one opposite lane (13 then 3) on the left; 3.5 m lanes,
+speed limit 15 m/s.
 """
 
 from __future__ import annotations
@@ -9,81 +10,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import shapely
+from worlds import SPEED_LIMIT, ego_line, make_rollout, metrics_road
 
-from diffusearch import map_index
 from diffusearch.metrics import (METRIC_NAMES, aggregate, evaluate, in_lane, lane_index, route_objs,
                                  run_metrics, scenario_score, to_markdown)
 from diffusearch.metrics import map_predicates as mp
-from diffusearch.types import AgentType, Lane, Map, Rollout, Tracks, VehicleParams
+from diffusearch.types import AgentType, Map, Rollout, VehicleParams
 
-W = 3.5  # lane width [m]
-LIMIT = 15.0  # [m/s]
+LIMIT = SPEED_LIMIT  # [m/s]
 VEH = VehicleParams()
-
-
-def _lane(lid, x0, x1, y_right, forward=True, **kw):
-    xs = np.linspace(x0, x1, 31)
-    right = np.stack([xs, np.full_like(xs, y_right)], -1)
-    left = np.stack([xs, np.full_like(xs, y_right + W)], -1)
-    center = (left + right) / 2
-    if not forward:  # driving direction -x: left boundary is the upper edge reversed
-        center, left, right = center[::-1], right[::-1], left[::-1]
-    return Lane(id=lid, centerline=center, left=left, right=right, speed_limit_mps=LIMIT, **kw)
-
-
-def straight_road() -> Map:
-    """The test world (see module docstring)."""
-    lanes = [
-        _lane(1, 0, 150, 0.0, successors=(11,), adjacent_left=2),
-        _lane(2, 0, 150, W, successors=(12,), adjacent_right=1),
-        _lane(11, 150, 300, 0.0, predecessors=(1,), adjacent_left=12),
-        _lane(12, 150, 300, W, predecessors=(2,), adjacent_right=11),
-        _lane(13, 150, 300, 2 * W, forward=False, successors=(3,)),
-        _lane(3, 0, 150, 2 * W, forward=False, predecessors=(13,)),
-    ]
-    m = Map(lanes={ln.id: ln for ln in lanes}, drivable_area=None, name="straight")
-    da = shapely.union_all(list(map_index.lane_polygons(m).values()))
-    return Map(lanes=m.lanes, drivable_area=da, name="straight")
-
-
-def ego_line(x0, y0, speed, steps, heading=0.0, accel=0.0, dt=0.1):
-    """[steps, 4] straight-line centre states with constant acceleration (speed clamped >= 0)."""
-    t = np.arange(steps) * dt
-    v = np.maximum(speed + accel * t, 0.0)
-    s = np.concatenate([[0.0], np.cumsum(v[:-1] * dt)])
-    return np.stack([x0 + s * np.cos(heading), y0 + s * np.sin(heading),
-                     np.full(steps, heading), v], -1)
-
-
-def tracks(states: list[np.ndarray], types=None, sizes=None, ids=None) -> Tracks:
-    """Tracks from a list of [T, 4] centre-state arrays (all valid)."""
-    if not states:
-        return Tracks.empty(0)
-    s = np.stack(states)
-    n = len(states)
-    sizes = np.array(sizes if sizes is not None else [(4.7, 1.9)] * n, float)
-    return Tracks(ids=np.array(ids if ids is not None else np.arange(100, 100 + n), np.int64),
-                  x=s[..., 0], y=s[..., 1], heading=s[..., 2], speed=s[..., 3],
-                  vx=s[..., 3] * np.cos(s[..., 2]), vy=s[..., 3] * np.sin(s[..., 2]),
-                  length=sizes[:, 0], width=sizes[:, 1],
-                  agent_type=np.array(types if types is not None else [AgentType.CAR] * n, np.int8),
-                  valid=np.ones(s.shape[:2], bool))
-
-
-def make_rollout(ego, agents=(), expert=None, map_=None, accel=None, **kw) -> Rollout:
-    ego = np.asarray(ego, float)
-    t_n = ego.shape[0]
-    ag = tracks(list(agents), **kw) if len(agents) else Tracks.empty(t_n)
-    exp = ego if expert is None else np.asarray(expert, float)
-    return Rollout(scene_name="test", dataset="synthetic", map=map_ or straight_road(), vehicle=VEH,
-                   ego=ego, ego_accel=np.gradient(ego[:, 3], 0.1) if accel is None else accel,
-                   ego_steer=np.zeros(t_n), agents=ag, expert=exp, expert_valid=np.ones(len(exp), bool),
-                   route=(1, 11))
 
 
 @pytest.fixture(scope="module")
 def road():
-    return straight_road()
+    return metrics_road()
 
 
 # ----------------------------------------------------------------------------- map predicates

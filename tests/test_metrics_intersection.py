@@ -5,20 +5,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import shapely
+from worlds import LANE_W as W
+from worlds import ego_line, lane_map, make_rollout, straight_lane
 
-from diffusearch import map_index
 from diffusearch.metrics import evaluate, run_metrics
 from diffusearch.metrics import map_predicates as mp
 from diffusearch.types import Lane, Map
-from test_metrics import W, ego_line, make_rollout
 
 
-def _lane(lid, x0, x1, limit, **kw):
-    xs = np.linspace(x0, x1, 21)
-    right = np.stack([xs, np.zeros_like(xs)], -1)
-    left = np.stack([xs, np.full_like(xs, W)], -1)
-    return Lane(id=lid, centerline=(left + right) / 2, left=left, right=right, speed_limit_mps=limit, **kw)
+def _lane(lid, x0, x1, limit, **kw):  # y from 0 to W, 21 points
+    return straight_lane(lid, W / 2, x0, x1, 21, speed_limit_mps=limit, **kw)
 
 
 def crossing(connector: bool = True, before_limit: float | None = 10.0) -> Map:
@@ -26,9 +22,7 @@ def crossing(connector: bool = True, before_limit: float | None = 10.0) -> Map:
     lanes = [_lane(1, -60, 0, before_limit, successors=(2,)),
              _lane(2, 0, 40, 5.0, successors=(3,), predecessors=(1,), in_intersection=connector),
              _lane(3, 40, 120, 20.0, predecessors=(2,))]
-    m = Map(lanes={ln.id: ln for ln in lanes}, drivable_area=None)
-    polys = map_index.lane_polygons(m).values()
-    return Map(lanes=m.lanes, drivable_area=shapely.union_all(list(polys)))
+    return lane_map(lanes)
 
 
 def test_connector_speed_limit_is_the_max_of_its_neighbours():
@@ -83,7 +77,7 @@ def test_route_follows_successors_through_the_connector():
                  left=np.stack([np.full_like(ys, 20.0 - W / 2), ys], -1),
                  right=np.stack([np.full_like(ys, 20.0 + W / 2), ys], -1), in_intersection=True)
     lanes = {**m.lanes, 4: cross}
-    m2 = Map(lanes=lanes, drivable_area=shapely.union_all([ln.polygon() for ln in lanes.values()]))
+    m2 = lane_map(lanes)
     idx2 = mp.lane_index(m2)
     xy2 = np.array([[5.0, 1.75], [10.0, 1.75], [15.0, 1.75], [20.0, 5.5], [20.0, 12.0]])
     got = [idx2.ids[r].tolist() for r in mp.driven_route(idx2, xy2)]

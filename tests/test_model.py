@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from test_model_scenes import toy_scene
+from worlds import toy_scene
 
 from diffusearch.model import DiffusionModel, JointModel, ModelConfig, SamplerConfig, VPSchedule
 from diffusearch.model import data as md

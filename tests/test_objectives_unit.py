@@ -17,7 +17,8 @@ from diffusearch.objectives._ops import esdf_corners, esdf_lookup_torch
 from diffusearch.objectives.casadi_context import cubic_bspline
 from diffusearch.objectives.collision import (box_signed_distance_fast, casadi_signed_distances,
                                               disc_cover, near_signed_distances, signed_distances)
-from diffusearch.types import Lane, Map, Prediction, Scene, Tracks
+from diffusearch.types import Prediction, Scene
+from worlds import straight_road, tracks
 
 
 def _random_boxes(rng, n, size_lo=(0.5, 0.3)):
@@ -37,28 +38,15 @@ def test_fast_signed_distance_equals_geometry_sat(rng):
 
 
 # ----------------------------------------------------------------------------- a tiny world
-def _tracks(states):
-    n, t = states.shape[:2]
-    return Tracks(ids=np.arange(n) + 1, x=states[..., 0], y=states[..., 1], heading=states[..., 2],
-                  speed=states[..., 3], vx=states[..., 3] * np.cos(states[..., 2]),
-                  vy=states[..., 3] * np.sin(states[..., 2]), length=np.full(n, 4.7),
-                  width=np.full(n, 1.9), agent_type=np.zeros(n, np.int8), valid=np.ones((n, t), bool))
-
-
 def _world(limit=15.0, ego_speed=10.0, route=(1,)):
-    xs = np.linspace(-60, 400, 47)
-    lanes = {}
-    for k in (0, 1):
-        c = np.c_[xs, np.full_like(xs, 3.5 * k)]
-        lanes[k + 1] = Lane(id=k + 1, centerline=c, left=c + [0, 1.75], right=c - [0, 1.75],
-                            speed_limit_mps=limit)
-    m = Map(lanes=lanes, drivable_area=shapely.union_all([ln.polygon() for ln in lanes.values()]))
+    m = straight_road(x0=-60.0, x1=400.0, speed_limit_mps=limit, linked=False)  # lanes 1, 2
     t = 101
     k = np.arange(t) * 0.1
     ego = np.stack([-20 + ego_speed * k, 0 * k, 0 * k, ego_speed + 0 * k], -1)[None]
     ag = np.stack([np.stack([x + v * k, y + 0 * k, 0 * k, v + 0 * k], -1)
                    for x, y, v in [(10, 0.0, 4.0), (-5, 3.5, 8.0), (40, 3.5, 8.0)]])
-    scene = Scene(map=m, agents=_tracks(ag), ego=_tracks(ego), current=20, route=route)
+    scene = Scene(map=m, agents=tracks(ag, ids=[1, 2, 3]), ego=tracks(ego, ids=[1]), current=20,
+                  route=route)
     fut = scene.agents.window(21, 101)
     pred = Prediction(ego=scene.ego.window(21, 101).states()[0], agents=fut.states(),
                       agent_ids=fut.ids, agent_size=np.c_[fut.length, fut.width],
@@ -293,9 +281,9 @@ def test_planning_context_grid_holds_a_motorway_proposal():
 
     assert esdf_size_for(np.zeros(2), np.zeros((80, 2))) == (120.0, 0.25)
     road = straight_road(num_lanes=2, length_m=1200.0)
-    from test_model_baselines import _ego_scene
+    from worlds import ego_scene
 
-    sc = _ego_scene(road, 1.75, 0.0, 30.0)
+    sc = ego_scene(road, 1.75, 0.0, 30.0)
     t = np.arange(1, 81) * 0.1
     ego = np.stack([150.0 + 30.0 * t, np.full(80, 1.75), np.zeros(80), np.full(80, 30.0)], -1)
     pred = Prediction(ego=ego, agents=np.zeros((0, 80, 4)), agent_ids=np.zeros(0, np.int64),

@@ -1,18 +1,20 @@
-"""PDM-Closed / PLUTO candidate scorer on the hand-built straight road of test_metrics."""
+"""PDM-Closed / PLUTO candidate scorer on the hand-built straight road of test_metrics
+(tests/worlds.py ``metrics_road``)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from worlds import SPEED_LIMIT as LIMIT
+from worlds import ego_line, metrics_road, sized_tracks
 
 from diffusearch.scoring import VARIANTS, score_candidates
 from diffusearch.types import AgentType, Scene, Tracks
-from test_metrics import LIMIT, ego_line, straight_road, tracks
 
 
 def _scene(ego0, route=(1, 11)) -> Scene:
-    ego = tracks([np.asarray(ego0, float)[None]], ids=[0])
-    return Scene(map=straight_road(), agents=Tracks.empty(1), ego=ego, current=0, route=route)
+    ego = sized_tracks([np.asarray(ego0, float)[None]], ids=[0])
+    return Scene(map=metrics_road(), agents=Tracks.empty(1), ego=ego, current=0, route=route)
 
 
 def _brake(x0, y0, v0, decel, steps):
@@ -20,7 +22,7 @@ def _brake(x0, y0, v0, decel, steps):
 
 
 def _agents(states, types=None, sizes=None):
-    tr = tracks(states, types=types, sizes=sizes)
+    tr = sized_tracks(states, types=types, sizes=sizes)
     return tr.boxes(), tr.valid, np.abs(tr.speed), tr.agent_type
 
 

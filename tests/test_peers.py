@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
-import shapely
+from worlds import straight_road, tracks
 
 from diffusearch.geometry import fcl_first_collision
-from diffusearch.types import Lane, Map, Rollout, Scene, Tracks, VehicleParams
+from diffusearch.types import Rollout, Scene, Tracks, VehicleParams
 
 pytest.importorskip("commonroad_dc", reason="peers need commonroad-drivability-checker")
 
@@ -13,22 +13,14 @@ T = 100
 TT = np.arange(T) * 0.1
 
 
-def _road() -> Map:
-    def lane(i, y, **kw):
-        xs = np.linspace(-50, 400, 46)
-        c = np.c_[xs, np.full_like(xs, y)]
-        return Lane(i, c, c + [0, 1.75], c - [0, 1.75], speed_limit_mps=20.0, **kw)
-
-    lanes = {1: lane(1, 0.0, adjacent_left=2), 2: lane(2, 3.5, adjacent_right=1)}
-    return Map(lanes, shapely.union_all([ln.polygon() for ln in lanes.values()]))
+def _road():
+    return straight_road(x0=-50.0, x1=400.0, speed_limit_mps=20.0)  # lanes 1 (y = 0), 2 (y = 3.5)
 
 
-def _tracks(ids, x, y, v, length=4.5, width=1.9) -> Tracks:
-    n = len(ids)
-    x, y, v = (np.broadcast_to(np.asarray(a, float), (n, T)).copy() for a in (x, y, v))
-    h = np.zeros((n, T))
-    return Tracks(np.array(ids), x, y, h, v, v, np.zeros((n, T)), np.full(n, length),
-                  np.full(n, width), np.zeros(n, np.int8), np.ones((n, T), bool))
+def _line(ids, x, y, v, length=4.5):
+    """Tracks (1.9 m wide) at heading 0 with ``x, y, v`` broadcast to [N, T]."""
+    st = np.stack([np.broadcast_to(np.asarray(a, float), (len(ids), T)) for a in (x, y, 0.0, v)], -1)
+    return tracks(st, ids=ids, length=length, width=1.9)
 
 
 def _rollout(ego: Tracks, agents: Tracks) -> Rollout:
@@ -40,8 +32,8 @@ def _rollout(ego: Tracks, agents: Tracks) -> Rollout:
 def test_referee_finds_rear_end_at_the_analytic_step_and_agrees_with_fcl():
     from diffusearch.peers.referee import referee_rollout
 
-    ego = _tracks([0], 10 * TT, 0.0, 10.0, length=4.7)
-    lead = _tracks([5], 40 + 5 * TT, 0.0, 5.0)
+    ego = _line([0], 10 * TT, 0.0, 10.0, length=4.7)
+    lead = _line([5], 40 + 5 * TT, 0.0, 5.0)
     res = referee_rollout(_rollout(ego, lead))
     # bumper gap 40 - (4.7 + 4.5)/2 closes at 5 m/s: 35.4 / 5 = 7.08 s -> first step 71
     assert res.first_collision_step == 71
@@ -53,7 +45,7 @@ def test_referee_finds_rear_end_at_the_analytic_step_and_agrees_with_fcl():
 def test_referee_enclosure_catches_leaving_the_road():
     from diffusearch.peers.referee import referee_rollout
 
-    ego = _tracks([0], 10 * TT, np.linspace(0, 12, T)[None], 10.0)
+    ego = _line([0], 10 * TT, np.linspace(0, 12, T)[None], 10.0)
     res = referee_rollout(_rollout(ego, ego.select([])))
     # road top edge at y = 5.25; ego half width 0.95 -> leaves when y > 4.30, i.e. step 36
     assert res.first_offroad_step == 36
@@ -63,7 +55,7 @@ def test_referee_enclosure_catches_leaving_the_road():
 def test_kinematic_feasibility_accepts_smooth_and_rejects_teleport():
     from diffusearch.peers.referee import kinematic_feasibility
 
-    s = _tracks([0], 10 * TT, 0.0, 10.0).states()[0]
+    s = _line([0], 10 * TT, 0.0, 10.0).states()[0]
     ok, _ = kinematic_feasibility(s[1:21], s[0], VehicleParams())
     assert ok
     bad = s[1:21].copy()
@@ -77,13 +69,13 @@ def test_reactive_planner_avoids_a_stopped_vehicle_in_closed_loop():
     from diffusearch.peers.reactive import ReactivePlannerPeer
 
     road = _road()
-    stopped = _tracks([7], 60.0, 0.0, 0.0)
+    stopped = _line([7], 60.0, 0.0, 0.0)
     state = np.array([0.0, 0.0, 0.0, 10.0])
     hist = [state.copy()] * 21
     peer = ReactivePlannerPeer()
     executed = []
     for _ in range(40):  # 4 s of closed loop, executing the first step of each plan
-        ego = _history_tracks(np.array(hist[-21:]))
+        ego = tracks(np.array(hist[-21:])[None], ids=[0])
         scene = Scene(road, stopped.window(0, 21), ego, current=20, route=(1,), name="stop")
         plan = peer.plan(scene)
         assert plan.trajectory.shape == (80, 4) and np.isfinite(plan.trajectory).all()
@@ -94,12 +86,3 @@ def test_reactive_planner_avoids_a_stopped_vehicle_in_closed_loop():
     boxes = np.c_[ex[:, :3], np.full(len(ex), 4.7), np.full(len(ex), 1.9)]
     agent = np.broadcast_to(np.array([60.0, 0, 0, 4.5, 1.9]), (1, len(ex), 5))
     assert fcl_first_collision(boxes, agent) == -1
-
-
-def _history_tracks(states: np.ndarray) -> Tracks:
-    n = states.shape[0]
-    one = lambda a: a[None].astype(float)  # noqa: E731
-    return Tracks(np.array([0]), one(states[:, 0]), one(states[:, 1]), one(states[:, 2]),
-                  one(states[:, 3]), one(states[:, 3] * np.cos(states[:, 2])),
-                  one(states[:, 3] * np.sin(states[:, 2])), np.array([4.7]), np.array([1.9]),
-                  np.zeros(1, np.int8), np.ones((1, n), bool))

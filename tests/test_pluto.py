@@ -7,14 +7,15 @@ import dataclasses
 import numpy as np
 import pytest
 
+from worlds import HORIZON, collides, refiner_setup  # the tiny hand-built road scene
+
 from diffusearch.types import Budget, RefineStatus
-from test_casadi_refiner import HORIZON, collides, setup  # the tiny hand-built road scene
 
 
 def test_candidates_start_with_the_proposal_and_apply_offsets_and_scalings():
     from diffusearch.refiners.pluto import perturb_candidates
 
-    scene, pred, ctx, objs = setup(gap_m=None)
+    scene, pred, ctx, objs = refiner_setup(gap_m=None)
     plans, off, sc = perturb_candidates(ctx.ego_state0, pred.ego, (0.0, -1.0, 1.0),
                                         (1.0, 0.5, 0.0), ramp_s=3.0)
     assert plans.shape == (9, HORIZON, 4) and off.shape == sc.shape == (9,)
@@ -37,7 +38,7 @@ def refiner():
 
 
 def test_avoids_the_stopped_car_and_never_scores_below_the_proposal(refiner):
-    scene, pred, ctx, objs = setup(gap_m=30.0)
+    scene, pred, ctx, objs = refiner_setup(gap_m=30.0)
     assert collides(pred.ego, ctx)
     out = refiner.refine(pred, ctx, objs, Budget())
     assert out.trajectory.shape == (HORIZON, 4) and out.actions.shape == (HORIZON, 2)
@@ -51,7 +52,7 @@ def test_avoids_the_stopped_car_and_never_scores_below_the_proposal(refiner):
 
 
 def test_free_road_keeps_the_proposal(refiner):
-    scene, pred, ctx, objs = setup(gap_m=None)
+    scene, pred, ctx, objs = refiner_setup(gap_m=None)
     out = refiner.refine(pred, ctx, objs, Budget())
     assert not out.failed, out.message
     assert out.extras["candidate"] == 0 and "emergency_brake" not in out.extras
@@ -64,7 +65,7 @@ def test_the_planner_brakes_when_every_candidate_collides():
     from diffusearch.planner import Planner
     from diffusearch.refiners import get_refiner
 
-    scene, pred, ctx, objs = setup(gap_m=12.0)  # 1.2 s ahead at 10 m/s
+    scene, pred, ctx, objs = refiner_setup(gap_m=12.0)  # 1.2 s ahead at 10 m/s
     # only forward candidates in the own lane: none avoids the car
     cfg = dict(lateral_offsets_m=(0.0,), speed_scales=(1.0, 0.9))
     out = get_refiner("pluto", **cfg).refine(pred, ctx, objs, Budget())
@@ -80,7 +81,7 @@ def test_the_planner_brakes_when_every_candidate_collides():
 def test_a_tight_deadline_evaluates_fewer_candidates():
     from diffusearch.refiners import get_refiner
 
-    scene, pred, ctx, objs = setup(gap_m=30.0)
+    scene, pred, ctx, objs = refiner_setup(gap_m=30.0)
     r = get_refiner("pluto")
     full = r.refine(pred, ctx, objs, Budget(deadline_s=10.0))
     assert full.extras["num_candidates"] == 25 and not full.extras["reduced_candidates"]
@@ -90,7 +91,7 @@ def test_a_tight_deadline_evaluates_fewer_candidates():
 
 
 def test_missing_scene_is_flagged_and_returns_the_proposal(refiner):
-    scene, pred, ctx, objs = setup(gap_m=30.0)
+    scene, pred, ctx, objs = refiner_setup(gap_m=30.0)
     out = refiner.refine(pred, dataclasses.replace(ctx, scene=None), objs, Budget())
     assert out.failed is True and "scene" in out.message
     assert out.status is RefineStatus.FAILED and not out.extras

@@ -2,7 +2,7 @@
 local process pool's (and the in-process run's)."""
 
 import pytest
-from test_sim_world import busy_scene, road_scene
+from worlds import busy_scene, road_scene
 
 from diffusearch.experiments.benchmark import Job, RunConfig, run_jobs
 from diffusearch.experiments.store import ResultStore

@@ -29,7 +29,7 @@ from diffusearch.data import ScenarioFormatError, load_file, load_recordings, lo
 from diffusearch.experiments.store import ResultStore
 from diffusearch.types import (EGO_SPEED_MAX_MPS, EGO_SPEED_MIN_MPS, Budget, Scene,
                                check_scene_type, ego_speed_tolerance)
-from test_sim_world import const_speed, road_scene, tracks
+from worlds import const_speed, road_scene, tracks
 
 CURRENT = 20
 
@@ -54,8 +54,7 @@ def _ego_scene(true_v: float, speed_field: float | None = None,
     current step set to ``speed_field`` and |vx, vy| to ``vxy_field`` (default: consistent)."""
     sc = _base_scene()
     steps = sc.ego.num_steps
-    ego = tracks(const_speed(0.0, 0.0, true_v, steps)[None], ids=[-1], lengths=[4.7],
-                 widths=[1.9])
+    ego = tracks(const_speed(0.0, 0.0, true_v, steps)[None], ids=[-1], length=4.7, width=1.9)
     if speed_field is not None:
         ego.speed[0, CURRENT] = speed_field
     if vxy_field is not None:

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from test_sim_world import LANE_W, StopPlanner, busy_scene, const_speed, road_scene
+from worlds import LANE_W, StopPlanner, busy_scene, const_speed, road_scene
 
 from diffusearch.baselines import ExpertPlanner, IDMPlanner
 from diffusearch.sim import ScenarioTooShort, load_rollout, save_rollout, simulate
@@ -56,10 +56,10 @@ def test_expert_replay_under_log_agents_reproduces_log():
     h = np.arctan2(np.gradient(y), np.gradient(x))
     sc = road_scene([const_speed(-20.0, LANE_W, 9.0, N)])
     ego = np.stack([x - x[20], y, h, v], -1)
-    from test_sim_world import tracks
+    from worlds import tracks
 
     sc = sc.__class__(**{**{f: getattr(sc, f) for f in sc.__slots__},
-                         "ego": tracks(ego[None], ids=[-1], lengths=[4.7], widths=[1.9])})
+                         "ego": tracks(ego[None], ids=[-1], length=4.7, width=1.9)})
     r = simulate(sc, ExpertPlanner(), agents="log")
     assert r.ego.shape[0] == 150
     d = r.ego[:, :2] - r.expert[:, :2]
