@@ -12,6 +12,8 @@ Actions are ``[..., 2]``: (acceleration [m/s^2], steering angle [rad]).
 
 from __future__ import annotations
 
+from typing import Any
+
 import casadi as ca
 import numpy as np
 import torch
@@ -73,6 +75,7 @@ def rollout(state0, actions, vehicle: VehicleParams = VehicleParams(), dt_s: flo
     for k in range(a.shape[-1]):  # sequential axis: the dynamics horizon
         x, y, psi, v = bicycle_step(x, y, psi, v, a[..., k], d[..., k], vehicle.wheelbase_m, dt_s)
         out.append((x, y, psi, v))
+    traj: Any  # a torch tensor or a numpy array, as the actions
     if is_torch:
         traj = torch.stack([torch.stack(s, -1) for s in out], -2)
     else:

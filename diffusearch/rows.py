@@ -44,7 +44,7 @@ A row whose pieces are missing raises :class:`PlannerUnavailable` (one line: wha
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from typing import Any, Callable
 
 from diffusearch.baselines import ExpertPlanner, IDMPlanner, PDMClosedPlanner
 from diffusearch.model import DiffusionModel
@@ -117,7 +117,7 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
     ``cv_agents``: constant-velocity hypotheses of the agents ahead in the refiner's world;
     ``adding``: registered objectives added to the paper's four (guidance and MCTS alike)."""
     objectives = ObjectiveSet.default().without(*without).including(*adding)
-    options = dict(guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
+    options: dict[str, Any] = dict(guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
     if not paper:
         objectives = objectives.with_params(drivable={"margin_m": CLOSED_LOOP_DRIVABLE_MARGIN_M})
         if refiner != "none":

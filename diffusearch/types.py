@@ -163,7 +163,7 @@ class Tracks:
         """Time columns [start, stop) (padded with invalid entries past the end)."""
         t = self.num_steps
         lo, hi = max(start, 0), min(stop, t)
-        out = {}
+        out: dict[str, Any] = {}
         for k in _TRACK_TIME_FIELDS:
             a = getattr(self, k)
             pad = np.zeros((a.shape[0], stop - start), dtype=a.dtype)
@@ -226,7 +226,8 @@ class Tracks:
         if not parts:
             raise ValueError("Tracks.concat: nothing to concatenate")
         first = parts[0]
-        kw = {k: np.concatenate([getattr(p, k) for p in parts]) for k in _TRACK_ARRAY_FIELDS}
+        kw: dict[str, Any] = {k: np.concatenate([getattr(p, k) for p in parts])
+                              for k in _TRACK_ARRAY_FIELDS}
         return dataclasses.replace(first, **kw)
 
 
@@ -254,7 +255,7 @@ class Lane:
         d = np.diff(self.centerline, axis=0)
         return float(np.hypot(d[:, 0], d[:, 1]).sum())
 
-    def heading_error(self, xy: np.ndarray, heading: float) -> float:
+    def heading_error(self, xy: np.ndarray | tuple[float, float], heading: float) -> float:
         """|heading - lane direction| [rad] in [0, pi], the direction taken at the centreline
         point nearest to ``xy`` (central difference)."""
         c = self.centerline

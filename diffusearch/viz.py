@@ -91,7 +91,7 @@ def plot_scene(ax, scene: Scene, t: int | None = None,
         ax.plot(xy[:, 0], xy[:, 1], color="#bdbdbd", lw=0.5, ls=(0, (4, 6)), zorder=1)
     ag = scene.agents
     boxes = ag.boxes()
-    ped_label = "pedestrian"
+    ped_label: str | None = "pedestrian"
     for i in range(ag.num_agents):
         if not ag.valid[i, t]:
             continue

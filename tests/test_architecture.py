@@ -1,5 +1,6 @@
 """The import-layer contract of pyproject.toml ([tool.importlinter]) holds: each floor of the
-package imports only the floors below it (import-linter, function-level imports included)."""
+package imports only the floors below it (import-linter, function-level imports included);
+and the package type-checks ([tool.mypy]: ``python -m mypy`` reports no issues)."""
 
 from __future__ import annotations
 
@@ -10,12 +11,12 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("importlinter", reason="install the test extra: pip install -e '.[test]'")
-
 ROOT = Path(__file__).resolve().parents[1]
+TEST_EXTRA = "install the test extra: pip install -e '.[test]'"
 
 
 def _lint_imports(*args: str) -> subprocess.CompletedProcess:
+    pytest.importorskip("importlinter", reason=TEST_EXTRA)
     exe = shutil.which("lint-imports") or str(Path(sys.executable).with_name("lint-imports"))
     return subprocess.run([exe, "--no-cache", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=300)
@@ -35,3 +36,11 @@ def test_a_broken_layer_fails(tmp_path):
                    'layers = ["diffusearch.types", "diffusearch.geometry"]\n')
     res = _lint_imports("--config", str(cfg))
     assert res.returncode != 0 and "BROKEN" in res.stdout, res.stdout + res.stderr
+
+
+def test_package_type_checks():
+    """``python -m mypy`` from the repository root (the [tool.mypy] section: the package)."""
+    pytest.importorskip("mypy", reason=TEST_EXTRA)
+    res = subprocess.run([sys.executable, "-m", "mypy"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=600)
+    assert res.returncode == 0, f"mypy found issues:\n{res.stdout}{res.stderr}"

@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 
 from diffusearch.baselines.idm_planner import idm_rollout, reference_path, target_speed
@@ -76,7 +78,7 @@ class PDMClosedPlanner:
 
     def __init__(self, speed_fractions=(0.2, 0.4, 0.6, 0.8, 1.0), offsets_m=(-1.0, 0.0, 1.0),
                  horizon: int = HORIZON_STEPS, score_steps: int = 40, brake_mps2: float = 4.0,
-                 variant: str = "pdm"):
+                 variant: Literal["pdm", "pluto"] = "pdm"):
         self.fractions = np.asarray(speed_fractions, float)
         self.offsets = np.asarray(offsets_m, float)
         if self.fractions.size == 0 or self.offsets.size == 0:

@@ -18,6 +18,7 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -62,7 +63,7 @@ def solution_states(samples: np.ndarray, steps: np.ndarray, vehicle_model: str,
     # lazy: commonroad-io takes ~0.7 s to import; only CommonRoad I/O needs it
     from commonroad.scenario.state import KSState, PMState
 
-    out = []
+    out: list[KSState | PMState] = []
     for k, (x, y, h, v, d) in zip(steps, samples):
         if len(out) == 0:
             x, y = (float(c) for c in np.asarray(initial.position, float)[:2])
@@ -181,7 +182,7 @@ def check_solution(scenario_file: Path, solution_file: Path) -> CheckReport:
         ok, inputs, _ = feas.get(pid, (False, None, None))
         n_in = len(inputs.state_list) if inputs is not None and not ok else None
         bad = (n_in - 1 if n_in else 0) if not ok else None
-        diag = "" if ok else (diagnose(pps_sol, scenario.dt, bad) if inputs is not None
+        diag = "" if ok else (diagnose(pps_sol, scenario.dt, cast(int, bad)) if inputs is not None
                               else feas_msg)
         msgs = tuple(m for _, m in checks.values() if m) + ((feas_msg,) if feas_msg else ())
         verdicts[pid] = Verdict(

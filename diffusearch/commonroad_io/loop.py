@@ -37,6 +37,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 import shapely
@@ -122,7 +123,7 @@ class _GoalView:
         return np.array([p[0], p[1], h, 1.0, 3.0])
 
     def __call__(self, obs: Scene, t_s: float, state: np.ndarray) -> Scene:
-        kw = {}
+        kw: dict[str, Any] = {}
         if self.goal is not None and not self.passed:  # passed: within 2 m once, now beyond
             d = float(self.goal.distance(shapely.Point(float(state[0]), float(state[1]))))
             self.near_goal |= d <= PASSED_M
@@ -139,7 +140,8 @@ class _GoalView:
 
     def _stop(self, obs: Scene, t_s: float, kw: dict) -> Scene:
         """Add the virtual stop before the goal's time interval opens; apply ``kw``."""
-        if self.stop_box is not None and t_s < self.prob.goal_start_s - 1e-9:
+        # (a stop box is made only when goal_start_s is not None)
+        if self.stop_box is not None and t_s < cast(float, self.prob.goal_start_s) - 1e-9:
             kw["agents"] = _with_static(obs.agents, self.stop_box)
             self.used_stop = True
         return dataclasses.replace(obs, **kw) if kw else obs

@@ -134,7 +134,7 @@ def prepare(cr: ScenarioInput, pid: int, vehicle: VehicleParams,
     t_end, limit = _time_limit(cr, pp, k0 * dt, dt, max_duration_s)
     starts = [s.time_step.start * dt for s in pp.goal.state_list
               if getattr(s, "time_step", None) is not None]
-    vel = [getattr(s, "velocity", None) for s in pp.goal.state_list]
+    vel: list[Any] = [getattr(s, "velocity", None) for s in pp.goal.state_list]
     stop_ok = any(iv is None or iv.contains(0.0) for iv in vel)
     vmax = None if any(iv is None for iv in vel) else max(float(iv.end) for iv in vel)
     vmin = None if any(iv is None for iv in vel) else min(float(iv.start) for iv in vel)
@@ -190,9 +190,10 @@ def _shortest_route(road: Map, start: list[int], goal: set[int]) -> list[int] | 
     """Dijkstra over successors (cost: lane length) and same-direction neighbours (cost
     :data:`LANE_CHANGE_COST_M` + 1 % of the cost so far, so that of two equal routes the one
     changing lanes earlier wins); the lane sequence to the nearest goal lanelet, or None."""
-    heap = [(0.0, lid, (lid,)) for lid in start]
+    heap: list[tuple[float, int, tuple[int, ...]]] = [(0.0, lid, (lid,)) for lid in start]
     heapq.heapify(heap)
     seen: set[int] = set()
+    nxt: int | None
     while heap:
         cost, lid, path = heapq.heappop(heap)
         if lid in goal:

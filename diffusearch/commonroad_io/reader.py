@@ -365,6 +365,8 @@ def agent_tracks(obs: ObstacleSamples, t0_s: float, columns: int) -> Tracks:
     res = resample(shifted, n, max_gap_s=GAP_STEPS * obs.dt_s, dt_s=DT_S)
     dense = {k: np.zeros((n, columns)) for k in ("x", "y", "heading", "speed", "vx", "vy")}
     valid = np.zeros((n, columns), bool)
+    i: Any  # a row: an int, then a numpy integer
+    k: Any  # a field name, then a sample index
     for i in range(n):
         o, c, st = int(res["offset"][i]), int(res["count"][i]), int(res["start"][i]) - lead
         cols = np.arange(st, st + c)

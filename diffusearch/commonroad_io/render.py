@@ -64,7 +64,7 @@ def draw_frame(rollout: Rollout, prob: Problem, t: int, radius_m: float = 40.0, 
             c = box_corners(np.r_[rollout.ego[j, :3], veh.length_m, veh.width_m])
             ax.fill(c[:, 0], c[:, 1], facecolor="none", edgecolor="#d62728", lw=0.8,
                     alpha=0.6, zorder=5.5)
-    label = "goal"
+    label: str | None = "goal"
     for g in prob.goal_geoms:
         if g is None:
             continue

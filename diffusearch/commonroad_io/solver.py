@@ -192,7 +192,7 @@ def solve(path: str | Path, planner: str = DEFAULT_PLANNER, out: str | Path | No
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:
-        runs = []
+        runs: list[tuple[Problem, loop.LoopResult]] = []
         for k, prob in enumerate(probs):
             if verbose:
                 print(f"planning problem {prob.id}: {planner}, up to {prob.steps} steps",

@@ -16,6 +16,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import shapely
@@ -76,7 +77,7 @@ def group_key(file_entries: list[str]) -> str:
 def _map_arrays(m: Map) -> tuple[dict, list]:
     lanes = list(m.lanes.values())
     n_pts = np.array([len(ln.centerline) for ln in lanes], np.int64)
-    arrays = {"n_pts": n_pts}
+    arrays: dict[str, Any] = {"n_pts": n_pts}
     for k in ("centerline", "left", "right"):
         arrays[k] = (np.concatenate([getattr(ln, k) for ln in lanes]) if lanes
                      else np.zeros((0, 2)))
@@ -109,7 +110,8 @@ def save(key: str, rec: PackedRecording | None, failures: list[dict], root: Path
     tmp = Path(tempfile.mkdtemp(dir=root, prefix=".tmp-"))
     meta = {"version": CACHE_VERSION, "failures": failures, "empty": rec is None}
     if rec is not None:
-        np.savez(tmp / "tracks.npz", **rec.tracks.to_arrays())
+        # numpy's stub checks **kwds against its allow_pickle: bool
+        np.savez(tmp / "tracks.npz", **rec.tracks.to_arrays())  # type: ignore[arg-type]
         arrays, lane_meta = _map_arrays(rec.map)
         np.savez(tmp / "lanes.npz", **arrays)
         (tmp / "area.wkb").write_bytes(shapely.to_wkb(rec.map.drivable_area))

@@ -17,6 +17,7 @@ from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 from diffusearch.data import cache as _cache
 from diffusearch.data.commonroad import parse_name, read_window
@@ -154,14 +155,14 @@ def load_recordings(data_dir=None, datasets=None, cache: bool = True,
     for i, (rec_id, paths) in enumerate(sorted(groups.items())):
         t0 = time.perf_counter()
         key = _cache.group_key([_cache.file_entry(p, data_dir) for p in paths]) if cache else None
-        hit = _cache.load(key) if cache else None
+        hit = _cache.load(cast(str, key)) if cache else None
         if hit is not None:
             rec, fails = hit[0], [Failure(**f) for f in hit[1]]
             hits += 1
         else:
             rec, fails = _build(paths)
             if cache:
-                _cache.save(key, rec, [f.__dict__ for f in fails])
+                _cache.save(cast(str, key), rec, [f.__dict__ for f in fails])
         by_name = {p.name: str(p) for p in paths}
         if rec is not None:
             rec = _with_paths(rec, by_name)

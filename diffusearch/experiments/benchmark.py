@@ -44,10 +44,11 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Iterator
+from collections.abc import Generator
 from multiprocessing.connection import wait as wait_any
 from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
+from typing import Any
 
 import torch
 from tqdm import tqdm
@@ -128,7 +129,7 @@ def run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
 
 
 def _run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
-    row = {"key": job.key, "planner": job.planner, "agents": job.agents,
+    row: dict[str, Any] = {"key": job.key, "planner": job.planner, "agents": job.agents,
            "scenario": job.scenario, "dataset": scene.dataset, "hard": hard, "seed": job.seed,
            "metrics": {}, "score": None, "error": None, "traceback": None, "code": cfg.code}
     t0 = time.perf_counter()
@@ -191,7 +192,7 @@ def _pool_job(job: Job, cfg: RunConfig) -> dict:
 
 
 # ----------------------------------------------------------------------------- executors
-def _run_serial(jobs, scenes, hard, cfg) -> Iterator[dict]:
+def _run_serial(jobs, scenes, hard, cfg) -> Generator[dict, None, None]:
     _init_worker(scenes, hard)
     for j in jobs:
         yield _pool_job(j, cfg)
@@ -340,7 +341,7 @@ class _Worker:
 
 
 def _run_pool(jobs, scenes, hard, cfg, workers: int,
-              sim_timeout: float | None = None) -> Iterator[dict]:
+              sim_timeout: float | None = None) -> Generator[dict, None, None]:
     """``workers`` spawned processes, one job at a time each.
 
     A worker that dies inside a simulation gives that simulation an error row ("the worker
@@ -435,7 +436,7 @@ def _ray_remote():
 
 
 def _run_ray(jobs, scenes, hard, cfg, address: str | None, num_cpus: int | None,
-             sim_timeout: float | None = None) -> Iterator[dict]:
+             sim_timeout: float | None = None) -> Generator[dict, None, None]:
     """Rows of ``jobs`` run as Ray tasks, as they finish.
 
     At most as many tasks as the cluster has CPUs are in flight, so a task runs from its
@@ -793,7 +794,8 @@ def run(args: argparse.Namespace) -> int:
         scenes, short = benchmark_scenes(args.split, datasets, args.data, args.max_scenarios,
                                          args.seed, args.duration)
         print(f"{len(scenes)} scenes ({short} skipped: < 8 s of logged ego future)")
-        ds = list(datasets or {"synthetic": ["synthetic"], "val-hard": ["SinD", "exiD"]}.get(
+        # (mypy reads .get on an Any key as Optional; it has a default)
+        ds = list(datasets or {"synthetic": ["synthetic"], "val-hard": ["SinD", "exiD"]}.get(  # type: ignore[arg-type]
             args.split, ("highD", "SinD", "exiD")))
         _, _, _, stats = run_on_scenes(
             scenes, args.planners, args.agents, out, workers=args.workers,

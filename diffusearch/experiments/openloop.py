@@ -212,7 +212,7 @@ def _summarise(rows: list, grows: list) -> dict:
         v = np.array([r[key] for r in src if key in r], np.float64)
         return float(np.nanmean(v)) if len(v) and np.isfinite(v).any() else float("nan")
 
-    s = {"scenes": len(rows), "guided_scenes": len(grows)}
+    s: dict[str, float] = {"scenes": len(rows), "guided_scenes": len(grows)}
     for k in ("ego_ade_model", "ego_fde_model", "ego_ade_cv", "ego_fde_cv", "ego_ade_lf",
               "ego_fde_lf", "nb_ade_model", "nb_ade_cv", "inside", "inside_expert",
               "overlap_pred", "overlap_log", "overlap_log_expert"):

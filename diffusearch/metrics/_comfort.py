@@ -5,6 +5,8 @@ Spec NUPLAN_METRICS.md section 2.8 (``MU/state_extractors.py``); batched over le
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 from scipy.signal import savgol_filter
 
@@ -67,5 +69,5 @@ def comfort_series(lon_accel: np.ndarray, lat_accel: np.ndarray, accel_mag: np.n
 
 def within_bounds(series: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """{name: [...] bool}: the series lies strictly inside its bound at every sample."""
-    return {k: ((v > COMFORT_BOUNDS[k][0]) & (v < COMFORT_BOUNDS[k][1])).all(-1)
+    return {k: cast(np.ndarray, ((v > COMFORT_BOUNDS[k][0]) & (v < COMFORT_BOUNDS[k][1])).all(-1))
             for k, v in series.items()}

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 from functools import lru_cache
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -198,11 +199,12 @@ class Denoiser(nn.Module):
         """The step-independent part of the forward pass (computed once per sample)."""
         k = agent_mask.shape[1]
         slot = torch.cat([self.slot[:1], self.slot[1:].expand(k - 1, -1)], 0)
+        blocks = cast("list[DiTBlock]", self.blocks)  # the nn.ModuleList, typed for the checker
         return DenoiserContext(
-            scene_kv=[blk.cross_attn.keys_values(scene) for blk in self.blocks],
-            self_qkv=[blk.self_attn.fused_qkv() for blk in self.blocks],
-            ada=(torch.cat([*(blk.ada.weight for blk in self.blocks), self.final_ada.weight]),
-                 torch.cat([*(blk.ada.bias for blk in self.blocks), self.final_ada.bias])),
+            scene_kv=[blk.cross_attn.keys_values(scene) for blk in blocks],
+            self_qkv=[blk.self_attn.fused_qkv() for blk in blocks],
+            ada=(torch.cat([*(blk.ada.weight for blk in blocks), self.final_ada.weight]),
+                 torch.cat([*(blk.ada.bias for blk in blocks), self.final_ada.bias])),
             scene_bias=attention_bias(scene_mask), agent_bias=attention_bias(agent_mask),
             agent_term=self.agent_proj(scene[:, :k]) + slot)
 
@@ -254,6 +256,14 @@ def trim_padding(b: dict) -> dict:
 
 class JointModel(nn.Module):
     """Encoder + denoiser with the normalisation statistics as buffers (saved with the weights)."""
+
+    # buffers (registered in __init__)
+    target_mean: torch.Tensor
+    target_std: torch.Tensor
+    agent_mean: torch.Tensor
+    agent_std: torch.Tensor
+    lane_mean: torch.Tensor
+    lane_std: torch.Tensor
 
     def __init__(self, cfg: ModelConfig = ModelConfig()):
         super().__init__()

@@ -14,6 +14,7 @@ the grid.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -36,18 +37,19 @@ class CasadiContext:
         horizon, max_agents, dt_s: fixed sizes; esdf_shape, esdf_resolution_m, esdf_stride.
     """
 
-    x0: object
-    ego_size: object
-    agent_x: object
-    agent_y: object
-    agent_h: object
-    agent_len: object
-    agent_wid: object
-    agent_valid: object
-    speed_limit_mps: object
-    route_centerline: object
-    esdf_coef: object
-    esdf_origin: object
+    # the Opti parameters: CasADi MX
+    x0: Any
+    ego_size: Any
+    agent_x: Any
+    agent_y: Any
+    agent_h: Any
+    agent_len: Any
+    agent_wid: Any
+    agent_valid: Any
+    speed_limit_mps: Any
+    route_centerline: Any
+    esdf_coef: Any
+    esdf_origin: Any
     horizon: int
     max_agents: int
     dt_s: float
@@ -72,7 +74,7 @@ class CasadiContext:
         def need(*names):
             return want is None or not want.isdisjoint(names)
 
-        out = {}
+        out: dict[str, Any] = {}
         if need("x0"):
             out["x0"] = np.asarray(ctx.ego_state0, np.float64)
         if need("ego_size"):
@@ -210,6 +212,9 @@ def cubic_bspline(coef, shape: tuple[int, int], qx, qy):
     ``qx, qy`` are in grid units and clamped to ``[1, n - 2)``.
     """
     h, w = shape
+    fmin: Any
+    fmax: Any
+    floor: Any
     if type(qx).__module__.startswith("casadi"):
         fmin, fmax, floor = ca.fmin, ca.fmax, ca.floor
     else:

@@ -209,16 +209,16 @@ class TorchContext:
     """
 
     origin_xy: np.ndarray
-    ego_state0: "object"
-    ego_size: "object"
-    agent_boxes: "object"
-    agent_valid: "object"
-    esdf_values: "object"
-    esdf_quad: "object"
-    esdf_origin: "object"
-    esdf_inv_res: "object"
-    speed_limit_mps: "object"
-    route_centerline: "object"
+    ego_state0: torch.Tensor
+    ego_size: torch.Tensor
+    agent_boxes: torch.Tensor
+    agent_valid: torch.Tensor
+    esdf_values: torch.Tensor
+    esdf_quad: torch.Tensor
+    esdf_origin: torch.Tensor
+    esdf_inv_res: torch.Tensor
+    speed_limit_mps: torch.Tensor
+    route_centerline: torch.Tensor
     dt_s: float = DT_S
     source: PlanningContext | None = None
 

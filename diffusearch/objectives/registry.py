@@ -87,7 +87,7 @@ class ObjectiveSpec(Generic[P]):
 
     name: str
     default_weight: float
-    params_type: type
+    params_type: type[ObjectiveParams]
     impls: dict  # {Backend: callable}
     doc: str = ""
     casadi_rtol: float = 1e-6  # documented |casadi - torch| <= rtol * torch bound (contract suite)
@@ -205,9 +205,9 @@ def objective(name: str, *, weight: float, params: type = ObjectiveParams,
         impls = {Backend.TORCH: fn}
         if xp:
             impls[Backend.CASADI] = _compiled_casadi(name, fn)
-        spec = ObjectiveSpec(name=name, default_weight=float(weight), params_type=params,
-                             impls=impls, doc=inspect.getdoc(fn) or "",
-                             casadi_rtol=float(casadi_rtol), xp=bool(xp))
+        spec: ObjectiveSpec[Any] = ObjectiveSpec(
+            name=name, default_weight=float(weight), params_type=params, impls=impls,
+            doc=inspect.getdoc(fn) or "", casadi_rtol=float(casadi_rtol), xp=bool(xp))
         register(spec)
         return ObjectiveHandle(spec)
 
@@ -231,7 +231,8 @@ def _compiled_casadi(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
                             f"arithmetic and indexing")
         return out.mx
 
-    casadi_form.xp_compiled = True
+    # a marker attribute on the function (read with getattr)
+    casadi_form.xp_compiled = True  # type: ignore[attr-defined]
     casadi_form.__qualname__ = f"{getattr(fn, '__qualname__', name)}.casadi_form"
     return casadi_form
 

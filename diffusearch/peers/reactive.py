@@ -14,13 +14,14 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 import shapely
 
 from diffusearch import map_index
 from diffusearch.peers import bridge
-from diffusearch.types import HORIZON_STEPS, Plan, Scene
+from diffusearch.types import HORIZON_STEPS, Map, Plan, Scene
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,7 @@ def _remaining_route_m(scene: Scene) -> float:
 def _speed_limit(scene: Scene) -> float:
     lims = [scene.map.lanes[i].speed_limit_mps for i in scene.route
             if i in scene.map.lanes and scene.map.lanes[i].speed_limit_mps]
-    return float(lims[0]) if lims else max(float(scene.ego_state[3]), 10.0)
+    return float(cast(float, lims[0])) if lims else max(float(scene.ego_state[3]), 10.0)
 
 
 class ReactivePlannerPeer:
@@ -79,8 +80,8 @@ class ReactivePlannerPeer:
 
     def __init__(self, config: ReactiveConfig = ReactiveConfig()):
         self.config = config
-        self._planner = None
-        self._map_key = None
+        self._planner: Any = None  # a commonroad_rp ReactivePlanner (the peers extra)
+        self._map_key: Map | None = None
         self._co_cache: dict = {}
         logging.getLogger("commonroad_rp").setLevel(logging.ERROR)
         logging.getLogger("reactive_planner").setLevel(logging.ERROR)

@@ -13,7 +13,7 @@ Every registered refiner is built the same way: a class with a frozen ``Config``
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Protocol, TypeVar, runtime_checkable
+from typing import Any, ClassVar, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -47,7 +47,17 @@ class RefinerConfig(Protocol):
         ...
 
 
-C = TypeVar("C")
+class _DataclassConfig(Protocol):
+    """For the checker: what :func:`make_config` needs of ``cfg_type`` (a dataclass with
+    ``validate``)."""
+
+    __dataclass_fields__: ClassVar[dict[str, dataclasses.Field[Any]]]
+
+    def validate(self) -> None:
+        ...
+
+
+C = TypeVar("C", bound=_DataclassConfig)
 
 
 def make_config(cfg_type: type[C], config: C | None = None, overrides: dict[str, Any] | None = None,

@@ -13,6 +13,7 @@ predicted agents (slot k is agent slot k), T1 = HORIZON_STEPS + 1 (index 0 = cur
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 import shapely
@@ -154,7 +155,7 @@ def _map_lanes(scene: Scene) -> dict:
     base, spans = np.zeros(len(lanes)), []
     c_rows, l_rows, r_rows, s_rows = [], [], [], []
     for i, ln in enumerate(lanes):  # once per map
-        parts = {k: [] for k in ("c", "l", "r", "s")}
+        parts: dict[str, list[Any]] = {k: [] for k in ("c", "l", "r", "s")}
         start, span = 0.0, []
         for lid in _chain(by_id, ln.id, LANE_BACK_M, LANE_AHEAD_M):
             j = index[lid]
@@ -285,6 +286,7 @@ def _lane_features(scene: Scene, ox: float, oy: float, c: float, s: float,
     lo = np.maximum(s_star - LANE_BACK_M, 0.0)
     hi = np.minimum(s_star + LANE_AHEAD_M, ml["chain_length"][cand])
     # one token per stretch of road: drop a lane already covered by a nearer lane's window
+    keep: Any  # indices into cand, then their array
     keep, covered = [], set()
     for k, i in enumerate(cand):
         if int(i) in covered:

@@ -27,6 +27,7 @@ farther than 100 m from the ego is removed for good; IDM s0 = 1 m, T = 1.5 s, a 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -90,7 +91,7 @@ class LogAgents:
 def _resample_path(xy: np.ndarray, heading0: float, step_m: float, extend_m: float,
                    min_seg_m: float = 0.25) -> np.ndarray:
     """Recorded positions [K, 2] -> path points [P, 2] every ``step_m`` metres (extended straight)."""
-    pts = [xy[0]]
+    pts: Any = [xy[0]]  # a list, then its array
     for p in xy[1:]:  # drop standstill jitter (setup only, once per agent)
         if np.hypot(*(p - pts[-1])) >= min_seg_m:
             pts.append(p)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import shapely
@@ -45,8 +46,9 @@ def save_rollout(rollout: Rollout, path) -> Path:
     """Write ``rollout`` to ``<stem>.npz`` and ``<stem>.json``; returns the npz path."""
     stem = _stem(path)
     stem.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {"ego": rollout.ego, "ego_accel": rollout.ego_accel, "ego_steer": rollout.ego_steer,
-              "expert": rollout.expert, "expert_valid": rollout.expert_valid}
+    arrays: dict[str, Any] = {"ego": rollout.ego, "ego_accel": rollout.ego_accel,
+                              "ego_steer": rollout.ego_steer, "expert": rollout.expert,
+                              "expert_valid": rollout.expert_valid}
     if rollout.plans is not None:
         arrays["plans"] = rollout.plans
     for k in _TRACK_FIELDS:

@@ -251,8 +251,9 @@ def rollout_scene(rollout: Rollout, t: int = 0, base: Scene | None = None) -> Sc
                  vy=(e[:, 3] * np.sin(e[:, 2]))[None], length=np.array([rollout.vehicle.length_m]),
                  width=np.array([rollout.vehicle.width_m]), agent_type=np.zeros(1, np.int8),
                  valid=np.ones((1, n), bool), dt_s=rollout.dt_s, t0_s=rollout.agents.t0_s)
-    kw = dict(map=rollout.map, agents=rollout.agents, ego=ego, current=int(t), route=rollout.route,
-              vehicle=rollout.vehicle, name=rollout.scene_name, dataset=rollout.dataset)
+    kw: dict[str, Any] = dict(
+        map=rollout.map, agents=rollout.agents, ego=ego, current=int(t), route=rollout.route,
+        vehicle=rollout.vehicle, name=rollout.scene_name, dataset=rollout.dataset)
     if base is not None:
         kw["goal_xy"] = base.goal_xy
     return Scene(**kw)

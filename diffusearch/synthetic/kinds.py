@@ -129,6 +129,7 @@ def _by_gap(layout, make_specs, cands, d_target: float, keep: int = 10) -> list[
     cands = list(cands)
     specs = make_specs(None)
     res = simulate(layout.paths, specs, NUM_STEPS)
+    assert res is not None  # only abort_on_ego_overlap runs return None
     t = np.asarray(cands)
     if t.size == 0:
         return []

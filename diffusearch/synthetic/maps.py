@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import shapely
@@ -273,7 +274,7 @@ def intersection(arm_length_m: float = 150.0, inner_m: float = 10.0, *,
             ref = ref_cache[lid]
             conns = tuple(1000 + 100 * (i if incoming else j) + 10 * (j if incoming else i)
                           for j in range(4) if j != i)
-            links = {"successors": conns} if incoming else {"predecessors": conns}
+            links: dict[str, Any] = {"successors": conns} if incoming else {"predecessors": conns}
             lanes[lid] = offset_lane(lid, ref, 0.0, ref.length_m, 0.0, width_m=width_m,
                                      speed_limit_mps=speed_limit_mps, **links)
     return Layout(_make_map(lanes, "intersection"), paths, width_m,

@@ -262,7 +262,7 @@ def build(objectives, horizon: int, cfg: CasadiConfig, template_ctx) -> Ocp:
     cx, cy = rx + off * cos_p, ry + off * sin_p
     ego = ca.horzcat(cx, cy, rpsi, rv)  # [T, 4] centre states, local frame
 
-    cost = 0
+    cost: Any = 0  # then CasADi MX
     slacked = {}  # term -> (violations that its slacks bound from above, penalty of the slacks)
     viol_coll = viol_drv = ca.MX(0, 1)
     ccx, ccy, ccos, csin = (ca.vertcat(*[e[t] for t in checked]) for e in (cx, cy, cos_p, sin_p))
@@ -328,6 +328,8 @@ def build(objectives, horizon: int, cfg: CasadiConfig, template_ctx) -> Ocp:
                                                                / (t_steps - 2)))
 
     # stage-wise order (fatrop's structure): interval j's dynamics, then its slack rows
+    lbg: Any  # lists of rows, then their arrays
+    ubg: Any
     g, lbg, ubg = [], [], []
     slack_init = [ca.fmax(*slacked[nm][0]) if len(slacked[nm][0]) == 2 else slacked[nm][0][0]
                   for nm, _ in slack_items]
@@ -392,7 +394,7 @@ def _expandable(w, p, f, g) -> bool:
 
 def _make_solver(nlp, cfg: CasadiConfig, expand: bool, stop, equality):
     """The configured solver; ``stop``: an iteration callback (or None)."""
-    common = {"expand": expand, "print_time": False}
+    common: dict[str, Any] = {"expand": expand, "print_time": False}
     if stop is not None:
         common["iteration_callback"] = stop
     if cfg.jit:

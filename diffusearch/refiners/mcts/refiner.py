@@ -176,8 +176,10 @@ class MCTSRefiner:
         return SearchResult(
             actions=acts, trajectory=np.array(proposal, np.float64), reward=0.0,
             kept_proposal=True, proposal_reward=0.0, proposal_actions=acts, best_reward=0.0,
-            principal_variation=np.zeros(1, np.int64), tree=None, simulations=0,
-            trajectories=1, reward_calls=1, reward_time_s=0.0,
+            principal_variation=np.zeros(1, np.int64),
+            # no search ran: no tree (its readers check res.tree is not None)
+            tree=None,  # type: ignore[arg-type]
+            simulations=0, trajectories=1, reward_calls=1, reward_time_s=0.0,
             time_s=time.perf_counter() - t_start)
 
     def refine(self, prediction: Prediction, context: PlanningContext, objectives: ObjectiveSet,

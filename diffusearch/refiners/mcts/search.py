@@ -104,6 +104,11 @@ class SearchResult:
 class _Search:
     """State of one search (the tree plus running statistics); used only by :func:`search`."""
 
+    # set by :func:`search` after construction
+    backup: Literal["max", "mean"]
+    q_normalization: Literal["tree", "siblings"]
+    log_values: bool
+
     def __init__(self, state0, proposal_actions, reward_fn, grid, steps_per_action, capacity,
                  prior_sigma, vehicle, dt_s, seed, completion="replay", track_horizon_steps=30,
                  residual=False):

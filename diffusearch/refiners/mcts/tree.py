@@ -9,6 +9,7 @@ its path for action intervals ``0 .. d-1``; the children of a node are stored co
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -57,7 +58,7 @@ class Tree:
     @classmethod
     def allocate(cls, capacity: int, max_depth: int) -> "Tree":
         """Empty tree with room for ``capacity`` nodes of depth <= ``max_depth``."""
-        arrays = {k: np.zeros(capacity, dt) for k, dt in _FIELDS_1D.items()}
+        arrays: dict[str, Any] = {k: np.zeros(capacity, dt) for k, dt in _FIELDS_1D.items()}
         arrays["child_start"][:] = -1
         return cls(state=np.zeros((capacity, 4)), path=np.full((capacity, max_depth), -1, np.int64),
                    **arrays)
