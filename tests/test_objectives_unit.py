@@ -332,3 +332,17 @@ def test_with_prediction_equals_a_context_built_from_it():
         np.testing.assert_array_equal(got.esdf.origin_xy, want.esdf.origin_xy)
     with pytest.raises(ValueError, match="no scene"):
         ob.with_prediction(dataclasses.replace(base, scene=None), moved)
+
+
+def test_route_centerline_never_runs_backwards_through_a_lane_change():
+    """A route that changes into the adjacent lane continues on it from beside the previous
+    lane's end: no segment of the polyline points back along the road."""
+    from worlds import straight_lane, lane_map
+
+    short = straight_lane(1, y=0.0, x0=-60.0, x1=100.0)
+    beside = straight_lane(2, y=3.5, x0=-60.0, x1=400.0)
+    short = dataclasses.replace(short, adjacent_left=2)
+    scene = dataclasses.replace(SCENE, map=lane_map({1: short, 2: beside}), route=(1, 2))
+    line = ob.planning_context(scene, PRED).route_centerline
+    assert np.all(np.diff(line[:, 0]) >= 0)  # forward only (one lateral step at x = 100)
+    assert line[-1, 1] == pytest.approx(3.5) and line[-1, 0] > 150  # on into the new lane

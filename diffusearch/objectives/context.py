@@ -152,6 +152,20 @@ def _speed_limit(scene: Scene, lane_ids: list[int]) -> float:
     return float(max(DEFAULT_SPEED_LIMIT_MPS, abs(scene.ego_state[3])))
 
 
+def _continuation(end: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The points of the next route lane's centre line ``c`` that continue a polyline ending at
+    ``end``: all but the shared first point of a successor; of a lane changed into (it starts
+    beside the previous lane, not at its end) only the part ahead of ``end``, so the route
+    never runs backwards."""
+    if np.allclose(c[0], end, atol=1e-3):
+        return c[1:]
+    j = int(np.argmin(np.hypot(*(c - end).T)))
+    ahead = c[min(j + 1, len(c) - 1)] - c[max(j - 1, 0)]
+    if np.dot(c[j] - end, ahead) <= 0:
+        j += 1
+    return c[j:]
+
+
 def _route_centerline(scene: Scene, lane_ids: list[int]) -> np.ndarray:
     """Centre polyline ``[P, 2]`` of the route (or the ego lane and its first successors),
     trimmed to the part from 30 m behind the ego to the reach of the horizon."""
@@ -171,8 +185,9 @@ def _route_centerline(scene: Scene, lane_ids: list[int]) -> np.ndarray:
         return np.stack([s0[:2] - _ROUTE_BACK_M * d, s0[:2] + reach * d])
     parts = [lanes[seq[0]].centerline]
     for i in seq[1:]:
-        c = lanes[i].centerline
-        parts.append(c[1:] if np.allclose(c[0], parts[-1][-1], atol=1e-3) else c)
+        part = _continuation(parts[-1][-1], lanes[i].centerline)
+        if len(part):
+            parts.append(part)
     line = np.concatenate(parts).astype(np.float64)
     seg = np.hypot(*np.diff(line, axis=0).T)
     keep = np.r_[True, seg > 1e-6]
