@@ -23,6 +23,7 @@ from diffusearch.model.denoiser import JointModel, ModelConfig
 from diffusearch.model.guidance import GuidanceConfig, guide_x0, local_to_map_states
 from diffusearch.model.sampler import SamplerConfig, sample, smoothing_projection
 from diffusearch.model.scheduler import VPSchedule
+from diffusearch.proposals import constant_velocity_prediction
 from diffusearch.scene import features as ft
 from diffusearch.types import Prediction, Scene
 
@@ -185,7 +186,8 @@ class DiffusionModel:
             seed: RNG seed of the initial noise.
             steps: solver steps (<= 10 recommended).
             context: a prebuilt ``PlanningContext`` (else built with
-                ``objectives.planning_context`` from a constant-velocity stand-in).
+                ``objectives.planning_context`` from
+                ``proposals.constant_velocity_prediction``, as the Planner builds it).
             guidance_config: guidance settings for this call (default: the model's own).
             deadline: ``time.perf_counter()`` time after which no further solver step starts
                 (the latest clean estimate is returned); None: all ``steps``.
@@ -206,7 +208,7 @@ class DiffusionModel:
     def _cost_fn(self, scene: Scene, st: ft.SceneTensors, objectives, context):
         objs = objectives if objectives is not None else ob.ObjectiveSet.default()
         if context is None:
-            context = ob.planning_context(scene, _cv_stand_in(scene, st))
+            context = ob.planning_context(scene, constant_velocity_prediction(scene))
         loss = ob.guidance_loss(objs, context)  # float32; map->local shift in float64
         k = int(st.target_mask[1:, 0].sum())
 
@@ -219,26 +221,6 @@ class DiffusionModel:
 def _slots(st: ft.SceneTensors) -> np.ndarray:
     """Indices (1..K-1) of the predicted neighbour slots that hold an agent."""
     return np.flatnonzero(st.target_mask[1:, 0]) + 1
-
-
-def _cv_stand_in(scene: Scene, st: ft.SceneTensors) -> Prediction:
-    """Constant-velocity prediction of the model's predicted neighbours (for the context)."""
-    t = ft.HORIZON_STEPS
-    ego = scene.ego_state
-    steps = np.arange(1, t + 1) * scene.dt_s
-    idx = _slots(st)
-    order = np.argsort(scene.agents.ids)
-    rows = order[np.searchsorted(scene.agents.ids[order], st.agent_ids[idx])]
-    s = scene.agents.states()[rows, scene.current].reshape(-1, 4)
-    ag = np.repeat(s[:, None], t, 1)
-    ag[..., 0] += np.cos(s[:, None, 2]) * s[:, None, 3] * steps
-    ag[..., 1] += np.sin(s[:, None, 2]) * s[:, None, 3] * steps
-    eg = np.repeat(ego[None], t, 0)
-    eg[:, 0] += np.cos(ego[2]) * ego[3] * steps
-    eg[:, 1] += np.sin(ego[2]) * ego[3] * steps
-    return Prediction(ego=eg, agents=ag, agent_ids=st.agent_ids[idx], agent_size=st.agent_size[idx],
-                      agent_type=st.agent_type[idx], agent_valid=np.ones((len(idx), t), bool),
-                      source="constant_velocity")
 
 
 def _to_prediction(local: torch.Tensor, origin: torch.Tensor, st: ft.SceneTensors,
