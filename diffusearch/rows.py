@@ -55,10 +55,21 @@ from diffusearch.planner import Planner, PlannerConfig
 
 BASELINES = ("expert", "idm", "pdm_closed", "cv_mcts")
 PEERS = ("reactive_planner",)
-DIFFUSEARCH_ROWS = ("diffusion_only", "diffusion_guidance", "diffusion_mcts", "diffusearch",
-                    "diffusearch_paper", "diffusion_mcts_route_set", "diffusearch_route_set",
-                    "diffusion_mcts_cv_agents", "diffusearch_cv_agents",
-                    "diffusion_mcts_route_keeping", "diffusearch_route_keeping")
+# DiffuSearch row -> the options of _diffusearch that make it (the module docstring's table)
+_DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
+    "diffusion_only": dict(guidance=False, refiner="none"),
+    "diffusion_guidance": dict(guidance=True, refiner="none"),
+    "diffusion_mcts": dict(guidance=False, refiner="mcts"),
+    "diffusearch": dict(guidance=True, refiner="mcts"),
+    "diffusearch_paper": dict(guidance=True, refiner="mcts", paper=True),
+    "diffusion_mcts_route_set": dict(guidance=False, refiner="mcts", route_set=True),
+    "diffusearch_route_set": dict(guidance=True, refiner="mcts", route_set=True),
+    "diffusion_mcts_cv_agents": dict(guidance=False, refiner="mcts", cv_agents=True),
+    "diffusearch_cv_agents": dict(guidance=True, refiner="mcts", cv_agents=True),
+    "diffusion_mcts_route_keeping": dict(guidance=False, refiner="mcts", adding=("route_keeping",)),
+    "diffusearch_route_keeping": dict(guidance=True, refiner="mcts", adding=("route_keeping",)),
+}
+DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"
 
 
@@ -154,28 +165,8 @@ def make_planner(name: str):
     """
     if name in _REGISTRY:
         return _REGISTRY[name]()
-    if name == "diffusion_only":
-        return _diffusearch(False, "none")
-    if name == "diffusion_guidance":
-        return _diffusearch(True, "none")
-    if name == "diffusion_mcts":
-        return _diffusearch(False, "mcts")
-    if name == "diffusearch":
-        return _diffusearch(True, "mcts")
-    if name == "diffusearch_paper":
-        return _diffusearch(True, "mcts", paper=True)
-    if name == "diffusion_mcts_route_set":
-        return _diffusearch(False, "mcts", route_set=True)
-    if name == "diffusearch_route_set":
-        return _diffusearch(True, "mcts", route_set=True)
-    if name == "diffusion_mcts_cv_agents":
-        return _diffusearch(False, "mcts", cv_agents=True)
-    if name == "diffusearch_cv_agents":
-        return _diffusearch(True, "mcts", cv_agents=True)
-    if name == "diffusion_mcts_route_keeping":
-        return _diffusearch(False, "mcts", adding=("route_keeping",))
-    if name == "diffusearch_route_keeping":
-        return _diffusearch(True, "mcts", adding=("route_keeping",))
+    if name in _DIFFUSEARCH_OPTIONS:
+        return _diffusearch(**_DIFFUSEARCH_OPTIONS[name])
     if name.startswith(_ABLATION_PREFIX):
         return _diffusearch(True, "mcts", without=(name[len(_ABLATION_PREFIX):],))
     raise KeyError(f"unknown planner row {name!r}; known: {', '.join(names())}")
