@@ -130,7 +130,9 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
     objectives = ObjectiveSet.default().without(*without).including(*adding)
     options: dict[str, Any] = dict(guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
     if not paper:
-        objectives = objectives.with_params(drivable={"margin_m": CLOSED_LOOP_DRIVABLE_MARGIN_M})
+        if "drivable" in objectives.names:  # the ablation without it has no margin to set
+            objectives = objectives.with_params(
+                drivable={"margin_m": CLOSED_LOOP_DRIVABLE_MARGIN_M})
         if refiner != "none":
             options["route_proposal"] = True
             if route_set:

@@ -130,3 +130,19 @@ def test_benchmark_rows_use_the_closed_loop_settings_and_the_paper_row_does_not(
         assert alt.route_speed_fractions == rows.CLOSED_LOOP_ROUTE_SPEED_FRACTIONS
     assert rows.make_planner("diffusearch_route_set").config.guidance_config == \
         ds.config.guidance_config
+
+
+def test_every_row_builds_including_the_ablations():
+    """Each named row makes a planner; an ablation drops exactly its objective (the one without
+    drivable has no drivable margin to set) and keeps the closed-loop settings of the rest."""
+    for name in rows.names():
+        if name in rows.PEERS:
+            continue  # third-party extra, covered by tests/test_peers.py
+        assert hasattr(rows.make_planner(name), "plan"), name
+    for term in ob.ObjectiveSet.default().names:
+        ablated = rows.make_planner(f"diffusearch_no_{term}")
+        assert term not in ablated.objectives.names and term not in ablated.guidance_objectives.names
+        assert len(ablated.objectives.names) == 3 and ablated.config.route_proposal
+        if term != "drivable":
+            assert ablated.objectives.params["drivable"].margin_m == \
+                rows.CLOSED_LOOP_DRIVABLE_MARGIN_M
