@@ -16,7 +16,7 @@ import numpy as np
 import shapely
 
 from diffusearch.geometry import esdf_grid, signed_distance_grid
-from diffusearch.types import EsdfGrid, Map
+from diffusearch.types import DirectionGrid, EsdfGrid, Map
 
 _DERIVED: dict[int, dict] = {}
 
@@ -69,6 +69,67 @@ def _esdf_from_tiles(m: Map, c: np.ndarray, size_m: float, resolution_m: float):
             values[a * k:(a + 1) * k + 1, b * k:(b + 1) * k + 1] = cache[key]
     origin = c - 0.5 * (n - 1) * resolution_m
     return EsdfGrid(origin_xy=origin, resolution_m=resolution_m, values=values)
+
+
+LANE_DIRECTION_RESOLUTION_M = 0.5
+LANE_DIRECTION_AGREEMENT = 0.7  # |mean of the covering lanes' unit directions| kept from here
+
+
+def lane_direction(m: Map, resolution_m: float = LANE_DIRECTION_RESOLUTION_M) -> DirectionGrid:
+    """The lanes' driving direction over the whole map (cached): at each grid point inside a
+    lane, the unit direction of its centre line's nearest segment, averaged over the covering
+    lanes; zero off the lanes and where that mean is shorter than
+    :data:`LANE_DIRECTION_AGREEMENT` (lanes of crossing or opposite directions)."""
+    cache = derived(m)
+    key = ("lane_direction", float(resolution_m))
+    if key in cache:
+        return cache[key]
+    polys = lane_polygons(m)
+    ids = [i for i in polys if not polys[i].is_empty]
+    if not ids:
+        grid = DirectionGrid(origin_xy=np.zeros(2), resolution_m=float(resolution_m),
+                             values=np.zeros((2, 2, 2), np.float32))
+        cache[key] = grid
+        return grid
+    bounds = shapely.bounds(np.array([polys[i] for i in ids], dtype=object))  # [L, 4]
+    origin = np.floor(bounds[:, :2].min(0) / resolution_m) * resolution_m - resolution_m
+    shape = (np.ceil((bounds[:, 2:].max(0) - origin) / resolution_m).astype(np.int64) + 2)[::-1]
+    acc = np.zeros((*shape, 2), np.float64)
+    count = np.zeros(tuple(shape), np.int64)
+    for lane_id in ids:
+        poly = polys[lane_id]
+        j0, i0 = np.floor((np.asarray(poly.bounds[:2]) - origin) / resolution_m).astype(np.int64)
+        j1, i1 = np.ceil((np.asarray(poly.bounds[2:]) - origin) / resolution_m).astype(np.int64)
+        ii, jj = np.mgrid[i0:i1 + 1, j0:j1 + 1]
+        x, y = origin[0] + jj * resolution_m, origin[1] + ii * resolution_m
+        shapely.prepare(poly)
+        inside = shapely.intersects_xy(poly, x, y)
+        if not inside.any():
+            continue
+        acc[ii[inside], jj[inside]] += _segment_directions(
+            np.asarray(m.lanes[lane_id].centerline, np.float64),
+            np.stack([x[inside], y[inside]], -1))
+        count[ii[inside], jj[inside]] += 1
+    mean = acc / np.maximum(count, 1)[..., None]
+    coherent = np.hypot(mean[..., 0], mean[..., 1]) >= LANE_DIRECTION_AGREEMENT
+    grid = DirectionGrid(origin_xy=origin, resolution_m=float(resolution_m),
+                         values=np.where(coherent[..., None], mean, 0.0).astype(np.float32))
+    cache[key] = grid
+    return grid
+
+
+def _segment_directions(line: np.ndarray, pts: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """Unit direction ``[N, 2]`` of the segment of ``line [P, 2]`` nearest to each point."""
+    start, seg = line[:-1], np.diff(line, axis=0)
+    length2 = np.maximum((seg * seg).sum(-1), 1e-12)
+    unit = seg / np.sqrt(length2)[:, None]
+    out = np.empty((len(pts), 2))
+    for a in range(0, len(pts), chunk):
+        r = pts[a:a + chunk, None, :] - start  # [n, S, 2]
+        t = np.clip((r * seg).sum(-1) / length2, 0.0, 1.0)
+        d2 = ((r - t[..., None] * seg) ** 2).sum(-1)
+        out[a:a + chunk] = unit[np.argmin(d2, -1)]
+    return out
 
 
 def lane_polygons(m: Map) -> dict[int, Any]:

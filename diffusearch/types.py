@@ -305,6 +305,20 @@ class EsdfGrid:
 
 
 @dataclass(frozen=True)
+class DirectionGrid:
+    """Lane driving direction on a regular grid (the layout of :class:`EsdfGrid`).
+
+    values[i, j] is the mean unit direction [2] of the lanes covering the point
+    (origin_x + j * res, origin_y + i * res); (0, 0) off the lanes and where the covering lanes
+    disagree (an intersection's crossing connectors, the border between opposite lanes).
+    """
+
+    origin_xy: np.ndarray  # [2] position of values[0, 0]
+    resolution_m: float
+    values: np.ndarray  # [H, W, 2] float32
+
+
+@dataclass(frozen=True)
 class Map:
     """Lane graph and drivable area.
 
@@ -502,6 +516,7 @@ class PlanningContext:
     speed_limit_mps: float  # limit on the ego's route here
     route_centerline: np.ndarray  # [P, 2] centre polyline of the ego's route lanes
     dt_s: float = DT_S
+    lane_direction: DirectionGrid | None = None  # the map's lane directions (whole map)
     scene: Scene | None = None  # the source scene (for user objectives; may be None)
 
 

@@ -38,6 +38,7 @@ from diffusearch.objectives.progress import ProgressParams  # noqa: E402
 from diffusearch.objectives.comfort import ComfortParams  # noqa: E402
 # opt-in terms (not in ObjectiveSet.default())
 from diffusearch.objectives.route import RouteKeepingParams  # noqa: E402
+from diffusearch.objectives import direction as _direction  # noqa: E402,F401
 
 __all__ = [
     "PAPER_OBJECTIVES", "Backend", "BackendMissingError", "ObjectiveHandle", "ObjectiveParams",

@@ -79,6 +79,27 @@ def esdf_lookup_torch(quad, shape, origin, inv_res, xy):
             + fy * ((1 - fx) * q[..., 2] + fx * q[..., 3]))
 
 
+def vector_corners(values):
+    """[H, W, C] grid -> [H * W, 4, C], the four bilinear neighbours of each cell per channel."""
+    return torch.stack([esdf_corners(values[..., k]) for k in range(values.shape[-1])], -1)
+
+
+def vector_lookup_torch(quad, shape, origin, inv_res, xy):
+    """Bilinear lookup of a vector grid (``quad [H * W, 4, C]`` from :func:`vector_corners`)
+    at ``xy [..., 2]`` -> ``[..., C]``, clamped at the border, differentiable in ``xy``."""
+    h, w = shape
+    g = (xy - origin) * inv_res
+    gx = g[..., 0].clamp(0.0, w - 1.000001)
+    gy = g[..., 1].clamp(0.0, h - 1.000001)
+    j0 = gx.detach().floor()
+    i0 = gy.detach().floor()
+    fx, fy = (gx - j0)[..., None], (gy - i0)[..., None]
+    idx = (i0 * w + j0).long()
+    q = torch.index_select(quad, 0, idx.reshape(-1)).view(*idx.shape, *quad.shape[1:])
+    return ((1 - fy) * ((1 - fx) * q[..., 0, :] + fx * q[..., 1, :])
+            + fy * ((1 - fx) * q[..., 2, :] + fx * q[..., 3, :]))
+
+
 def smooth_max_casadi(terms, k: float):
     """log-sum-exp smooth maximum of a list of same-shape MX (>= max, <= max + ln(n)/k)."""
     m = terms[0]

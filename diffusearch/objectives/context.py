@@ -19,8 +19,9 @@ import numpy as np
 import torch
 
 from diffusearch import map_index
-from diffusearch.objectives._ops import esdf_corners
-from diffusearch.types import DT_S, HORIZON_STEPS, EsdfGrid, PlanningContext, Prediction, Scene
+from diffusearch.objectives._ops import esdf_corners, vector_corners
+from diffusearch.types import (DT_S, HORIZON_STEPS, DirectionGrid, EsdfGrid, PlanningContext,
+                               Prediction, Scene)
 
 # Fallback when no lane at the ego (or on its route) has a speed limit: 50 km/h, or the ego's
 # current speed when it already drives faster (a recorded human's speed is evidence of the limit).
@@ -67,7 +68,8 @@ def planning_context(scene: Scene, prediction: Prediction, *, esdf_size_m: float
     return PlanningContext(
         ego_state0=s0, vehicle=scene.vehicle, agent_boxes=boxes, agent_valid=valid, esdf=esdf,
         speed_limit_mps=_speed_limit(scene, lane_ids),
-        route_centerline=_route_centerline(scene, lane_ids), dt_s=prediction.dt_s, scene=scene)
+        route_centerline=_route_centerline(scene, lane_ids), dt_s=prediction.dt_s,
+        lane_direction=map_index.lane_direction(scene.map), scene=scene)
 
 
 def with_prediction(ctx: PlanningContext, prediction: Prediction, *,
@@ -219,6 +221,10 @@ class TorchContext:
         esdf_inv_res: [] 1 / resolution [1/m].
         speed_limit_mps: [] speed limit [m/s].
         route_centerline: [P, 2] route centre polyline, local frame.
+        lane_dir_quad: [H * W, 4, 2] bilinear neighbours of the lane-direction grid
+            (``PlanningContext.lane_direction``; a zero grid where the context has none).
+        lane_dir_shape: (H, W); lane_dir_origin: [2] local position of its cell (0, 0) [m];
+        lane_dir_inv_res: [] 1 / its resolution [1/m].
         dt_s: step [s] (a Python float: constant across scenes).
         source: the numpy :class:`PlanningContext` (for user terms; not traced by compile).
     """
@@ -234,6 +240,10 @@ class TorchContext:
     esdf_inv_res: torch.Tensor
     speed_limit_mps: torch.Tensor
     route_centerline: torch.Tensor
+    lane_dir_quad: torch.Tensor
+    lane_dir_shape: tuple[int, int]
+    lane_dir_origin: torch.Tensor
+    lane_dir_inv_res: torch.Tensor
     dt_s: float = DT_S
     source: PlanningContext | None = None
 
@@ -292,6 +302,24 @@ def _esdf_tensors(g: EsdfGrid, dtype, device):
     return values, quad
 
 
+_NO_DIRECTION = DirectionGrid(origin_xy=np.zeros(2), resolution_m=1.0,
+                              values=np.zeros((2, 2, 2), np.float32))
+
+
+def _direction_tensors(g: DirectionGrid, dtype, device):
+    """``quad [H*W, 4, 2]`` of a lane-direction grid, cached per grid object (one per map)."""
+    key = ("direction", id(g), str(dtype), str(device))
+    hit = _ESDF_TENSORS.get(key)
+    if hit is not None and hit[0]() is g:
+        return hit[2]
+    values = torch.as_tensor(np.asarray(g.values, np.float64), dtype=dtype, device=device)
+    quad = vector_corners(values)
+    while len(_ESDF_TENSORS) >= _ESDF_TENSORS_MAX:
+        _ESDF_TENSORS.pop(next(iter(_ESDF_TENSORS)))
+    _ESDF_TENSORS[key] = (weakref.ref(g), values, quad)
+    return quad
+
+
 def _torch_context(ctx: PlanningContext, dtype, device) -> TorchContext:
     o = np.asarray(ctx.ego_state0[:2], np.float64)
 
@@ -307,6 +335,7 @@ def _torch_context(ctx: PlanningContext, dtype, device) -> TorchContext:
     s0[:2] -= o
     g: EsdfGrid = ctx.esdf
     values, quad = _esdf_tensors(g, dtype, device)
+    d: DirectionGrid = ctx.lane_direction if ctx.lane_direction is not None else _NO_DIRECTION
     return TorchContext(
         origin_xy=o, ego_state0=t(s0), ego_size=t([ctx.vehicle.length_m, ctx.vehicle.width_m]),
         agent_boxes=t(boxes), agent_valid=torch.as_tensor(valid, device=device),
@@ -314,4 +343,7 @@ def _torch_context(ctx: PlanningContext, dtype, device) -> TorchContext:
         esdf_origin=t(np.asarray(g.origin_xy, np.float64) - o),
         esdf_inv_res=t(1.0 / g.resolution_m), speed_limit_mps=t(ctx.speed_limit_mps),
         route_centerline=t(np.asarray(ctx.route_centerline, np.float64) - o),
-        dt_s=float(ctx.dt_s), source=ctx)
+        lane_dir_quad=_direction_tensors(d, dtype, device),
+        lane_dir_shape=(int(d.values.shape[0]), int(d.values.shape[1])),
+        lane_dir_origin=t(np.asarray(d.origin_xy, np.float64) - o),
+        lane_dir_inv_res=t(1.0 / d.resolution_m), dt_s=float(ctx.dt_s), source=ctx)
