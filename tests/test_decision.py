@@ -121,11 +121,16 @@ def test_report_only_tabulates_without_simulating(tmp_path):
     args = p.parse_args(["--split", "synthetic", "--per-dataset", "1", "--hard", "0",
                          "--planners", "idm", "--agents", "log", "--workers", "0",
                          "--out", str(out), "--no-progress", "--render-worst", "0",
-                         "--report-only", "--duration", "2"])
+                         "--report-only", "--duration", "2", "--section",
+                         str(tmp_path / "doc.md"), "--section-name", "decision-b"])
+    (tmp_path / "doc.md").write_text("<!-- decision:begin -->\nkept\n<!-- decision:end -->\n")
     assert decision.run(args) == 0
     rows = (out / "results.jsonl").read_text().splitlines()
     assert len(rows) == 1  # nothing was simulated
     assert "Simulations per row: idm" in (out / "decision.md").read_text()
+    doc = (tmp_path / "doc.md").read_text()
+    assert "kept" in doc and "<!-- decision-b:begin -->" in doc  # the named block, the other kept
+    assert "Simulations per row: idm" in doc.split("<!-- decision-b:begin -->")[1]
 
 
 def test_header_names_the_commit_of_rows_resumed_with_newer_code():

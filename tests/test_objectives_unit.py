@@ -18,7 +18,8 @@ from diffusearch.objectives.casadi_context import cubic_bspline
 from diffusearch.objectives.collision import (box_signed_distance_fast, casadi_signed_distances,
                                               disc_cover, near_signed_distances, signed_distances)
 from diffusearch.types import Prediction, Scene
-from worlds import straight_road, tracks
+from diffusearch import map_index
+from worlds import lane_map, straight_lane, straight_road, tracks
 
 
 def _random_boxes(rng, n, size_lo=(0.5, 0.3)):
@@ -346,3 +347,63 @@ def test_route_centerline_never_runs_backwards_through_a_lane_change():
     line = ob.planning_context(scene, PRED).route_centerline
     assert np.all(np.diff(line[:, 0]) >= 0)  # forward only (one lateral step at x = 100)
     assert line[-1, 1] == pytest.approx(3.5) and line[-1, 0] > 150  # on into the new lane
+
+
+def _two_way_scene(y_ego: float, heading: float, speed: float):
+    """A two-way road (lane 1 along +x at y = 0, lane 2 along -x at y = 3.5) and the ego alone."""
+    road = lane_map([straight_lane(1, 0.0, -60.0, 300.0),
+                     straight_lane(2, 3.5, -60.0, 300.0, forward=False)])
+    k = np.arange(101) * 0.1 - 2.0
+    ego = np.stack([speed * np.cos(heading) * k, y_ego + speed * np.sin(heading) * k,
+                    np.full_like(k, heading), np.full_like(k, speed)], -1)[None]
+    scene = Scene(map=road, agents=tracks(np.zeros((0, 101, 4))), ego=tracks(ego, ids=[1]),
+                  current=20)
+    pred = Prediction(ego=ego[0, 21:], agents=np.zeros((0, 80, 4)), agent_ids=np.zeros(0, int),
+                      agent_size=np.zeros((0, 2)), agent_type=np.zeros(0, np.int8),
+                      agent_valid=np.zeros((0, 80), bool))
+    return scene, ob.planning_context(scene, pred), pred.ego
+
+
+def test_lane_direction_grid_is_the_lane_direction_and_zero_where_lanes_disagree():
+    scene, ctx, _ = _two_way_scene(0.0, 0.0, 10.0)
+    g = map_index.lane_direction(scene.map)
+    assert ctx.lane_direction is g  # one grid per map, shared by every cycle's context
+
+    def at(x, y):
+        i, j = np.round((np.array([y, x]) - g.origin_xy[::-1]) / g.resolution_m).astype(int)
+        return g.values[i, j]
+
+    np.testing.assert_allclose(at(100.0, 0.5), [1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(at(100.0, 3.0), [-1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(at(100.0, 6.0), [0.0, 0.0])  # off the lanes (the grid border)
+    both_ways = lane_map([straight_lane(1, 0.0, -60.0, 300.0),  # one street, two directions
+                          straight_lane(2, 0.0, -60.0, 300.0, forward=False)])
+    assert not np.abs(map_index.lane_direction(both_ways).values).any()
+
+
+@pytest.mark.parametrize("y, heading, speed, expected", [
+    (0.0, 0.0, 10.0, 0.0),        # with its lane
+    (3.5, 0.0, 10.0, 10.0),       # along +x in the lane driven towards -x: 10 m/s against it
+    (3.5, np.pi, 10.0, 0.0),      # the same lane the right way
+    (3.5, 0.0, 0.0, 0.0),         # standing in it
+    (0.0, np.pi, 6.0, 6.0),       # lane 1 the wrong way
+])
+def test_driving_direction_is_the_speed_against_the_lane(y, heading, speed, expected):
+    _, ctx, ego = _two_way_scene(y, heading, speed)
+    objs = ob.ObjectiveSet.from_names(["driving_direction"])
+    assert "driving_direction" not in ob.ObjectiveSet.default().names
+    trajs = ego[None, :40]  # 4 s: the ego stays inside the lane it starts in
+    cost = ob.breakdown(objs, ctx, trajs)["driving_direction"]
+    np.testing.assert_allclose(cost, [expected], atol=1e-4)
+    x = torch.tensor(trajs, dtype=torch.float64)
+    np.testing.assert_allclose(ob.guidance_loss(objs, ctx)(x).detach().numpy(), 20.0 * cost,
+                               rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(ob.mcts_reward(objs, ctx, compile=False)(trajs), -20.0 * cost,
+                               rtol=1e-6, atol=1e-9)
+
+
+def test_driving_direction_has_no_casadi_form_and_says_so():
+    import casadi as ca
+    objs = ob.ObjectiveSet.default().including("driving_direction")
+    with pytest.raises(ob.BackendMissingError, match="driving_direction.*casadi"):
+        ob.casadi_cost(objs, ca.MX.sym("x", 80, 4), None)

@@ -292,6 +292,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="tabulate the store in --out without simulating what is missing")
     p.add_argument("--section", default=None,
                    help="also write the tables into this doc (e.g. docs/CLOSED_LOOP.md)")
+    p.add_argument("--section-name", default="decision",
+                   help="the doc's block to write: <!-- NAME:begin --> ... <!-- NAME:end -->")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -369,5 +371,5 @@ def _run(args: argparse.Namespace, benchmark) -> int:
     (out / "decision_scenes.json").write_text(json.dumps([s.name for s in scenes], indent=1))
     print(head + md)
     if args.section:
-        write_section(Path(args.section), "decision", head + md)
+        write_section(Path(args.section), args.section_name, head + md)
     return 0

@@ -32,7 +32,8 @@ CHECKS: tuple[str, ...] = ("zero_on_ideal", "positive_on_violation", "finite_non
 
 # the violation the contract uses for each built-in term (others: the first one that violates)
 BUILTIN_VIOLATION = {"collision": "colliding", "drivable": "off_road", "progress": "slow",
-                     "comfort": "jerky", "route_keeping": "off_centre"}
+                     "comfort": "jerky", "route_keeping": "off_centre",
+                     "driving_direction": "wrong_way"}
 
 
 # ----------------------------------------------------------------------------- tiny world
@@ -102,13 +103,16 @@ def violations() -> dict:
     free, busy = contexts()
     k = np.arange(1, T + 1) * 0.1
     off_centre, off_road, jerky = IDEAL.copy(), IDEAL.copy(), IDEAL.copy()
+    wrong_way = line(0.0, 0.0, -10.0, T, start=1)  # along -x in lane 1 (driven towards +x)
+    wrong_way[:, 2:] = [np.pi, 10.0]
     off_centre[:, 1] += _smooth_offset(1.2)
     off_road[:, 1] -= _smooth_offset(3.5)  # ends 3.5 m right of lane 1: outside the road
     jerky[:, 0] += 0.3 * np.sin(2 * np.pi * k / 0.8)  # jerk amplitude 0.3 (2 pi / 0.8)^3 ~ 145
     return {"colliding": (busy, line(0.0, 0.0, 10.0, T, start=1)),  # into the stopped car
             "off_centre": (free, off_centre), "off_road": (free, off_road),
             "slow": (free, line(0.0, 0.0, 2.0, T, start=1)), "jerky": (free, jerky),
-            "fast": (free, line(0.0, 0.0, 18.0, T, start=1))}  # 1.2 x the 15 m/s limit
+            "fast": (free, line(0.0, 0.0, 18.0, T, start=1)),  # 1.2 x the 15 m/s limit
+            "wrong_way": (free, wrong_way)}
 
 
 # ----------------------------------------------------------------------------- helpers
