@@ -68,6 +68,7 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusearch_cv_agents": dict(guidance=True, refiner="mcts", cv_agents=True),
     "diffusion_mcts_route_keeping": dict(guidance=False, refiner="mcts", adding=("route_keeping",)),
     "diffusearch_route_keeping": dict(guidance=True, refiner="mcts", adding=("route_keeping",)),
+    "diffusion_mcts_direction": dict(guidance=False, refiner="mcts", adding=("driving_direction",)),
     "diffusearch_direction": dict(guidance=True, refiner="mcts", adding=("driving_direction",)),
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
