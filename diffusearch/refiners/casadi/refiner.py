@@ -284,7 +284,10 @@ class _Scorer:
     def costs(self, trajs: np.ndarray) -> np.ndarray:
         """[B] weighted objective values of trajectories [B, T, 4] (one batched call)."""
         bd = self._breakdown(self._objs, self._tctx, np.asarray(trajs, np.float64))
-        return sum(self._w[k] * np.asarray(bd[k], np.float64) for k in self._w)
+        total = np.zeros(len(trajs))
+        for k in self._w:
+            total = total + self._w[k] * np.asarray(bd[k], np.float64)
+        return total
 
 
 def _finish(result: dict, proposal, cost_prop: float, state0, vehicle, scorer: _Scorer,
