@@ -70,6 +70,8 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusearch_route_keeping": dict(guidance=True, refiner="mcts", adding=("route_keeping",)),
     "diffusion_mcts_direction": dict(guidance=False, refiner="mcts", adding=("driving_direction",)),
     "diffusearch_direction": dict(guidance=True, refiner="mcts", adding=("driving_direction",)),
+    "diffusearch_heading": dict(guidance=True, refiner="mcts", adding=("driving_direction",),
+                                params={"driving_direction": {"speed_weighted": False}}),
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"
@@ -124,12 +126,15 @@ _REGISTRY: dict[str, Callable[[], object]] = {"expert": _expert, "idm": _idm, "p
 
 def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
                  paper: bool = False, route_set: bool = False, cv_agents: bool = False,
-                 adding: tuple[str, ...] = ()):
+                 adding: tuple[str, ...] = (), params: dict[str, dict] | None = None):
     """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``;
     ``route_set``: PDM-Closed's proposal set as route priors instead of the centre line;
     ``cv_agents``: constant-velocity hypotheses of the agents ahead in the refiner's world;
-    ``adding``: registered objectives added to the paper's four (guidance and MCTS alike)."""
+    ``adding``: registered objectives added to the paper's four (guidance and MCTS alike);
+    ``params``: their parameters ({objective: {field: value}})."""
     objectives = ObjectiveSet.default().without(*without).including(*adding)
+    if params:
+        objectives = objectives.with_params(**params)
     options: dict[str, Any] = dict(guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
     if not paper:
         if "drivable" in objectives.names:  # the ablation without it has no margin to set

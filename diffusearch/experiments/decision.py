@@ -276,6 +276,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="val scenes per dataset (seeded hash order)")
     p.add_argument("--max-scenes", type=benchmark._int_at_least(1), default=None,
                    help="only the first N scenes of the split (datasets interleaved)")
+    p.add_argument("--datasets", default=None,
+                   help="only these datasets' scenes (comma list, e.g. SinD; default all)")
     p.add_argument("--hard", type=benchmark._int_at_least(0), default=HARD_PER_DATASET,
                    help="extra hard val scenes per dataset (SinD, exiD)")
     p.add_argument("--workers", type=benchmark._workers, default="2",
@@ -334,6 +336,12 @@ def _run(args: argparse.Namespace, benchmark) -> int:
                                     args.duration, args.split)
     if not scenes:
         raise SystemExit("decide: no scenes (is the data folder there? see --data)")
+    if args.datasets:
+        keep = {d.strip() for d in args.datasets.split(",") if d.strip()}
+        unknown = keep - {s.dataset for s in scenes}
+        if unknown:
+            raise SystemExit(f"decide --datasets: no scenes of {sorted(unknown)} in the split")
+        scenes = [s for s in scenes if s.dataset in keep]
     total = len(scenes)
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
     out = Path(args.out)
@@ -346,10 +354,12 @@ def _run(args: argparse.Namespace, benchmark) -> int:
         progress=not args.no_progress, simulate_missing=not args.report_only)
     renders = (render_worst(rows, planners, out / "rollouts", out / "worst", args.render_worst)
                if args.render_worst > 0 else {})
-    datasets = ["synthetic"] if args.split == "synthetic" else list(DATASETS)
+    datasets = (["synthetic"] if args.split == "synthetic"
+                else [d for d in DATASETS if any(s.dataset == d for s in scenes)])
     md = report(rows, datasets, planners, modes, renders)
     n_hard = sum(1 for s in {r["scenario"]: r.get("hard") for r in rows}.values() if s)
     limit = f" --max-scenes {args.max_scenes}" if args.max_scenes else ""
+    limit += f" --datasets {args.datasets}" if args.datasets else ""
     rows_arg = ("" if args.planners == ",".join(DECISION_ROWS) else f" --planners {args.planners}")
     head = (f"Command: `diffusearch decide{rows_arg} --split {args.split} "
             f"--per-dataset {args.per_dataset} "

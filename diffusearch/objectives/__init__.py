@@ -38,7 +38,7 @@ from diffusearch.objectives.progress import ProgressParams  # noqa: E402
 from diffusearch.objectives.comfort import ComfortParams  # noqa: E402
 # opt-in terms (not in ObjectiveSet.default())
 from diffusearch.objectives.route import RouteKeepingParams  # noqa: E402
-from diffusearch.objectives import direction as _direction  # noqa: E402,F401
+from diffusearch.objectives.direction import DrivingDirectionParams  # noqa: E402
 
 __all__ = [
     "PAPER_OBJECTIVES", "Backend", "BackendMissingError", "ObjectiveHandle", "ObjectiveParams",
@@ -49,4 +49,5 @@ __all__ = [
     "casadi_breakdown", "casadi_cost", "guidance_loss", "mcts_reward", "torch_threads",
     "CompilePolicy", "compile_policy", "reset_compile_state", "scored_trajectories",
     "CollisionParams", "DrivableParams", "ProgressParams", "ComfortParams", "RouteKeepingParams",
+    "DrivingDirectionParams",
 ]
