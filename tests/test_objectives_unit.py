@@ -407,3 +407,15 @@ def test_driving_direction_has_no_casadi_form_and_says_so():
     objs = ob.ObjectiveSet.default().including("driving_direction")
     with pytest.raises(ob.BackendMissingError, match="driving_direction.*casadi"):
         ob.casadi_cost(objs, ca.MX.sym("x", 80, 4), None)
+
+
+def test_driving_direction_heading_form_is_not_escaped_by_stopping():
+    """speed_weighted=False: the share of steps headed against the lane, standing or not."""
+    objs = ob.ObjectiveSet.from_names(["driving_direction"]).with_params(
+        driving_direction={"speed_weighted": False})
+    for speed in (10.0, 0.0):
+        _, ctx, ego = _two_way_scene(3.5, 0.0, speed)
+        cost = ob.breakdown(objs, ctx, ego[None, :40])["driving_direction"]
+        np.testing.assert_allclose(cost, [1.0], atol=1e-4)
+    _, ctx, ego = _two_way_scene(3.5, np.pi / 2, 5.0)  # across the lane: not against it
+    assert ob.breakdown(objs, ctx, ego[None, :5])["driving_direction"][0] == pytest.approx(0.0, abs=1e-6)
