@@ -143,3 +143,12 @@ def test_header_names_the_commit_of_rows_resumed_with_newer_code():
     assert "idm abc1234" in line and "diffusearch def5678" in line
     both = mixed + [{"planner": "diffusearch", "code": "abc1234"}]
     assert "diffusearch abc1234 + def5678" in _row_commits(both, ["diffusearch"], first)
+
+
+def test_every_variant_row_is_paired_with_its_base():
+    rows = ["pdm_closed", "diffusion_mcts", "diffusearch", "diffusearch_direction",
+            "diffusion_mcts_route_set", "diffusearch_no_comfort", "idm"]
+    assert decision.variant_pairs(rows) == [
+        ("diffusearch", "diffusion_mcts"), ("diffusearch_direction", "diffusearch"),
+        ("diffusion_mcts_route_set", "diffusion_mcts"), ("diffusearch_no_comfort", "diffusearch")]
+    assert decision.variant_pairs(["diffusearch_direction", "pdm_closed"]) == []

@@ -41,11 +41,19 @@ PER_DATASET = 20
 HARD_PER_DATASET = 6
 BOOTSTRAP = 2000
 # compared beside every row vs pdm_closed (when both rows are in the run)
-PAIRS = (("diffusearch", "diffusion_mcts"), ("diffusion_mcts_route_set", "diffusion_mcts"),
-         ("diffusearch_route_set", "diffusearch"), ("diffusion_mcts_cv_agents", "diffusion_mcts"),
-         ("diffusearch_cv_agents", "diffusearch"),
-         ("diffusion_mcts_route_keeping", "diffusion_mcts"),
-         ("diffusearch_route_keeping", "diffusearch"))
+PAIRS = (("diffusearch", "diffusion_mcts"),)
+_VARIANT_BASES = ("diffusearch", "diffusion_mcts")  # a row <base>_<variant> is paired with <base>
+
+
+def variant_pairs(planners) -> list[tuple[str, str]]:
+    """(a, b) paired rows: :data:`PAIRS`, then every ``<base>_<variant>`` row against its base."""
+    present = set(planners)
+    out = [pr for pr in PAIRS if pr[0] in present and pr[1] in present]
+    out += [(p, base) for p in planners for base in _VARIANT_BASES
+            if base in present and p.startswith(base + "_")]
+    return out
+
+
 _SHORT = {"no_ego_at_fault_collisions": "NC", "drivable_area_compliance": "DAC",
           "driving_direction_compliance": "DDC", "ego_is_making_progress": "MP",
           "ego_progress_along_expert_route": "EP", "time_to_collision_within_bound": "TTC",
@@ -224,7 +232,7 @@ def report(rows, datasets, planners, modes, render_paths: dict | None = None) ->
     groups = list(datasets) + ["hard", "all"]
     h1, r1 = cls_ci_table(rows, groups, modes, planners)
     pairs = [(p, "pdm_closed") for p in planners if p != "pdm_closed" and "pdm_closed" in planners]
-    pairs += [pr for pr in PAIRS if pr[0] in planners and pr[1] in planners]
+    pairs += variant_pairs(planners)
     h2, r2 = paired_table(rows, groups, modes, pairs)
     h3, r3 = taxonomy_table(rows, planners, modes)
     md = ("#### Closed-loop score: 100 x mean CLS [95 % bootstrap interval over scenes] "
