@@ -55,6 +55,18 @@ def esdf_corners(values):
     return torch.stack([v[:-1, :-1], v[:-1, 1:], v[1:, :-1], v[1:, 1:]], -1).reshape(-1, 4)
 
 
+def _bilinear_cell(shape, origin, inv_res, xy):
+    """Flat index ``[...]`` of the cell holding each point (clamped to the grid) and the
+    point's fractions ``fx, fy`` inside it (differentiable in ``xy``)."""
+    h, w = shape
+    g = (xy - origin) * inv_res
+    gx = g[..., 0].clamp(0.0, w - 1.000001)
+    gy = g[..., 1].clamp(0.0, h - 1.000001)
+    j0 = gx.detach().floor()
+    i0 = gy.detach().floor()
+    return (i0 * w + j0).long(), gx - j0, gy - i0
+
+
 def esdf_lookup_torch(quad, shape, origin, inv_res, xy):
     """Bilinear lookup (as :meth:`EsdfGrid.lookup`, clamped at the border), differentiable.
 
@@ -65,14 +77,7 @@ def esdf_lookup_torch(quad, shape, origin, inv_res, xy):
     Returns:
         [...] signed distance [m].
     """
-    h, w = shape
-    g = (xy - origin) * inv_res
-    gx = g[..., 0].clamp(0.0, w - 1.000001)
-    gy = g[..., 1].clamp(0.0, h - 1.000001)
-    j0 = gx.detach().floor()
-    i0 = gy.detach().floor()
-    fx, fy = gx - j0, gy - i0
-    idx = (i0 * w + j0).long()
+    idx, fx, fy = _bilinear_cell(shape, origin, inv_res, xy)
     # index_select: the same gather as quad[idx], ~3x faster than advanced indexing on the CPU
     q = torch.index_select(quad, 0, idx.reshape(-1)).view(*idx.shape, 4)  # [..., 4]
     return ((1 - fy) * ((1 - fx) * q[..., 0] + fx * q[..., 1])
@@ -87,14 +92,8 @@ def vector_corners(values):
 def vector_lookup_torch(quad, shape, origin, inv_res, xy):
     """Bilinear lookup of a vector grid (``quad [H * W, 4, C]`` from :func:`vector_corners`)
     at ``xy [..., 2]`` -> ``[..., C]``, clamped at the border, differentiable in ``xy``."""
-    h, w = shape
-    g = (xy - origin) * inv_res
-    gx = g[..., 0].clamp(0.0, w - 1.000001)
-    gy = g[..., 1].clamp(0.0, h - 1.000001)
-    j0 = gx.detach().floor()
-    i0 = gy.detach().floor()
-    fx, fy = (gx - j0)[..., None], (gy - i0)[..., None]
-    idx = (i0 * w + j0).long()
+    idx, fx, fy = _bilinear_cell(shape, origin, inv_res, xy)
+    fx, fy = fx[..., None], fy[..., None]
     q = torch.index_select(quad, 0, idx.reshape(-1)).view(*idx.shape, *quad.shape[1:])
     return ((1 - fy) * ((1 - fx) * q[..., 0, :] + fx * q[..., 1, :])
             + fy * ((1 - fx) * q[..., 2, :] + fx * q[..., 3, :]))
