@@ -73,6 +73,8 @@ def _esdf_from_tiles(m: Map, c: np.ndarray, size_m: float, resolution_m: float):
 
 LANE_DIRECTION_RESOLUTION_M = 0.5
 LANE_DIRECTION_AGREEMENT = 0.7  # |mean of the covering lanes' unit directions| kept from here
+NO_LANE_DIRECTION = DirectionGrid(origin_xy=np.zeros(2), resolution_m=1.0,
+                                  values=np.zeros((2, 2, 2), np.float32))  # a map without lanes
 
 
 def lane_direction(m: Map, resolution_m: float = LANE_DIRECTION_RESOLUTION_M) -> DirectionGrid:
@@ -87,10 +89,8 @@ def lane_direction(m: Map, resolution_m: float = LANE_DIRECTION_RESOLUTION_M) ->
     polys = lane_polygons(m)
     ids = [i for i in polys if not polys[i].is_empty]
     if not ids:
-        grid = DirectionGrid(origin_xy=np.zeros(2), resolution_m=float(resolution_m),
-                             values=np.zeros((2, 2, 2), np.float32))
-        cache[key] = grid
-        return grid
+        cache[key] = NO_LANE_DIRECTION
+        return NO_LANE_DIRECTION
     bounds = shapely.bounds(np.array([polys[i] for i in ids], dtype=object))  # [L, 4]
     origin = np.floor(bounds[:, :2].min(0) / resolution_m) * resolution_m - resolution_m
     shape = (np.ceil((bounds[:, 2:].max(0) - origin) / resolution_m).astype(np.int64) + 2)[::-1]

@@ -279,8 +279,22 @@ def torch_context(ctx: PlanningContext, dtype=None, device=None) -> TorchContext
     return out
 
 
-_ESDF_TENSORS: dict = {}  # (id(grid), dtype, device) -> (weakref to grid, values, quad)
-_ESDF_TENSORS_MAX = 8
+_GRID_TENSORS: dict = {}  # (kind, id(grid), dtype, device) -> (weakref to grid, tensors)
+_GRID_TENSORS_MAX = 8
+
+
+def _grid_tensors(kind: str, g, dtype, device, convert):
+    """``convert(values tensor)`` of a map grid, cached per grid object (never modified in
+    place): the FIFO cache that the ESDF and lane-direction grids share."""
+    key = (kind, id(g), str(dtype), str(device))
+    hit = _GRID_TENSORS.get(key)
+    if hit is not None and hit[0]() is g:
+        return hit[1]
+    out = convert(torch.as_tensor(np.asarray(g.values, np.float64), dtype=dtype, device=device))
+    while len(_GRID_TENSORS) >= _GRID_TENSORS_MAX:
+        _GRID_TENSORS.pop(next(iter(_GRID_TENSORS)))
+    _GRID_TENSORS[key] = (weakref.ref(g), out)
+    return out
 
 
 def _esdf_tensors(g: EsdfGrid, dtype, device):
@@ -288,36 +302,14 @@ def _esdf_tensors(g: EsdfGrid, dtype, device):
 
     ``map_index.esdf`` returns the same grid object for every planning cycle whose snapped centre is
     the same, so consecutive closed-loop steps (and the model's guidance context next to the
-    planner's) share one conversion (~3.5 ms for a 481 x 481 grid). Never modified in place.
+    planner's) share one conversion (~3.5 ms for a 481 x 481 grid).
     """
-    key = (id(g), str(dtype), str(device))
-    hit = _ESDF_TENSORS.get(key)
-    if hit is not None and hit[0]() is g:
-        return hit[1], hit[2]
-    values = torch.as_tensor(np.asarray(g.values, np.float64), dtype=dtype, device=device)
-    quad = esdf_corners(values)
-    while len(_ESDF_TENSORS) >= _ESDF_TENSORS_MAX:
-        _ESDF_TENSORS.pop(next(iter(_ESDF_TENSORS)))
-    _ESDF_TENSORS[key] = (weakref.ref(g), values, quad)
-    return values, quad
-
-
-_NO_DIRECTION = DirectionGrid(origin_xy=np.zeros(2), resolution_m=1.0,
-                              values=np.zeros((2, 2, 2), np.float32))
+    return _grid_tensors("esdf", g, dtype, device, lambda v: (v, esdf_corners(v)))
 
 
 def _direction_tensors(g: DirectionGrid, dtype, device):
     """``quad [H*W, 4, 2]`` of a lane-direction grid, cached per grid object (one per map)."""
-    key = ("direction", id(g), str(dtype), str(device))
-    hit = _ESDF_TENSORS.get(key)
-    if hit is not None and hit[0]() is g:
-        return hit[2]
-    values = torch.as_tensor(np.asarray(g.values, np.float64), dtype=dtype, device=device)
-    quad = vector_corners(values)
-    while len(_ESDF_TENSORS) >= _ESDF_TENSORS_MAX:
-        _ESDF_TENSORS.pop(next(iter(_ESDF_TENSORS)))
-    _ESDF_TENSORS[key] = (weakref.ref(g), values, quad)
-    return quad
+    return _grid_tensors("direction", g, dtype, device, vector_corners)
 
 
 def _torch_context(ctx: PlanningContext, dtype, device) -> TorchContext:
@@ -335,7 +327,8 @@ def _torch_context(ctx: PlanningContext, dtype, device) -> TorchContext:
     s0[:2] -= o
     g: EsdfGrid = ctx.esdf
     values, quad = _esdf_tensors(g, dtype, device)
-    d: DirectionGrid = ctx.lane_direction if ctx.lane_direction is not None else _NO_DIRECTION
+    d: DirectionGrid = (ctx.lane_direction if ctx.lane_direction is not None
+                         else map_index.NO_LANE_DIRECTION)
     return TorchContext(
         origin_xy=o, ego_state0=t(s0), ego_size=t([ctx.vehicle.length_m, ctx.vehicle.width_m]),
         agent_boxes=t(boxes), agent_valid=torch.as_tensor(valid, device=device),
