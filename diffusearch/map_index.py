@@ -31,20 +31,84 @@ def derived(m: Map) -> dict:
 
 
 def esdf(m: Map, center_xy: np.ndarray, size_m: float = 120.0,
-         resolution_m: float = 0.25) -> EsdfGrid:
-    """Signed-distance grid of ``m.drivable_area`` on a square of side ``size_m`` around
-    ``center_xy`` (cached per snapped centre, size and resolution)."""
+         resolution_m: float = 0.25, open_ends: bool = True) -> EsdfGrid:
+    """Signed-distance grid of the drivable area on a square of side ``size_m`` around
+    ``center_xy`` (cached per snapped centre, size, resolution and ``open_ends``).
+
+    ``open_ends``: the area is :func:`planning_area` (the road continues straight past the
+    lane ends where the map is cut off); False: ``m.drivable_area`` as it is.
+    """
     cache = derived(m)
     c = np.round(np.asarray(center_xy, dtype=np.float64) / (size_m / 4)) * (size_m / 4)
-    key = ("esdf", float(c[0]), float(c[1]), float(size_m), float(resolution_m))
+    key = ("esdf", float(c[0]), float(c[1]), float(size_m), float(resolution_m), open_ends)
     if key not in cache:
-        grid = _esdf_from_tiles(m, c, float(size_m), float(resolution_m))
+        grid = _esdf_from_tiles(m, c, float(size_m), float(resolution_m), open_ends)
         cache[key] = (grid if grid is not None
-                      else esdf_grid(m.drivable_area, c, size_m, resolution_m))
+                      else esdf_grid(_area(m, open_ends), c, size_m, resolution_m))
     return cache[key]
 
 
-def _esdf_from_tiles(m: Map, c: np.ndarray, size_m: float, resolution_m: float):
+MAP_END_PROBE_M = 30.0  # how far past a lane's end another lane is looked for
+MAP_END_PROBE_SIDE_M = 5.0  # ... and how far beside it (beyond the lane's own half width)
+MAP_END_EXTENSION_M = 400.0  # how far the road is continued past a cut-off end (> 8 s at 45 m/s)
+
+
+def cut_lane_ends(m: Map) -> list[int]:
+    """Ids of the lanes that end where the map is cut off (cached).
+
+    A recording's map is a window of the road: its lanes stop at the window's edge although the
+    road goes on. A lane without successors ends at the map's edge when no other lane lies in
+    the probe box past its end (:data:`MAP_END_PROBE_M` ahead, the lane's width plus
+    :data:`MAP_END_PROBE_SIDE_M` to each side); an acceleration lane that tapers beside a lane
+    going on, or a lane that ends at a junction, is not cut off.
+    """
+    cache = derived(m)
+    if "cut_ends" not in cache:
+        tree, ids = lane_tree(m)
+        out = []
+        for i, ln in m.lanes.items():
+            if ln.successors:
+                continue
+            probe = _end_box(ln, MAP_END_PROBE_M, MAP_END_PROBE_SIDE_M, start_m=1.0)
+            hits = [ids[int(k)] for k in tree.query(probe, predicate="intersects")]
+            if all(j == i for j in hits):
+                out.append(i)
+        cache["cut_ends"] = out
+    return cache["cut_ends"]
+
+
+def planning_area(m: Map):
+    """``m.drivable_area`` with every :func:`cut_lane_ends` lane continued straight for
+    :data:`MAP_END_EXTENSION_M` (cached): the area the objectives' ESDF is built from, so that an
+    8 s motorway plan is not off-road for running past the end of the recorded map."""
+    cache = derived(m)
+    if "planning_area" not in cache:
+        ext = [_end_box(m.lanes[i], MAP_END_EXTENSION_M, 0.0) for i in cut_lane_ends(m)]
+        cache["planning_area"] = (shapely.union_all([m.drivable_area, *ext]) if ext
+                                  else m.drivable_area)
+    return cache["planning_area"]
+
+
+def _area(m: Map, open_ends: bool):
+    return planning_area(m) if open_ends else m.drivable_area
+
+
+def _end_box(ln, length_m: float, side_m: float, start_m: float = 0.0):
+    """Polygon continuing lane ``ln`` past its end: its last cross-section (widened by
+    ``side_m`` each side), from ``start_m`` to ``length_m`` along its final direction."""
+    c = np.asarray(ln.centerline, np.float64)
+    seg = c[-1] - c[max(0, len(c) - 4)]  # the last few points: a steadier direction
+    d = seg / max(float(np.hypot(*seg)), 1e-9)
+    n = np.array([-d[1], d[0]])
+    left, right = np.asarray(ln.left[-1], np.float64), np.asarray(ln.right[-1], np.float64)
+    left = left + side_m * n
+    right = right - side_m * n
+    return shapely.Polygon([left + start_m * d, right + start_m * d,
+                            right + length_m * d, left + length_m * d])
+
+
+def _esdf_from_tiles(m: Map, c: np.ndarray, size_m: float, resolution_m: float,
+                     open_ends: bool = True):
     """The snapped grid around ``c`` assembled from 4 x 4 cached tiles of side ``size/4``
     (a moving ego's next grid shares 12 of them), or None when ``size/4`` is not a whole
     number of cells. Tiles are exact grids of their own (``geometry.signed_distance_grid``)
@@ -61,10 +125,10 @@ def _esdf_from_tiles(m: Map, c: np.ndarray, size_m: float, resolution_m: float):
     for a in range(4):  # rows (y)
         for b in range(4):  # columns (x)
             ix, iy = int(t0[0]) + b, int(t0[1]) + a
-            key = ("esdf_tile", ix, iy, step, resolution_m)
+            key = ("esdf_tile", ix, iy, step, resolution_m, open_ends)
             if key not in cache:
                 cache[key] = signed_distance_grid(
-                    m.drivable_area, np.array([ix * step, iy * step]), (k + 1, k + 1),
+                    _area(m, open_ends), np.array([ix * step, iy * step]), (k + 1, k + 1),
                     resolution_m)
             values[a * k:(a + 1) * k + 1, b * k:(b + 1) * k + 1] = cache[key]
     origin = c - 0.5 * (n - 1) * resolution_m

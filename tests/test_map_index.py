@@ -63,3 +63,35 @@ def test_grid_is_exact_after_the_ego_moves(size, res):
         np.testing.assert_allclose(g.values.ravel(), _exact(m.drivable_area, nodes), atol=1e-5)
     tiles = [k for k in map_index.derived(m) if k[0] == "esdf_tile"]
     assert len(tiles) == (4 * 6 if size / 4 / res == round(size / 4 / res) else 0)
+
+
+def test_cut_lane_ends_are_the_map_edge_not_a_tapering_lane():
+    road = straight_road(3).map  # three lanes stopping together at x = 1200
+    assert sorted(map_index.cut_lane_ends(road)) == sorted(
+        i for i, ln in road.lanes.items() if not ln.successors)
+    ramp = on_ramp().map  # the acceleration lane ends beside lanes that go on
+    ends = {i for i, ln in ramp.lanes.items() if not ln.successors}
+    taper = [i for i in ends if ramp.lanes[i].centerline[-1, 0] < 1000.0]
+    assert taper and not set(taper) & set(map_index.cut_lane_ends(ramp))
+    assert set(map_index.cut_lane_ends(ramp)) == ends - set(taper)
+
+
+def test_esdf_continues_the_road_past_a_cut_end_only():
+    m = straight_road(3).map  # lanes y = 0, 3.5, 7 (3.5 m wide), ending at x = 1200
+    past_end = np.array([[1250.0, 3.5], [1300.0, 0.0]])
+    beside_end = np.array([[1250.0, 12.0]])  # past the end but beside the road
+    beside_road = np.array([[1100.0, 12.0]])
+    for centre in ((1200.0, 3.0), (1250.0, 3.0)):
+        opened = map_index.esdf(m, np.array(centre), size_m=240.0, resolution_m=0.5)
+        closed = map_index.esdf(m, np.array(centre), size_m=240.0, resolution_m=0.5,
+                                open_ends=False)
+        assert np.all(opened.lookup(past_end) < -1.0)  # inside the continued road
+        assert np.all(closed.lookup(past_end) > 40.0)  # the recorded area ends at x = 1200
+        for xy in (beside_end, beside_road):  # the road's sides stay where they are
+            assert opened.lookup(xy)[0] == pytest.approx(12.0 - 8.75, abs=0.4)
+    ramp = on_ramp().map
+    taper = next(ln for ln in ramp.lanes.values()
+                 if not ln.successors and ln.centerline[-1, 0] < 1000.0)
+    after = taper.centerline[-1] + np.array([30.0, 0.0])  # straight on from the taper's end
+    g = map_index.esdf(ramp, after, size_m=120.0, resolution_m=0.25)
+    assert g.lookup(after[None])[0] > 0.5  # not continued: the ego must merge

@@ -55,7 +55,9 @@ def planning_context(scene: Scene, prediction: Prediction, *, esdf_size_m: float
         esdf_size_m: side of the square ESDF grid [m]; the grid is centred between the ego and
             the far end of the proposal (the ego stays >= 10 m inside), and outside it the
             lookup is clamped to the border value. Default: :func:`esdf_size_for` (120, 240 or
-            480 m, so that an 8 s motorway proposal stays on the grid).
+            480 m, so that an 8 s motorway proposal stays on the grid). The grid is the signed
+            distance of :func:`diffusearch.map_index.planning_area`: the drivable area with the
+            road continued past the lane ends where a recorded map is cut off.
         esdf_resolution_m: ESDF grid spacing [m] (default: the side / 480).
     Returns:
         A :class:`PlanningContext` (speed limit: the ego lane's, else the next route lane's,
