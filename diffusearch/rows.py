@@ -18,16 +18,19 @@ diffusearch_paper      on         mcts, the paper's literal settings (below)
 <row>_route_set        as <row>   mcts, PDM-Closed's 15 route priors instead of one (below)
 <row>_cv_agents        as <row>   mcts, agents ahead also kept at constant velocity (below)
 <row>_route_keeping    as <row>   mcts, + the route_keeping objective (below)
+diffusearch_margin_1m  on         mcts, drivable margin 1 m instead of CLOSED_LOOP_DRIVABLE_MARGIN_M
 ===================== ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
 departures from the library's paper-literal defaults (docs/CLOSED_LOOP.md):
 ``CLOSED_LOOP_DRIVABLE_MARGIN_M`` (the drivable objective starts this far inside the road edge,
 in guidance and MCTS alike), ``CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2`` (guidance may not move the
-plan's point k steps ahead by more than a * (k dt)^2 / 2) and, for the MCTS rows, route-following
-priors (``PlannerConfig(route_proposal=True)``): PDM-Closed's proposal set, IDM along the centre
-line at ``CLOSED_LOOP_ROUTE_SPEED_FRACTIONS`` of the limit times ``CLOSED_LOOP_ROUTE_OFFSETS_M``
-beside it; the search starts from the best of these and the diffusion proposal. Each row's
+plan's point k steps ahead by more than a * (k dt)^2 / 2) and, for the MCTS rows, a
+route-following prior (``PlannerConfig(route_proposal=True)``): IDM along the route's centre
+line at the speed limit; the search starts from it when the objectives rate it strictly better
+than the diffusion proposal. The ``_route_set`` rows use PDM-Closed's proposal set instead
+(``CLOSED_LOOP_ROUTE_SPEED_FRACTIONS`` of the limit times ``CLOSED_LOOP_ROUTE_OFFSETS_M``
+beside the centre line). Each row's
 options are one :class:`~diffusearch.planner.PlannerConfig` (the guidance cap included, as its
 ``guidance_config``).
 
@@ -72,6 +75,7 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusearch_direction": dict(guidance=True, refiner="mcts", adding=("driving_direction",)),
     "diffusearch_heading": dict(guidance=True, refiner="mcts", adding=("driving_direction",),
                                 params={"driving_direction": {"speed_weighted": False}}),
+    "diffusearch_margin_1m": dict(guidance=True, refiner="mcts", margin_m=1.0),
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"
@@ -126,12 +130,14 @@ _REGISTRY: dict[str, Callable[[], object]] = {"expert": _expert, "idm": _idm, "p
 
 def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
                  paper: bool = False, route_set: bool = False, cv_agents: bool = False,
-                 adding: tuple[str, ...] = (), params: dict[str, dict] | None = None):
+                 adding: tuple[str, ...] = (), params: dict[str, dict] | None = None,
+                 margin_m: float = CLOSED_LOOP_DRIVABLE_MARGIN_M):
     """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``;
     ``route_set``: PDM-Closed's proposal set as route priors instead of the centre line;
     ``cv_agents``: constant-velocity hypotheses of the agents ahead in the refiner's world;
     ``adding``: registered objectives added to the paper's four (guidance and MCTS alike);
-    ``params``: their parameters ({objective: {field: value}})."""
+    ``params``: their parameters ({objective: {field: value}});
+    ``margin_m``: the drivable objective's margin inside the road edge (not for ``paper``)."""
     objectives = ObjectiveSet.default().without(*without).including(*adding)
     if params:
         objectives = objectives.with_params(**params)
@@ -139,7 +145,7 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
     if not paper:
         if "drivable" in objectives.names:  # the ablation without it has no margin to set
             objectives = objectives.with_params(
-                drivable={"margin_m": CLOSED_LOOP_DRIVABLE_MARGIN_M})
+                drivable={"margin_m": margin_m})
         if refiner != "none":
             options["route_proposal"] = True
             if route_set:

@@ -130,6 +130,10 @@ def test_benchmark_rows_use_the_closed_loop_settings_and_the_paper_row_does_not(
         assert alt.route_speed_fractions == rows.CLOSED_LOOP_ROUTE_SPEED_FRACTIONS
     assert rows.make_planner("diffusearch_route_set").config.guidance_config == \
         ds.config.guidance_config
+    wide = rows.make_planner("diffusearch_margin_1m")
+    assert wide.objectives.params["drivable"].margin_m == 1.0 != rows.CLOSED_LOOP_DRIVABLE_MARGIN_M
+    assert wide.guidance_objectives.params["drivable"].margin_m == 1.0
+    assert wide.config == ds.config
 
 
 def test_every_row_builds_including_the_ablations():
