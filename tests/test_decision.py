@@ -152,3 +152,26 @@ def test_every_variant_row_is_paired_with_its_base():
         ("diffusearch", "diffusion_mcts"), ("diffusearch_direction", "diffusearch"),
         ("diffusion_mcts_route_set", "diffusion_mcts"), ("diffusearch_no_comfort", "diffusearch")]
     assert decision.variant_pairs(["diffusearch_direction", "pdm_closed"]) == []
+
+
+def test_rescore_scores_the_stored_rollouts_again_and_keeps_what_it_cannot_read(tmp_path):
+    p = argparse.ArgumentParser()
+    decision.add_arguments(p)
+    out = tmp_path / "d"
+    common = ["--split", "synthetic", "--per-dataset", "2", "--hard", "0", "--planners", "idm",
+              "--agents", "log", "--workers", "0", "--duration", "2", "--out", str(out),
+              "--no-progress", "--render-worst", "0"]
+    assert decision.run(p.parse_args(common)) == 0
+    store = out / "results.jsonl"
+    rows = [json.loads(x) for x in store.read_text().splitlines()]
+    simulated = {r["key"]: r["score"] for r in rows}
+    rows[0]["score"], rows[0]["metrics"]["score"] = -1.0, -1.0  # a stale score
+    lost = dict(rows[1], key=rows[1]["key"].replace("|0", "|7"), score=0.25)  # no rollout
+    store.write_text("".join(json.dumps(r) + "\n" for r in [*rows, lost]))
+    assert decision.run(p.parse_args([*common, "--rescore"])) == 0
+    again = {r["key"]: r for r in map(json.loads, store.read_text().splitlines())}
+    assert {k: again[k]["score"] for k in simulated} == simulated  # the rollouts' own scores
+    assert all(again[k]["scored"] for k in simulated)
+    assert again[lost["key"]]["score"] == 0.25 and "rescore_error" in again[lost["key"]]
+    assert '"score": -1.0' in (out / "results.before_rescore.jsonl").read_text()
+    assert "Scored again from the stored rollouts" in (out / "decision.md").read_text()

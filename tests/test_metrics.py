@@ -12,8 +12,8 @@ import pytest
 import shapely
 from worlds import SPEED_LIMIT, ego_line, make_rollout, metrics_road
 
-from diffusearch.metrics import (METRIC_NAMES, aggregate, evaluate, in_lane, lane_index, route_objs,
-                                 run_metrics, scenario_score, to_markdown)
+from diffusearch.metrics import (METRIC_NAMES, MetricsConfig, aggregate, evaluate, in_lane,
+                                 lane_index, route_objs, run_metrics, scenario_score, to_markdown)
 from diffusearch.metrics import map_predicates as mp
 from diffusearch.types import AgentType, Map, Rollout, VehicleParams
 
@@ -203,7 +203,6 @@ def test_comfort_lateral_accel_from_the_bicycle_is_stricter(road):
     n, v, r = 60, 12.0, 25.0
     phi = np.arange(n) * v * 0.1 / r
     ego = np.stack([50 + r * np.sin(phi), 1.75 + r * (1 - np.cos(phi)), phi, np.full(n, v)], -1)
-    from diffusearch.metrics import MetricsConfig
     strict = evaluate(make_rollout(ego, map_=road, accel=np.zeros(n)))
     assert not strict.details["comfort"]["lat_accel"]
     assert strict.details["comfort_max_abs"]["lat_accel"] == pytest.approx(v * v / r, rel=0.02)
@@ -359,7 +358,17 @@ def test_random_rollouts_give_scores_in_their_value_sets(road, rng):
 
 
 def test_metrics_config_rejects_unknown_lateral_mode():
-    from diffusearch.metrics import MetricsConfig
 
     with pytest.raises(ValueError, match="lateral_accel"):
         MetricsConfig(lateral_accel="magic")
+
+
+def test_driving_on_past_a_cut_off_lane_end_is_on_the_road(road):
+    # lanes 11 | 12 stop at x = 300 where the map is cut off: the road goes on
+    past_end = ego_line(280, 1.75, 10.0, 40)  # along lane 11, 20 m past its end
+    beside = ego_line(310, 1.75 - 4.0, 10.0, 20)  # past the end, beside the continued road
+    assert evaluate(make_rollout(past_end, map_=road)).scores["drivable_area_compliance"] == 1.0
+    recorded = MetricsConfig(open_map_ends=False)  # the map as recorded ends there
+    assert evaluate(make_rollout(past_end, map_=road), recorded).scores[
+        "drivable_area_compliance"] == 0.0
+    assert evaluate(make_rollout(beside, map_=road)).scores["drivable_area_compliance"] == 0.0

@@ -61,7 +61,7 @@ from diffusearch.experiments import agreement, tables
 from diffusearch import rows as reg
 from diffusearch.sim.agents import AGENT_MODES
 from diffusearch.rows import make_planner
-from diffusearch.sim.rollout_io import save_rollout
+from diffusearch.sim.rollout_io import load_rollout, save_rollout
 from diffusearch.experiments.scenes import DATASETS, benchmark_scenes, hard_reason
 from diffusearch.sim.simulator import _blas_one_thread, simulate
 from diffusearch.experiments.store import ResultStore, job_key
@@ -173,6 +173,33 @@ def _our_facts(rep) -> dict:
             "drivable_area_compliance": float(s["drivable_area_compliance"]),
             "first_dac_violation_step": d.get("first_violation_step"),
             "max_dac_violation_m": _finite(float(d.get("max_violation_m", 0.0)))}
+
+
+def rescore_store(out: Path, progress: bool = True) -> dict:
+    """Score every simulation in ``<out>/results.jsonl`` again, from its saved rollout, with the
+    current metrics (the simulations are not rerun): ``metrics``, ``score`` and ``ours`` are
+    replaced and ``scored`` names the commit. A row whose rollout cannot be read keeps its
+    scores and gets ``rescore_error``; error rows are kept as they are. The previous file is
+    kept as ``results.before_rescore.jsonl``. Returns counts (rescored, changed, failed)."""
+    store = ResultStore(out / "results.jsonl")
+    rows, code = store.rows(), code_version()
+    counts = {"rescored": 0, "changed": 0, "failed": 0}
+    for row in tqdm(rows, desc="rescoring", unit="sim", disable=not progress):
+        if row.get("error"):
+            continue
+        try:
+            rep = evaluate(load_rollout(out / "rollouts" / row["key"].replace("|", "__")))
+        except Exception as e:  # noqa: BLE001 - recorded, the others are rescored
+            row["rescore_error"] = f"{type(e).__name__}: {e}"
+            counts["failed"] += 1
+            continue
+        metrics = {k: _finite(float(v)) for k, v in rep.scores.items()}
+        counts["changed"] += metrics != row.get("metrics")
+        row.update(metrics=metrics, score=metrics["score"], ours=_our_facts(rep), scored=code)
+        row.pop("rescore_error", None)
+        counts["rescored"] += 1
+    store.rewrite(rows, backup="results.before_rescore.jsonl")
+    return counts
 
 
 def _referee(ro) -> dict:

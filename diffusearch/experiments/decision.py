@@ -300,6 +300,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--report-only", action="store_true",
                    help="tabulate the store in --out without simulating what is missing")
+    p.add_argument("--rescore", action="store_true",
+                   help="score the stored simulations again from their rollouts with the current "
+                        "metrics, then tabulate (implies --report-only)")
     p.add_argument("--section", default=None,
                    help="also write the tables into this doc (e.g. docs/CLOSED_LOOP.md)")
     p.add_argument("--section-name", default="decision",
@@ -337,6 +340,18 @@ def _row_commits(rows: list[dict], planners, version: str) -> str:
                                                if c) + "."
 
 
+def _scored_line(rows: list[dict]) -> str:
+    """A header line naming the commit(s) whose metrics scored the stored rollouts again
+    (``decide --rescore``); empty when every row was scored by its own simulation."""
+    scored = sorted({r["scored"] for r in rows if r.get("scored")})
+    if not scored:
+        return ""
+    failed = sum(bool(r.get("rescore_error")) for r in rows)
+    return (f"  \nScored again from the stored rollouts with the metrics of commit "
+            f"{' + '.join(scored)} (`--rescore`; the simulations are those above"
+            + (f"; {failed} rollouts unreadable, scored as simulated" if failed else "") + ").")
+
+
 def _run(args: argparse.Namespace, benchmark) -> int:
     started = _dt.datetime.now(_dt.timezone.utc)
     load = os.getloadavg()[0]
@@ -353,6 +368,13 @@ def _run(args: argparse.Namespace, benchmark) -> int:
     total = len(scenes)
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
     out = Path(args.out)
+    if args.rescore:
+        if not (out / "results.jsonl").exists():
+            raise SystemExit(f"decide --rescore: no store {out / 'results.jsonl'}")
+        args.report_only = True
+        counts = benchmark.rescore_store(out, progress=not args.no_progress)
+        print(f"rescored {counts['rescored']} simulations ({counts['changed']} changed, "
+              f"{counts['failed']} unreadable rollouts)")
     version = _code_version(out, not (args.resume or args.report_only), code_version)
     planners, modes, rows, stats = benchmark.run_on_scenes(
         scenes, args.planners, args.agents, out, workers=args.workers,
@@ -384,7 +406,8 @@ def _run(args: argparse.Namespace, benchmark) -> int:
             f"{stats['wall_s']:.0f} s wall for the {stats['done']} run now.  \n"
             "Simulations per row: " + ", ".join(
                 f"{p} {sum(r['planner'] == p and not r.get('error') for r in rows)}"
-                for p in planners) + "." + _row_commits(rows, planners, version) + "\n\n")
+                for p in planners) + "." + _row_commits(rows, planners, version)
+            + _scored_line(rows) + "\n\n")
     (out / "decision.md").write_text(head + md)
     (out / "decision_scenes.json").write_text(json.dumps([s.name for s in scenes], indent=1))
     print(head + md)

@@ -79,6 +79,21 @@ class ResultStore:
             by_key[r["key"]] = r
         return list(by_key.values())
 
+    def rewrite(self, rows: list[dict], backup: str | None = None) -> None:
+        """Replace the store's rows by ``rows`` atomically (a temporary file moved over it);
+        ``backup``: first copy the current file to this name beside it."""
+        if backup and self.path.exists():
+            (self.path.parent / backup).write_bytes(self.path.read_bytes())
+        tmp = self.path.with_suffix(".tmp")
+        with open(tmp, "w") as f:
+            for row in rows:
+                if "key" not in row:
+                    raise ValueError("ResultStore.rewrite: row has no 'key'")
+                f.write(json.dumps(row, allow_nan=False, default=_default) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+
     def append(self, row: dict) -> None:
         """Write one row and make it durable before returning."""
         if "key" not in row:

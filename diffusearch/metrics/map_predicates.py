@@ -6,7 +6,8 @@ Lanelet mapping used throughout :mod:`diffusearch.metrics`:
     roadblock       = a lane plus its adjacent same-direction lanes (transitive closure of
                       ``adjacent_left`` / ``adjacent_right``)
     intersection    = the union of the lane-connector polygons
-    drivable area   = ``Map.drivable_area``
+    drivable area   = ``Map.drivable_area``; for drivable-area compliance also the road continued
+                      past the lanes the recording's window cuts off (``drivable_open``)
 
 Route objects are returned as arrays of *lane indices* into :class:`LaneIndex` (``index.ids[i]``
 is the lane id), kept in the order nuPlan would produce them. Membership of many points in many
@@ -46,6 +47,8 @@ class LaneIndex:
         roadblock_polygons: [R] shapely polygons (union of the roadblock's lanes).
         bounds: [L, 4] (xmin, ymin, xmax, ymax) of each polygon.
         drivable: the (prepared) drivable-area geometry.
+        drivable_open: ``drivable`` with every lane cut off by the map's edge continued straight
+            (:func:`~diffusearch.map_index.planning_area`; prepared).
     """
 
     ids: np.ndarray
@@ -59,6 +62,7 @@ class LaneIndex:
     roadblock_polygons: np.ndarray
     bounds: np.ndarray
     drivable: Any
+    drivable_open: Any
 
     @property
     def num_lanes(self) -> int:
@@ -128,11 +132,14 @@ def lane_index(m: Map) -> LaneIndex:
     drivable = m.drivable_area
     if drivable is None:
         drivable = shapely.union_all(polygons)
+    drivable_open = map_index.planning_area(m) if m.drivable_area is not None else drivable
     shapely.prepare(drivable)
+    shapely.prepare(drivable_open)
     shapely.prepare(polygons)
     idx = LaneIndex(ids=ids, pos=pos, polygons=polygons, centerlines=centerlines,
                     is_connector=is_conn, speed_limit=limit, succ=succ, roadblock=rb,
-                    roadblock_polygons=rb_polys, bounds=shapely.bounds(polygons), drivable=drivable)
+                    roadblock_polygons=rb_polys, bounds=shapely.bounds(polygons), drivable=drivable,
+                    drivable_open=drivable_open)
     cache[key] = idx
     return idx
 
@@ -352,10 +359,12 @@ def in_intersection(index: LaneIndex, xy: np.ndarray) -> np.ndarray:
     return (membership(index, xy) & index.is_connector).any(-1)
 
 
-def in_drivable_area(index: LaneIndex, xy: np.ndarray) -> np.ndarray:
-    """[..., 2] points -> [...] bool, inside (or on) ``Map.drivable_area``."""
+def in_drivable_area(index: LaneIndex, xy: np.ndarray, open_ends: bool = False) -> np.ndarray:
+    """[..., 2] points -> [...] bool, inside (or on) ``Map.drivable_area`` (``open_ends``: or
+    on the road continued past the map's cut-off lane ends)."""
     xy = np.asarray(xy, np.float64)
-    return shapely.intersects_xy(index.drivable, xy[..., 0], xy[..., 1])
+    area = index.drivable_open if open_ends else index.drivable
+    return shapely.intersects_xy(area, xy[..., 0], xy[..., 1])
 
 
 def ego_in_lane(m: Map, boxes: np.ndarray) -> np.ndarray:

@@ -42,12 +42,17 @@ class MetricsConfig:
         lateral_accel: "bicycle" = v * yaw rate of the executed path (stricter than nuPlan);
             "nuplan" = 0, what nuPlan's simulator stores (its rear acceleration is (a, 0)).
         drivable_tolerance_m: drivable_area_compliance tolerance [m].
+        open_map_ends: drivable_area_compliance counts the road continued past the lanes that the
+            recording's window cuts off (:func:`~diffusearch.map_index.planning_area`) as
+            drivable, as a nuPlan map, which does not end, would; False: the map as recorded, on
+            which driving on past the window's edge is off-road.
         min_progress_ratio: ego_is_making_progress threshold.
         progress_threshold_m: score_progress_threshold of ego_progress_along_expert_route [m].
     """
 
     lateral_accel: Literal["bicycle", "nuplan"] = "bicycle"
     drivable_tolerance_m: float = 0.3
+    open_map_ends: bool = True
     min_progress_ratio: float = 0.2
     progress_threshold_m: float = 2.0
 
@@ -151,9 +156,11 @@ def no_ego_at_fault_collisions(ep: _Episode) -> tuple[float, dict]:
 
 
 # ----------------------------------------------------------------------------- 2.2 drivable area
-def drivable_area_compliance(ep: _Episode, tolerance_m: float = 0.3) -> tuple[float, dict]:
-    """0 if a corner off every lane and off the drivable area is >= tolerance from both."""
-    outside = ~ep.corner_route.any(-1) & ~mp.in_drivable_area(ep.index, ep.corners)  # [T, 4]
+def drivable_area_compliance(ep: _Episode, tolerance_m: float = 0.3,
+                             open_ends: bool = True) -> tuple[float, dict]:
+    """0 if a corner off every lane and off the drivable area is >= tolerance from both
+    (``open_ends``: the drivable area continued past the map's cut-off lane ends)."""
+    outside = ~ep.corner_route.any(-1) & ~mp.in_drivable_area(ep.index, ep.corners, open_ends)
     t_i, c_i = np.nonzero(outside)
     if t_i.size == 0:
         return 1.0, {"first_violation_step": None, "max_violation_m": 0.0,
@@ -164,7 +171,7 @@ def drivable_area_compliance(ep: _Episode, tolerance_m: float = 0.3) -> tuple[fl
     d_lane = np.full(t_i.size, np.inf)
     if pk.size:
         np.minimum.at(d_lane, pk, shapely.distance(ep.index.polygons[pl], pts[pk]))
-    d_da = shapely.distance(ep.index.drivable, pts)
+    d_da = shapely.distance(ep.index.drivable_open if open_ends else ep.index.drivable, pts)
     d_da = np.where(np.isfinite(d_da), d_da, np.inf)
     viol = (d_lane >= tolerance_m) & (d_da >= tolerance_m)
     first = int(t_i[viol].min()) if viol.any() else None
@@ -390,7 +397,8 @@ def evaluate(rollout: Rollout, config: MetricsConfig = MetricsConfig()) -> Metri
     s["no_ego_at_fault_collisions"], c = no_ego_at_fault_collisions(ep)
     first = c.pop("_first_step_per_track")
     det.update(c)
-    s["drivable_area_compliance"], d = drivable_area_compliance(ep, config.drivable_tolerance_m)
+    s["drivable_area_compliance"], d = drivable_area_compliance(
+        ep, config.drivable_tolerance_m, config.open_map_ends)
     det.update(d)
     s["driving_direction_compliance"], d = driving_direction_compliance(ep)
     det.update(d)
