@@ -6,20 +6,22 @@ proposal refined by MCTS (no model needed). Third-party peers (the ``peers`` ext
 DiffuSearch rows (paper tables 3 and 4) are built from :class:`diffusearch.planner.Planner`
 with the shipped diffusion model:
 
-===================== ========== =========
-row                    guidance   refiner
-===================== ========== =========
-diffusion_only         off        none
-diffusion_guidance     on         none
-diffusion_mcts         off        mcts
-diffusearch            on         mcts
-diffusearch_no_<obj>   on         mcts, objective <obj> removed from guidance and MCTS
-diffusearch_paper      on         mcts, the paper's literal settings (below)
-<row>_route_set        as <row>   mcts, PDM-Closed's 15 route priors instead of one (below)
-<row>_cv_agents        as <row>   mcts, agents ahead also kept at constant velocity (below)
-<row>_route_keeping    as <row>   mcts, + the route_keeping objective (below)
-diffusearch_margin_1m  on         mcts, drivable margin 1 m instead of CLOSED_LOOP_DRIVABLE_MARGIN_M
-===================== ========== =========
+========================== ========== =========
+row                        guidance   refiner
+========================== ========== =========
+diffusion_only             off        none
+diffusion_guidance         on         none
+diffusion_mcts             off        mcts
+diffusearch                on         mcts
+diffusearch_no_<obj>       on         mcts, objective <obj> removed from guidance and MCTS
+diffusearch_paper          on         mcts, the paper's literal settings (below)
+<row>_route_set            as <row>   mcts, PDM-Closed's 15 route priors instead of one (below)
+<row>_cv_agents            as <row>   mcts, agents ahead also kept at constant velocity (below)
+<row>_route_keeping        as <row>   mcts, + the route_keeping objective (below)
+diffusearch_margin_1m      on         mcts, drivable margin 1 m instead of CLOSED_LOOP_DRIVABLE_MARGIN_M
+diffusearch_half_guidance  on         mcts, guidance at half strength (``GuidanceConfig.weight`` 0.5)
+diffusearch_late_guidance  on         mcts, guidance only in the last quarter of denoising (t <= 0.25)
+========================== ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
 departures from the library's paper-literal defaults (docs/CLOSED_LOOP.md):
@@ -76,6 +78,8 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusearch_heading": dict(guidance=True, refiner="mcts", adding=("driving_direction",),
                                 params={"driving_direction": {"speed_weighted": False}}),
     "diffusearch_margin_1m": dict(guidance=True, refiner="mcts", margin_m=1.0),
+    "diffusearch_half_guidance": dict(guidance=True, refiner="mcts", guidance_options={"weight": 0.5}),
+    "diffusearch_late_guidance": dict(guidance=True, refiner="mcts", guidance_options={"t_max": 0.25}),
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"
@@ -131,13 +135,16 @@ _REGISTRY: dict[str, Callable[[], object]] = {"expert": _expert, "idm": _idm, "p
 def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
                  paper: bool = False, route_set: bool = False, cv_agents: bool = False,
                  adding: tuple[str, ...] = (), params: dict[str, dict] | None = None,
-                 margin_m: float = CLOSED_LOOP_DRIVABLE_MARGIN_M):
+                 margin_m: float = CLOSED_LOOP_DRIVABLE_MARGIN_M,
+                 guidance_options: dict[str, Any] | None = None):
     """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``;
     ``route_set``: PDM-Closed's proposal set as route priors instead of the centre line;
     ``cv_agents``: constant-velocity hypotheses of the agents ahead in the refiner's world;
     ``adding``: registered objectives added to the paper's four (guidance and MCTS alike);
     ``params``: their parameters ({objective: {field: value}});
-    ``margin_m``: the drivable objective's margin inside the road edge (not for ``paper``)."""
+    ``margin_m``: the drivable objective's margin inside the road edge (not for ``paper``);
+    ``guidance_options``: :class:`~diffusearch.model.guidance.GuidanceConfig` fields replacing
+    the shipped guidance's (not for ``paper``)."""
     objectives = ObjectiveSet.default().without(*without).including(*adding)
     if params:
         objectives = objectives.with_params(**params)
@@ -158,7 +165,8 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
         raise PlannerUnavailable(f"DiffusionModel.from_pretrained failed ({type(e).__name__}: {e})")
     if not paper and guidance:
         options["guidance_config"] = dataclasses.replace(
-            model.guidance, accel_cap_mps2=CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2)
+            model.guidance, accel_cap_mps2=CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2,
+            **(guidance_options or {}))
     return Planner(refiner=refiner, objectives=objectives, proposal="model", model=model,
                    config=PlannerConfig(**options))
 

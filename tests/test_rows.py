@@ -134,6 +134,11 @@ def test_benchmark_rows_use_the_closed_loop_settings_and_the_paper_row_does_not(
     assert wide.objectives.params["drivable"].margin_m == 1.0 != rows.CLOSED_LOOP_DRIVABLE_MARGIN_M
     assert wide.guidance_objectives.params["drivable"].margin_m == 1.0
     assert wide.config == ds.config
+    half = rows.make_planner("diffusearch_half_guidance").config.guidance_config
+    late = rows.make_planner("diffusearch_late_guidance").config.guidance_config
+    assert half == dataclasses.replace(ds.config.guidance_config, weight=0.5)
+    assert late == dataclasses.replace(ds.config.guidance_config, t_max=0.25)
+    assert ds.config.guidance_config.weight == 1.0 and ds.config.guidance_config.t_max == 0.5
 
 
 def test_every_row_builds_including_the_ablations():
