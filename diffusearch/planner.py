@@ -107,6 +107,11 @@ class PlannerConfig:
             default one, the centre line at the limit. Stored as tuples of floats.
         guidance_config: the model's guidance settings for this planner (None: those shipped
             with the weights).
+        unguided_sample: with guidance and the model, also draw the unguided sample (same
+            seed) and give the refiner its agents ("world": the search's agents are not the
+            ones predicted around the guided ego plan) or its ego plan ("prior": the search
+            starts from the unguided plan among the guided agents); None: the guided sample
+            only (the paper).
     """
 
     guidance: bool = True
@@ -123,8 +128,12 @@ class PlannerConfig:
     route_speed_fractions: tuple[float, ...] = (1.0,)
     route_offsets_m: tuple[float, ...] = (0.0,)
     guidance_config: GuidanceConfig | None = None
+    unguided_sample: str | None = None
 
     def __post_init__(self):
+        if self.unguided_sample not in (None, "world", "prior"):
+            raise ValueError(f"Planner.unguided_sample: must be None, 'world' or 'prior', got "
+                             f"{self.unguided_sample!r}")
         b = self.budget
         if b.simulations is None and b.deadline_s is None:
             raise ValueError("Planner.budget: needs simulations or deadline_s "
@@ -228,6 +237,8 @@ class Planner:
                 if self.proposal == "model" and cfg.guidance else None)
         prediction = complete_prediction(
             scene, self.propose(scene, self._proposal_deadline(clock), context=base))
+        if base is not None and cfg.unguided_sample:
+            prediction = self._with_unguided(scene, prediction, cfg.unguided_sample)
         clock.lap("proposal")
         # 2. Context: the prediction's agent boxes and an ESDF around its ego plan, shared by
         #    all objectives of the refiner
@@ -281,6 +292,17 @@ class Planner:
         if left < MIN_REFINE_S:
             return None
         return Budget(simulations=b.simulations, deadline_s=left)
+
+    def _with_unguided(self, scene: Scene, guided: Prediction, part: str) -> Prediction:
+        """``guided`` with the agents ("world") or the ego plan ("prior") of the unguided
+        sample drawn with the same seed (``PlannerConfig.unguided_sample``)."""
+        cfg = self.config
+        free = complete_prediction(scene, self.model.propose(
+            scene, objectives=self.guidance_objectives, guidance=False, seed=cfg.seed,
+            steps=cfg.sampling_steps))
+        if part == "world":
+            return dataclasses.replace(free, ego=guided.ego, source=guided.source + "+free_agents")
+        return dataclasses.replace(guided, ego=free.ego, source=guided.source + "+free_ego")
 
     def _best_prior(self, scene: Scene, prediction: Prediction, ctx) -> Prediction:
         """The diffusion proposal, or the best route-following one if it scores strictly better.

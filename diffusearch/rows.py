@@ -21,6 +21,8 @@ diffusearch_paper          on         mcts, the paper's literal settings (below)
 diffusearch_margin_1m      on         mcts, drivable margin 1 m instead of CLOSED_LOOP_DRIVABLE_MARGIN_M
 diffusearch_half_guidance  on         mcts, guidance at half strength (``GuidanceConfig.weight`` 0.5)
 diffusearch_late_guidance  on         mcts, guidance only in the last quarter of denoising (t <= 0.25)
+diffusearch_free_agents    on         mcts, the search's agents from the unguided sample (same seed)
+diffusearch_free_prior     on         mcts, the search starts from the unguided ego plan (same seed)
 ========================== ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
@@ -80,6 +82,8 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusearch_margin_1m": dict(guidance=True, refiner="mcts", margin_m=1.0),
     "diffusearch_half_guidance": dict(guidance=True, refiner="mcts", guidance_options={"weight": 0.5}),
     "diffusearch_late_guidance": dict(guidance=True, refiner="mcts", guidance_options={"t_max": 0.25}),
+    "diffusearch_free_agents": dict(guidance=True, refiner="mcts", unguided_sample="world"),
+    "diffusearch_free_prior": dict(guidance=True, refiner="mcts", unguided_sample="prior"),
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"
@@ -136,7 +140,8 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
                  paper: bool = False, route_set: bool = False, cv_agents: bool = False,
                  adding: tuple[str, ...] = (), params: dict[str, dict] | None = None,
                  margin_m: float = CLOSED_LOOP_DRIVABLE_MARGIN_M,
-                 guidance_options: dict[str, Any] | None = None):
+                 guidance_options: dict[str, Any] | None = None,
+                 unguided_sample: str | None = None):
     """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``;
     ``route_set``: PDM-Closed's proposal set as route priors instead of the centre line;
     ``cv_agents``: constant-velocity hypotheses of the agents ahead in the refiner's world;
@@ -144,11 +149,13 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
     ``params``: their parameters ({objective: {field: value}});
     ``margin_m``: the drivable objective's margin inside the road edge (not for ``paper``);
     ``guidance_options``: :class:`~diffusearch.model.guidance.GuidanceConfig` fields replacing
-    the shipped guidance's (not for ``paper``)."""
+    the shipped guidance's (not for ``paper``); ``unguided_sample``: see
+    :class:`~diffusearch.planner.PlannerConfig`."""
     objectives = ObjectiveSet.default().without(*without).including(*adding)
     if params:
         objectives = objectives.with_params(**params)
-    options: dict[str, Any] = dict(guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M)
+    options: dict[str, Any] = dict(guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M,
+                                   unguided_sample=unguided_sample)
     if not paper:
         if "drivable" in objectives.names:  # the ablation without it has no margin to set
             objectives = objectives.with_params(

@@ -211,6 +211,25 @@ def test_one_planning_context_per_guided_cycle(free_road, monkeypatch):
     assert np.isfinite(plan.trajectory).all()
 
 
+def test_unguided_sample_gives_the_refiner_its_agents_or_its_ego_plan():
+    from diffusearch.synthetic import make_scenario
+
+    scene = make_scenario("lead_brake", 0)  # agents present: guidance has something to act on
+    kw = dict(esdf_resolution_m=1.0, refiner="none", budget=Budget(simulations=8))
+    guided = Planner.from_pretrained(**kw).plan(scene).prediction
+    free = Planner.from_pretrained(guidance=False, **kw).plan(scene).prediction
+    assert not np.allclose(guided.ego, free.ego)  # guidance moved the plan
+    assert not np.allclose(guided.agents, free.agents)  # and, in the joint sample, the agents
+    world = Planner.from_pretrained(unguided_sample="world", **kw).plan(scene).prediction
+    prior = Planner.from_pretrained(unguided_sample="prior", **kw).plan(scene).prediction
+    np.testing.assert_array_equal(world.ego, guided.ego)
+    np.testing.assert_array_equal(world.agents, free.agents)
+    np.testing.assert_array_equal(prior.ego, free.ego)
+    np.testing.assert_array_equal(prior.agents, guided.agents)
+    with pytest.raises(ValueError, match="Planner.unguided_sample"):
+        Planner(proposal="constant_velocity", unguided_sample="both")
+
+
 def test_plan_runs_on_one_torch_thread_and_restores_the_callers(free_road):
     """Two intra-op threads stalled the cycle to seconds on the 2-core machine (docs/MCTS.md)."""
     import torch
