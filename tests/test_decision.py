@@ -81,7 +81,7 @@ def test_taxonomy_counts_cuts_and_names_the_cause():
 
 
 @pytest.mark.slow
-def test_decide_command_runs_every_row_on_two_scenes(tmp_path):
+def test_decide_command_runs_every_row_on_two_scenes(tmp_path, monkeypatch):
     p = argparse.ArgumentParser()
     decision.add_arguments(p)
     out = tmp_path / "d"
@@ -99,6 +99,13 @@ def test_decide_command_runs_every_row_on_two_scenes(tmp_path):
     assert "diffusearch - pdm_closed" in md and "Failure taxonomy" in md
     assert len(list((out / "worst").glob("*/*.png"))) == len(decision.DECISION_ROWS)
     assert "<!-- decision:begin -->" in (tmp_path / "doc.md").read_text()
+
+    def drawn_again(*a, **k):
+        raise AssertionError("a render newer than its rollout was drawn again")
+
+    monkeypatch.setattr(decision, "render", drawn_again)
+    kept = decision.render_worst(rows, decision.DECISION_ROWS, out / "rollouts", out / "worst", 1)
+    assert len(kept) == len(decision.DECISION_ROWS)
 
 
 def test_interleave_makes_every_prefix_balanced():

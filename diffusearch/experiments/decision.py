@@ -257,7 +257,8 @@ def report(rows, datasets, planners, modes, render_paths: dict | None = None) ->
 
 
 def render_worst(rows, planners, rollout_dir: Path, out_dir: Path, k: int) -> dict[str, str]:
-    """GIF + PNG of the ``k`` worst simulations per row from the saved rollouts -> {key: path}."""
+    """GIF + PNG of the ``k`` worst simulations per row from the saved rollouts -> {key: path}
+    (a render newer than its rollout is kept, not drawn again)."""
     paths = {}
     for p in planners:
         for i, r in enumerate(worst(rows, p, k)):
@@ -266,6 +267,11 @@ def render_worst(rows, planners, rollout_dir: Path, out_dir: Path, k: int) -> di
                 continue
             scene = r["scenario"].replace("/", "_")
             dst = out_dir / p / f"{i + 1}_{scene}_{r['agents']}.gif"
+            png = dst.with_suffix(".png")
+            if dst.is_file() and png.is_file() and \
+                    min(dst.stat().st_mtime, png.stat().st_mtime) >= src.stat().st_mtime:
+                paths[r["key"]] = str(png)
+                continue
             try:
                 render(load_rollout(src), dst, every=3)
                 paths[r["key"]] = str(dst.with_suffix(".png"))
