@@ -296,8 +296,10 @@ class Planner:
     def _with_unguided(self, scene: Scene, guided: Prediction, part: str) -> Prediction:
         """``guided`` with the agents ("world") or the ego plan ("prior") of the unguided
         sample drawn with the same seed (``PlannerConfig.unguided_sample``)."""
-        cfg = self.config
-        free = complete_prediction(scene, self.model.propose(
+        cfg, model = self.config, self.model
+        if model is None:  # propose() has loaded it before this is called
+            raise RuntimeError("Planner.unguided_sample: no diffusion model loaded")
+        free = complete_prediction(scene, model.propose(
             scene, objectives=self.guidance_objectives, guidance=False, seed=cfg.seed,
             steps=cfg.sampling_steps))
         if part == "world":
