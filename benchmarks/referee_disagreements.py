@@ -50,14 +50,14 @@ def main() -> int:
 
     from diffusearch.sim import load_rollout
     from diffusearch.experiments.agreement import disagreements
-    from diffusearch.experiments.store import ResultStore
+    from diffusearch.experiments.store import ResultStore, rollout_path
 
     root = Path(args.out)
     rows = ResultStore(root / "results.jsonl").latest()
     dis = disagreements(rows)
     print(f"{len(dis)} disagreements")
     for i, d in enumerate(dis):
-        path = root / "rollouts" / d["key"].replace("|", "__")
+        path = rollout_path(root / "rollouts", d["key"])
         ro = load_rollout(path)
         row = next(r for r in rows if r["key"] == d["key"])
         print(f"\n[{i}] {d['key']} {d['question']}: ours {d['ours']} (step {d['ours_step']}), "

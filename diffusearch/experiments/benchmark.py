@@ -64,7 +64,7 @@ from diffusearch.rows import make_planner
 from diffusearch.sim.rollout_io import load_rollout, save_rollout
 from diffusearch.experiments.scenes import DATASETS, benchmark_scenes, hard_reason
 from diffusearch.sim.simulator import _blas_one_thread, simulate
-from diffusearch.experiments.store import ResultStore, job_key
+from diffusearch.experiments.store import ResultStore, job_key, rollout_path
 from diffusearch.types import Scene
 
 
@@ -155,7 +155,7 @@ def _run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
         row.update(steps=ro.info["steps"], duration_s=ro.info["duration_s"],
                    planner_ms_mean=1e3 * sum(rt) / len(rt), planner_ms_max=1e3 * max(rt))
         if cfg.rollout_dir:
-            save_rollout(ro, Path(cfg.rollout_dir) / job.key.replace("|", "__"))
+            save_rollout(ro, rollout_path(cfg.rollout_dir, job.key))
     except Exception as e:  # noqa: BLE001 - recorded, the run goes on
         row["error"] = f"{type(e).__name__}: {e}"
         row["traceback"] = traceback.format_exc(limit=8)
@@ -188,7 +188,7 @@ def rescore_store(out: Path, progress: bool = True) -> dict:
         if row.get("error"):
             continue
         try:
-            rep = evaluate(load_rollout(out / "rollouts" / row["key"].replace("|", "__")))
+            rep = evaluate(load_rollout(rollout_path(out / "rollouts", row["key"])))
         except Exception as e:  # noqa: BLE001 - recorded, the others are rescored
             row["rescore_error"] = f"{type(e).__name__}: {e}"
             counts["failed"] += 1

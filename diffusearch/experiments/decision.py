@@ -33,6 +33,7 @@ from diffusearch.experiments import benchmark
 from diffusearch.experiments.render import render
 from diffusearch.sim.rollout_io import load_rollout
 from diffusearch.experiments.scenes import DATASETS, benchmark_scenes
+from diffusearch.experiments.store import rollout_path
 from diffusearch.experiments.tables import MODE_LABEL, markdown
 
 DECISION_ROWS = ("idm", "pdm_closed", "diffusion_only", "diffusion_guidance", "diffusion_mcts",
@@ -262,7 +263,7 @@ def render_worst(rows, planners, rollout_dir: Path, out_dir: Path, k: int) -> di
     paths = {}
     for p in planners:
         for i, r in enumerate(worst(rows, p, k)):
-            src = rollout_dir / (r["key"].replace("|", "__") + ".npz")
+            src = Path(f"{rollout_path(rollout_dir, r['key'])}.npz")
             if not src.is_file():
                 continue
             scene = r["scenario"].replace("/", "_")
@@ -274,7 +275,7 @@ def render_worst(rows, planners, rollout_dir: Path, out_dir: Path, k: int) -> di
                 continue
             try:
                 render(load_rollout(src), dst, every=3)
-                paths[r["key"]] = str(dst.with_suffix(".png"))
+                paths[r["key"]] = str(png)
             except Exception as e:  # noqa: BLE001 - a failed render must not lose the tables
                 print(f"render of {r['key']} failed: {type(e).__name__}: {e}")
     return paths
@@ -374,20 +375,20 @@ def _run(args: argparse.Namespace, benchmark) -> int:
     total = len(scenes)
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
     out = Path(args.out)
+    report_only = args.report_only or args.rescore
     if args.rescore:
         if not (out / "results.jsonl").exists():
             raise SystemExit(f"decide --rescore: no store {out / 'results.jsonl'}")
-        args.report_only = True
         counts = benchmark.rescore_store(out, progress=not args.no_progress)
         print(f"rescored {counts['rescored']} simulations ({counts['changed']} changed, "
               f"{counts['failed']} unreadable rollouts)")
-    version = _code_version(out, not (args.resume or args.report_only), code_version)
+    version = _code_version(out, not (args.resume or report_only), code_version)
     planners, modes, rows, stats = benchmark.run_on_scenes(
         scenes, args.planners, args.agents, out, workers=args.workers,
-        ray_address=args.ray_address, resume=args.resume or args.report_only,
+        ray_address=args.ray_address, resume=args.resume or report_only,
         duration_s=args.duration,
         seed=args.seed, referee=args.referee, save_rollouts=True,
-        progress=not args.no_progress, simulate_missing=not args.report_only)
+        progress=not args.no_progress, simulate_missing=not report_only)
     renders = (render_worst(rows, planners, out / "rollouts", out / "worst", args.render_worst)
                if args.render_worst > 0 else {})
     datasets = (["synthetic"] if args.split == "synthetic"

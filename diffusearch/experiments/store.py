@@ -26,6 +26,11 @@ def job_key(planner: str, agents: str, scenario: str, seed: int = 0) -> str:
     return f"{planner}|{agents}|{scenario}|{seed}"
 
 
+def rollout_path(rollout_dir: str | os.PathLike, key: str) -> Path:
+    """Stem (no suffix) of the saved rollout of the simulation ``key`` under ``rollout_dir``."""
+    return Path(rollout_dir) / key.replace("|", "__")
+
+
 class ResultStore:
     """JSONL file of result rows (see module docstring)."""
 

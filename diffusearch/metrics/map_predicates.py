@@ -64,6 +64,10 @@ class LaneIndex:
     drivable: Any
     drivable_open: Any
 
+    def drivable_area(self, open_ends: bool = False) -> Any:
+        """``drivable``, or with ``open_ends`` ``drivable_open``."""
+        return self.drivable_open if open_ends else self.drivable
+
     @property
     def num_lanes(self) -> int:
         return int(self.ids.shape[0])
@@ -363,8 +367,7 @@ def in_drivable_area(index: LaneIndex, xy: np.ndarray, open_ends: bool = False) 
     """[..., 2] points -> [...] bool, inside (or on) ``Map.drivable_area`` (``open_ends``: or
     on the road continued past the map's cut-off lane ends)."""
     xy = np.asarray(xy, np.float64)
-    area = index.drivable_open if open_ends else index.drivable
-    return shapely.intersects_xy(area, xy[..., 0], xy[..., 1])
+    return shapely.intersects_xy(index.drivable_area(open_ends), xy[..., 0], xy[..., 1])
 
 
 def ego_in_lane(m: Map, boxes: np.ndarray) -> np.ndarray:

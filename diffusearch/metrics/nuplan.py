@@ -171,7 +171,7 @@ def drivable_area_compliance(ep: _Episode, tolerance_m: float = 0.3,
     d_lane = np.full(t_i.size, np.inf)
     if pk.size:
         np.minimum.at(d_lane, pk, shapely.distance(ep.index.polygons[pl], pts[pk]))
-    d_da = shapely.distance(ep.index.drivable_open if open_ends else ep.index.drivable, pts)
+    d_da = shapely.distance(ep.index.drivable_area(open_ends), pts)
     d_da = np.where(np.isfinite(d_da), d_da, np.inf)
     viol = (d_lane >= tolerance_m) & (d_da >= tolerance_m)
     first = int(t_i[viol].min()) if viol.any() else None
