@@ -42,8 +42,8 @@ from diffusearch.proposals import (complete_prediction, constant_velocity_predic
 from diffusearch.refiners.base import Refiner, RefinerConfig, emergency_brake
 from diffusearch.refiners.none import NoneRefiner
 from diffusearch.refiners.registry import get_refiner, refiner_class
-from diffusearch.types import (HORIZON_STEPS, Budget, Plan, PlanningContext, Prediction, Scene,
-                               check_scene_type)
+from diffusearch.types import (HORIZON_STEPS, Budget, Plan, PlanningContext, Prediction,
+                               Refinement, Scene, check_scene_type)
 
 ProposalFn = Callable[[Scene], Prediction]
 _SCRIPTED = {"constant_velocity": constant_velocity_prediction, "expert": expert_prediction}
@@ -110,8 +110,10 @@ class PlannerConfig:
         unguided_sample: with guidance and the model, also draw the unguided sample (same
             seed) and give the refiner its agents ("world": the search's agents are not the
             ones predicted around the guided ego plan) or its ego plan ("prior": the search
-            starts from the unguided plan among the guided agents); None: the guided sample
-            only (the paper).
+            starts from the unguided plan among the guided agents) or both ego plans as
+            priors ("both": the refiner runs from each among the guided agents with half of
+            the budget, and the plan with the higher reward wins; ties keep the guided one);
+            None: the guided sample only (the paper).
     """
 
     guidance: bool = True
@@ -131,8 +133,9 @@ class PlannerConfig:
     unguided_sample: str | None = None
 
     def __post_init__(self):
-        if self.unguided_sample not in (None, "world", "prior"):
-            raise ValueError(f"Planner.unguided_sample: must be None, 'world' or 'prior', got "
+        if self.unguided_sample not in (None, "world", "prior", "both"):
+            raise ValueError(f"Planner.unguided_sample: must be None, 'world', 'prior' or "
+                             f"'both', got "
                              f"{self.unguided_sample!r}")
         b = self.budget
         if b.simulations is None and b.deadline_s is None:
@@ -235,10 +238,12 @@ class Planner:
         #    own agent estimates)
         base = (obj.planning_context(scene, constant_velocity_prediction(scene))
                 if self.proposal == "model" and cfg.guidance else None)
-        prediction = complete_prediction(
-            scene, self.propose(scene, self._proposal_deadline(clock), context=base))
+        deadline = self._proposal_deadline(clock)
+        prediction = complete_prediction(scene, self.propose(scene, deadline, context=base))
+        free_ego = None
         if base is not None and cfg.unguided_sample:
-            prediction = self._with_unguided(scene, prediction, cfg.unguided_sample)
+            prediction, free_ego = self._with_unguided(scene, prediction, cfg.unguided_sample,
+                                                       deadline)
         clock.lap("proposal")
         # 2. Context: the prediction's agent boxes and an ESDF around its ego plan, shared by
         #    all objectives of the refiner
@@ -251,9 +256,8 @@ class Planner:
         clock.lap("context")
         # 3. Refine: search around the proposal with the SAME objectives as a reward, in what
         #    is left of the deadline (which covers the whole cycle)
-        budget = self._refine_budget(clock.total())
-        refiner = self.refiner if budget is not None else NoneRefiner()
-        ref = refiner.refine(prediction, ctx, self.objectives, budget or cfg.budget)
+        priors = [prediction] + ([] if free_ego is None else [free_ego])
+        prediction, ref = self._refine_priors(priors, ctx, clock)
         clock.lap("refine")
         # 4. Emergency brake (the only brake stage) if the plan collides with the predicted
         #    agents soon and braking postpones or avoids it
@@ -277,7 +281,25 @@ class Planner:
         d = self.config.budget.deadline_s
         return None if d is None else clock.t0 + PROPOSAL_SHARE * d
 
-    def _refine_budget(self, elapsed_s: float) -> Budget | None:
+    def _refine_priors(self, priors: list[Prediction], ctx,
+                       clock: "_Clock") -> tuple[Prediction, Refinement]:
+        """Refine from each prior with an equal share of what is left of the budget (the
+        simulations, and the deadline's rest at the start of each); the refinement with the
+        highest reward wins, the first prior on ties."""
+        best: tuple[Prediction, Refinement] | None = None
+        for i, prior in enumerate(priors):
+            budget = self._refine_budget(clock.total(), share=1.0 / (len(priors) - i))
+            if budget is not None and len(priors) > 1 and budget.simulations is not None:
+                budget = dataclasses.replace(
+                    budget, simulations=max(1, -(-budget.simulations // len(priors))))
+            refiner = self.refiner if budget is not None else NoneRefiner()
+            ref = refiner.refine(prior, ctx, self.objectives, budget or self.config.budget)
+            if best is None or ref.reward > best[1].reward:
+                best = (prior, ref)
+        assert best is not None  # priors is never empty
+        return best
+
+    def _refine_budget(self, elapsed_s: float, share: float = 1.0) -> Budget | None:
         """The refiner's budget after ``elapsed_s`` of the cycle; None: no time is left.
 
         ``Budget.deadline_s`` bounds the whole ``plan()``: the model's solver stops at the
@@ -288,23 +310,28 @@ class Planner:
         b = self.config.budget
         if b.deadline_s is None:
             return b
-        left = b.deadline_s - elapsed_s - EMERGENCY_RESERVE_S
+        left = share * (b.deadline_s - elapsed_s - EMERGENCY_RESERVE_S)
         if left < MIN_REFINE_S:
             return None
         return Budget(simulations=b.simulations, deadline_s=left)
 
-    def _with_unguided(self, scene: Scene, guided: Prediction, part: str) -> Prediction:
-        """``guided`` with the agents ("world") or the ego plan ("prior") of the unguided
-        sample drawn with the same seed (``PlannerConfig.unguided_sample``)."""
+    def _with_unguided(self, scene: Scene, guided: Prediction, part: str,
+                       deadline: float | None) -> tuple[Prediction, Prediction | None]:
+        """The prediction to refine and a second prior (``PlannerConfig.unguided_sample``),
+        from the unguided sample drawn with the same seed and the same solver ``deadline``:
+        ``guided`` with its agents ("world") or its ego plan ("prior"), or ``guided`` and,
+        as the second prior, the unguided ego plan among the guided agents ("both")."""
         cfg, model = self.config, self.model
         if model is None:  # propose() has loaded it before this is called
             raise RuntimeError("Planner.unguided_sample: no diffusion model loaded")
         free = complete_prediction(scene, model.propose(
             scene, objectives=self.guidance_objectives, guidance=False, seed=cfg.seed,
-            steps=cfg.sampling_steps))
+            steps=cfg.sampling_steps, deadline=deadline))
         if part == "world":
-            return dataclasses.replace(free, ego=guided.ego, source=guided.source + "+free_agents")
-        return dataclasses.replace(guided, ego=free.ego, source=guided.source + "+free_ego")
+            return dataclasses.replace(free, ego=guided.ego,
+                                       source=guided.source + "+free_agents"), None
+        free_ego = dataclasses.replace(guided, ego=free.ego, source=guided.source + "+free_ego")
+        return (guided, free_ego) if part == "both" else (free_ego, None)
 
     def _best_prior(self, scene: Scene, prediction: Prediction, ctx) -> Prediction:
         """The diffusion proposal, or the best route-following one if it scores strictly better.

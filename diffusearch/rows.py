@@ -23,6 +23,7 @@ diffusearch_half_guidance  on         mcts, guidance at half strength (``Guidanc
 diffusearch_late_guidance  on         mcts, guidance only in the last quarter of denoising (t <= 0.25)
 diffusearch_free_agents    on         mcts, the search's agents from the unguided sample (same seed)
 diffusearch_free_prior     on         mcts, the search starts from the unguided ego plan (same seed)
+diffusearch_two_priors     on         mcts, searches from the guided and the unguided ego plan, best wins
 ========================== ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
@@ -84,6 +85,7 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusearch_late_guidance": dict(guidance=True, refiner="mcts", guidance_options={"t_max": 0.25}),
     "diffusearch_free_agents": dict(guidance=True, refiner="mcts", unguided_sample="world"),
     "diffusearch_free_prior": dict(guidance=True, refiner="mcts", unguided_sample="prior"),
+    "diffusearch_two_priors": dict(guidance=True, refiner="mcts", unguided_sample="both"),
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"

@@ -227,7 +227,40 @@ def test_unguided_sample_gives_the_refiner_its_agents_or_its_ego_plan():
     np.testing.assert_array_equal(prior.ego, free.ego)
     np.testing.assert_array_equal(prior.agents, guided.agents)
     with pytest.raises(ValueError, match="Planner.unguided_sample"):
-        Planner(proposal="constant_velocity", unguided_sample="both")
+        Planner(proposal="constant_velocity", unguided_sample="free")
+
+
+def test_two_priors_keep_the_better_of_two_half_budget_searches():
+    from diffusearch.synthetic import make_scenario
+
+    scene = make_scenario("lead_brake", 0)
+    kw = dict(esdf_resolution_m=1.0, refiner="mcts")
+    guided = Planner.from_pretrained(budget=Budget(simulations=8), **kw).plan(scene)
+    free = Planner.from_pretrained(unguided_sample="prior", budget=Budget(simulations=8),
+                                   **kw).plan(scene)
+    both = Planner.from_pretrained(unguided_sample="both", budget=Budget(simulations=16),
+                                   **kw).plan(scene)
+    rewards = (guided.refinement.reward, free.refinement.reward)
+    assert both.refinement.reward == max(rewards)
+    winner = guided if rewards[0] >= rewards[1] else free
+    np.testing.assert_array_equal(both.initial, winner.initial)
+    np.testing.assert_array_equal(both.refinement.trajectory, winner.refinement.trajectory)
+    assert both.proposal_source == winner.proposal_source
+    np.testing.assert_array_equal(both.prediction.agents, guided.prediction.agents)
+
+
+def test_the_unguided_sample_stops_at_the_proposal_deadline(monkeypatch):
+    from diffusearch.model import DiffusionModel
+    from diffusearch.synthetic import make_scenario
+
+    deadlines = []
+    real = DiffusionModel.propose
+    monkeypatch.setattr(DiffusionModel, "propose", lambda self, *a, **k: deadlines.append(
+        k.get("deadline")) or real(self, *a, **k))
+    planner = Planner.from_pretrained(unguided_sample="both", esdf_resolution_m=1.0,
+                                      budget=Budget(simulations=4, deadline_s=30.0))
+    planner.plan(make_scenario("lead_brake", 0))
+    assert len(deadlines) == 2 and deadlines[0] is not None and deadlines[1] == deadlines[0]
 
 
 def test_plan_runs_on_one_torch_thread_and_restores_the_callers(free_road):
