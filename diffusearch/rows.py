@@ -6,25 +6,26 @@ proposal refined by MCTS (no model needed). Third-party peers (the ``peers`` ext
 DiffuSearch rows (paper tables 3 and 4) are built from :class:`diffusearch.planner.Planner`
 with the shipped diffusion model:
 
-========================== ========== =========
-row                        guidance   refiner
-========================== ========== =========
-diffusion_only             off        none
-diffusion_guidance         on         none
-diffusion_mcts             off        mcts
-diffusearch                on         mcts
-diffusearch_no_<obj>       on         mcts, objective <obj> removed from guidance and MCTS
-diffusearch_paper          on         mcts, the paper's literal settings (below)
-<row>_route_set            as <row>   mcts, PDM-Closed's 15 route priors instead of one (below)
-<row>_cv_agents            as <row>   mcts, agents ahead also kept at constant velocity (below)
-<row>_route_keeping        as <row>   mcts, + the route_keeping objective (below)
-diffusearch_margin_1m      on         mcts, drivable margin 1 m instead of CLOSED_LOOP_DRIVABLE_MARGIN_M
-diffusearch_half_guidance  on         mcts, guidance at half strength (``GuidanceConfig.weight`` 0.5)
-diffusearch_late_guidance  on         mcts, guidance only in the last quarter of denoising (t <= 0.25)
-diffusearch_free_agents    on         mcts, the search's agents from the unguided sample (same seed)
-diffusearch_free_prior     on         mcts, the search starts from the unguided ego plan (same seed)
-diffusearch_two_priors     on         mcts, searches from the guided and the unguided ego plan, best wins
-========================== ========== =========
+============================ ========== =========
+row                          guidance   refiner
+============================ ========== =========
+diffusion_only               off        none
+diffusion_guidance           on         none
+diffusion_mcts               off        mcts
+diffusearch                  on         mcts
+diffusearch_no_<obj>         on         mcts, objective <obj> removed from guidance and MCTS
+diffusearch_paper            on         mcts, the paper's literal settings (below)
+<row>_route_set              as <row>   mcts, PDM-Closed's 15 route priors instead of one (below)
+<row>_cv_agents              as <row>   mcts, agents ahead also kept at constant velocity (below)
+<row>_route_keeping          as <row>   mcts, + the route_keeping objective (below)
+diffusearch_margin_1m        on         mcts, drivable margin 1 m instead of CLOSED_LOOP_DRIVABLE_MARGIN_M
+diffusearch_half_guidance    on         mcts, guidance at half strength (``GuidanceConfig.weight`` 0.5)
+diffusearch_late_guidance    on         mcts, guidance only in the last quarter of denoising (t <= 0.25)
+diffusearch_free_agents      on         mcts, the search's agents from the unguided sample (same seed)
+diffusearch_free_prior       on         mcts, the search starts from the unguided ego plan (same seed)
+diffusearch_two_priors       on         mcts, searches from the guided and the unguided ego plan, best wins
+diffusearch_two_priors_late  on         mcts, as ``_two_priors`` with guidance only for t <= 0.25
+============================ ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
 departures from the library's paper-literal defaults (docs/CLOSED_LOOP.md):
@@ -86,6 +87,8 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusearch_free_agents": dict(guidance=True, refiner="mcts", unguided_sample="world"),
     "diffusearch_free_prior": dict(guidance=True, refiner="mcts", unguided_sample="prior"),
     "diffusearch_two_priors": dict(guidance=True, refiner="mcts", unguided_sample="both"),
+    "diffusearch_two_priors_late": dict(guidance=True, refiner="mcts", unguided_sample="both",
+                                        guidance_options={"t_max": 0.25}),
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"
