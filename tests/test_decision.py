@@ -182,3 +182,17 @@ def test_rescore_scores_the_stored_rollouts_again_and_keeps_what_it_cannot_read(
     assert again[lost["key"]]["score"] == 0.25 and "rescore_error" in again[lost["key"]]
     assert '"score": -1.0' in (out / "results.before_rescore.jsonl").read_text()
     assert "Scored again from the stored rollouts" in (out / "decision.md").read_text()
+
+
+def test_the_recorded_command_reproduces_the_split_and_the_simulations():
+    p = argparse.ArgumentParser()
+    decision.add_arguments(p)
+    default = decision.command_line(p.parse_args([]))
+    assert "--seed" not in default and "--agents" not in default and "--duration" not in default
+    cmd = decision.command_line(p.parse_args(["--seed", "1", "--agents", "log", "--duration", "8",
+                                              "--max-scenes", "30", "--planners", "idm"]))
+    for part in ("--seed 1", "--agents log", "--duration 8", "--max-scenes 30", "--planners idm"):
+        assert part in cmd
+    assert p.parse_args(cmd.split()[2:]) == p.parse_args(["--seed", "1", "--agents", "log",
+                                                          "--duration", "8", "--max-scenes",
+                                                          "30", "--planners", "idm"])

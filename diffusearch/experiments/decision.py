@@ -282,6 +282,29 @@ def render_worst(rows, planners, rollout_dir: Path, out_dir: Path, k: int) -> di
 
 
 # ----------------------------------------------------------------------------- CLI
+def command_line(args: argparse.Namespace) -> str:
+    """The ``diffusearch decide`` command that reproduces the run: every option that selects
+    scenes, rows or simulations, the ones left at their defaults omitted."""
+    parts = ["diffusearch decide"]
+    if args.planners != ",".join(DECISION_ROWS):
+        parts.append(f"--planners {args.planners}")
+    if args.agents != "log,idm":
+        parts.append(f"--agents {args.agents}")
+    if args.data:
+        parts.append(f"--data {args.data}")
+    parts += [f"--split {args.split}", f"--per-dataset {args.per_dataset}", f"--hard {args.hard}"]
+    if args.max_scenes:
+        parts.append(f"--max-scenes {args.max_scenes}")
+    if args.datasets:
+        parts.append(f"--datasets {args.datasets}")
+    if args.duration != 15.0:
+        parts.append(f"--duration {args.duration:g}")
+    if args.seed != 0:
+        parts.append(f"--seed {args.seed}")
+    parts += [f"--workers {args.workers}", f"--out {args.out}"]
+    return " ".join(parts)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--planners", type=benchmark._planner_list, default=",".join(DECISION_ROWS))
     p.add_argument("--agents", type=benchmark._agent_list, default="log,idm")
@@ -395,12 +418,7 @@ def _run(args: argparse.Namespace, benchmark) -> int:
                 else [d for d in DATASETS if any(s.dataset == d for s in scenes)])
     md = report(rows, datasets, planners, modes, renders)
     n_hard = sum(1 for s in {r["scenario"]: r.get("hard") for r in rows}.values() if s)
-    limit = f" --max-scenes {args.max_scenes}" if args.max_scenes else ""
-    limit += f" --datasets {args.datasets}" if args.datasets else ""
-    rows_arg = ("" if args.planners == ",".join(DECISION_ROWS) else f" --planners {args.planners}")
-    head = (f"Command: `diffusearch decide{rows_arg} --split {args.split} "
-            f"--per-dataset {args.per_dataset} "
-            f"--hard {args.hard}{limit} --workers {args.workers} --out {args.out}`  \n"
+    head = (f"Command: `{command_line(args)}`  \n"
             f"Tabulated: {started:%Y-%m-%d %H:%M} UTC  \n"
             f"Machine: {machine_line()}; load average {load:.1f} at the start; "
             f"commit {version}  \n"
