@@ -286,12 +286,12 @@ class Planner:
         """Refine from each prior with an equal share of what is left of the budget (the
         simulations, and the deadline's rest at the start of each); the refinement with the
         highest reward wins, the first prior on ties."""
+        n = len(priors)
         best: tuple[Prediction, Refinement] | None = None
         for i, prior in enumerate(priors):
-            budget = self._refine_budget(clock.total(), share=1.0 / (len(priors) - i))
-            if budget is not None and len(priors) > 1 and budget.simulations is not None:
-                budget = dataclasses.replace(
-                    budget, simulations=max(1, -(-budget.simulations // len(priors))))
+            budget = self._refine_budget(clock.total(), share=1.0 / (n - i))
+            if budget is not None and budget.simulations is not None:
+                budget = dataclasses.replace(budget, simulations=-(-budget.simulations // n))
             refiner = self.refiner if budget is not None else NoneRefiner()
             ref = refiner.refine(prior, ctx, self.objectives, budget or self.config.budget)
             if best is None or ref.reward > best[1].reward:

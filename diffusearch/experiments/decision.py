@@ -282,26 +282,24 @@ def render_worst(rows, planners, rollout_dir: Path, out_dir: Path, k: int) -> di
 
 
 # ----------------------------------------------------------------------------- CLI
+# options that select the scenes, the rows or the simulations: named when not at their default
+_RUN_OPTIONS = ("planners", "agents", "data", "split", "per_dataset", "hard", "max_scenes",
+                "datasets", "duration", "seed", "workers", "out")
+_ALWAYS_NAMED = frozenset({"split", "per_dataset", "hard", "workers", "out"})
+
+
 def command_line(args: argparse.Namespace) -> str:
-    """The ``diffusearch decide`` command that reproduces the run: every option that selects
-    scenes, rows or simulations, the ones left at their defaults omitted."""
+    """The ``diffusearch decide`` command that reproduces the run (:data:`_RUN_OPTIONS`; those
+    left at their parser defaults omitted, except the split's size, the workers and ``--out``)."""
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    defaults = vars(parser.parse_args([]))
     parts = ["diffusearch decide"]
-    if args.planners != ",".join(DECISION_ROWS):
-        parts.append(f"--planners {args.planners}")
-    if args.agents != "log,idm":
-        parts.append(f"--agents {args.agents}")
-    if args.data:
-        parts.append(f"--data {args.data}")
-    parts += [f"--split {args.split}", f"--per-dataset {args.per_dataset}", f"--hard {args.hard}"]
-    if args.max_scenes:
-        parts.append(f"--max-scenes {args.max_scenes}")
-    if args.datasets:
-        parts.append(f"--datasets {args.datasets}")
-    if args.duration != 15.0:
-        parts.append(f"--duration {args.duration:g}")
-    if args.seed != 0:
-        parts.append(f"--seed {args.seed}")
-    parts += [f"--workers {args.workers}", f"--out {args.out}"]
+    for name in _RUN_OPTIONS:
+        value = getattr(args, name)
+        if name in _ALWAYS_NAMED or value != defaults[name]:
+            text = f"{value:g}" if isinstance(value, float) else value
+            parts.append(f"--{name.replace('_', '-')} {text}")
     return " ".join(parts)
 
 
