@@ -13,10 +13,13 @@ import torch
 
 from diffusearch import objectives as ob
 from diffusearch.geometry import box_signed_distance_torch, esdf_grid
-from diffusearch.objectives._ops import esdf_corners, esdf_lookup_torch
+from diffusearch.objectives._ops import esdf_corners, esdf_lookup_torch, footprint_points_torch
 from diffusearch.objectives.casadi_context import cubic_bspline
+from diffusearch.objectives.collision import _boxes as collision_boxes
 from diffusearch.objectives.collision import (box_signed_distance_fast, casadi_signed_distances,
-                                              disc_cover, near_signed_distances, signed_distances)
+                                              disc_cover, near_pairs, near_signed_distances,
+                                              signed_distances)
+from diffusearch.objectives.drivable import violation as drivable_violation
 from diffusearch.types import Prediction, Scene
 from diffusearch import map_index
 from worlds import lane_map, straight_lane, straight_road, tracks
@@ -69,6 +72,45 @@ def test_sparse_collision_distances_exact_inside_radius(rng):
     assert inside.any() and (~inside).any()
     torch.testing.assert_close(near[inside], dense[inside])
     assert (near[~inside] >= 1.5).all()
+
+
+def test_shared_agent_prefilter_keeps_every_candidate_in_order(rng):
+    """near_pairs with one agent set for the batch (the search's reward) prefilters (agent,
+    step) pairs by the batch's bounding box: the same candidates, in the same order, as the
+    dense mask over every (trajectory, agent, step)."""
+    tctx = ob.torch_context(CTX, dtype=torch.float64)
+    ego = torch.tensor(PRED.ego[None] + np.cumsum(rng.normal(0, 0.4, (64, 80, 4)), 1)
+                       * [1, 1, 0.02, 0]) - torch.tensor([*tctx.origin_xy, 0, 0])
+    bi, mi, ti, d = near_pairs(ego, tctx, 1.5)
+    ego_boxes, agents, valid = collision_boxes(ego, tctx)  # agents [1, M, T, 5]
+    reach = (1.5 + 0.5 * torch.hypot(agents[..., 3], agents[..., 4])
+             + 0.5 * torch.hypot(tctx.ego_size[0], tctx.ego_size[1]))
+    dx = ego_boxes[:, None, :, 0] - agents[..., 0]
+    dy = ego_boxes[:, None, :, 1] - agents[..., 1]
+    dense = (valid & (dx * dx + dy * dy < reach * reach)).nonzero(as_tuple=True)
+    assert 0 < bi.numel() < valid.sum() * ego.shape[0]  # some pairs near, most pruned
+    for got, want in zip((bi, mi, ti), dense):
+        assert torch.equal(got, want)
+
+
+def test_drivable_reward_equals_the_dense_footprint_lookup(rng):
+    """Without a gradient the drivable term looks up the footprint only where the centre is
+    near the edge; the result is the dense lookup's, bit for bit, and with a gradient the
+    dense form runs."""
+    tctx = ob.torch_context(CTX, dtype=torch.float64)
+    ego = torch.tensor(PRED.ego[None] + np.cumsum(rng.normal(0, 0.3, (64, 80, 4)), 1)
+                       * [1, 1, 0.03, 0]) - torch.tensor([*tctx.origin_xy, 0, 0])
+    pts = footprint_points_torch(ego, tctx.ego_size)
+    dense = esdf_lookup_torch(tctx.esdf_quad, tuple(tctx.esdf_values.shape), tctx.esdf_origin,
+                              tctx.esdf_inv_res, pts).amax(-1)
+    for margin in (0.0, 0.5, 2.0):
+        want = (dense + margin).clamp_min(0.0)
+        assert (want > 0).any() and (want == 0).any()
+        with torch.no_grad():
+            assert torch.equal(drivable_violation(ego, tctx, margin), want)
+        e = ego.clone().requires_grad_(True)
+        got = drivable_violation(e, tctx, margin)
+        assert torch.equal(got.detach(), want) and got.requires_grad
 
 
 def test_torch_esdf_lookup_matches_numpy_grid(rng):

@@ -123,13 +123,33 @@ def near_pairs(ego, tctx, radius_m: float):
     with torch.no_grad():  # the candidate mask needs no gradient
         reach = (radius_m + 0.5 * torch.hypot(agents[..., 3], agents[..., 4])
                  + 0.5 * torch.hypot(tctx.ego_size[0], tctx.ego_size[1]).to(ego.dtype))
-        dx = ego_boxes[:, None, :, 0] - agents[..., 0]  # [B, M, T]
-        dy = ego_boxes[:, None, :, 1] - agents[..., 1]
-        cand = valid & (dx * dx + dy * dy < reach * reach)
-    bi, mi, ti = cand.nonzero(as_tuple=True)
+        if agents.shape[0] == 1:  # shared agents: drop the (agent, step) pairs first whose
+            # centre is out of reach of the batch's bounding box of ego centres at that step
+            mi, ti = _reachable_pairs(ego_boxes, agents[0], valid[0], reach[0])
+            dx = ego_boxes[:, ti, 0] - agents[0, mi, ti, 0]  # [B, P], P pairs in (m, t) order
+            dy = ego_boxes[:, ti, 1] - agents[0, mi, ti, 1]
+            r_p = reach[0, mi, ti]
+            bi, pi = (dx * dx + dy * dy < r_p * r_p).nonzero(as_tuple=True)
+            mi, ti = mi[pi], ti[pi]
+        else:
+            dx = ego_boxes[:, None, :, 0] - agents[..., 0]  # [B, M, T]
+            dy = ego_boxes[:, None, :, 1] - agents[..., 1]
+            cand = valid & (dx * dx + dy * dy < reach * reach)
+            bi, mi, ti = cand.nonzero(as_tuple=True)
     d = box_signed_distance_fast(ego_boxes[bi, ti],
                                  agents[bi if agents.shape[0] > 1 else 0 * bi, mi, ti])
     return bi, mi, ti, d
+
+
+def _reachable_pairs(ego_boxes, agents, valid, reach):
+    """(agent, step) index pairs ``[P]`` (row-major order) of valid agent centres within
+    ``reach [M, T]`` of the box spanned by the batch's ego centres ``[B, T]`` at that step: no
+    other pair can hold a candidate of :func:`near_pairs`."""
+    lo, hi = ego_boxes[..., :2].amin(0), ego_boxes[..., :2].amax(0)  # [T, 2]
+    gap = (lo - agents[..., :2]).clamp_min(0) + (agents[..., :2] - hi).clamp_min(0)  # [M, T, 2]
+    ok = valid & ((gap * gap).sum(-1) < reach * reach)
+    mi, ti = ok.nonzero(as_tuple=True)
+    return mi, ti
 
 
 def near_signed_distances(ego, tctx, radius_m: float):

@@ -14,9 +14,12 @@ w_drivable inside Psi, the outer weight is the ObjectiveSet weight.
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import casadi as ca
+import torch
 
 from diffusearch.objectives._ops import (FOOTPRINT_UNITS, esdf_lookup_torch, psi1_casadi,
                                          psi1_torch, footprint_points_torch, smooth_max_casadi)
@@ -45,11 +48,28 @@ class DrivableParams(ObjectiveParams):
 
 def violation(ego, tctx, margin_m: float = 0.0):
     """C_tau ``[B, T]`` [m]: worst footprint distance outside the drivable area shrunk by
-    ``margin_m`` (>= 0)."""
-    pts = footprint_points_torch(ego, tctx.ego_size)  # [B, T, 8, 2]
-    sd = esdf_lookup_torch(tctx.esdf_quad.to(ego.dtype), tuple(tctx.esdf_values.shape),
-                           tctx.esdf_origin.to(ego.dtype), tctx.esdf_inv_res.to(ego.dtype), pts)
-    return (sd.amax(-1) + margin_m).clamp_min(0.0)
+    ``margin_m`` (>= 0).
+
+    Without a gradient (the search's reward), the footprint is looked up only at the steps
+    whose centre could have a footprint point outside: the bilinear ESDF is sqrt(2)-Lipschitz
+    (each axis of a cell changes by at most its spacing), so a centre deeper inside than
+    ``margin_m + sqrt(2) * half diagonal`` has C = 0. With a gradient (guidance) every step is
+    looked up, so the gradient is summed as it always was.
+    """
+    lookup = functools.partial(esdf_lookup_torch, tctx.esdf_quad.to(ego.dtype),
+                               tuple(tctx.esdf_values.shape), tctx.esdf_origin.to(ego.dtype),
+                               tctx.esdf_inv_res.to(ego.dtype))
+    if ego.requires_grad and torch.is_grad_enabled():
+        pts = footprint_points_torch(ego, tctx.ego_size)  # [B, T, 8, 2]
+        return (lookup(pts).amax(-1) + margin_m).clamp_min(0.0)
+    half_diag = 0.5 * torch.hypot(tctx.ego_size[0], tctx.ego_size[1]).to(ego.dtype)
+    near = lookup(ego[..., :2]) > -(margin_m + math.sqrt(2.0) * half_diag + 1e-3)  # [B, T]
+    out = ego.new_zeros(ego.shape[:2])
+    if not bool(near.any()):
+        return out
+    bi, ti = near.nonzero(as_tuple=True)
+    pts = footprint_points_torch(ego[bi, ti][None], tctx.ego_size)[0]  # [N, 8, 2]
+    return out.index_put((bi, ti), (lookup(pts).amax(-1) + margin_m).clamp_min(0.0))
 
 
 @objective("drivable", weight=30.0, params=DrivableParams, casadi_rtol=0.25)
