@@ -7,7 +7,8 @@ import pytest
 from worlds import busy_scene, road_scene
 
 from diffusearch import rows as reg
-from diffusearch.experiments.benchmark import Job, RunConfig, add_arguments, run, run_jobs
+from diffusearch.experiments.benchmark import (Job, RunConfig, _JobQueue, add_arguments, run,
+                                               run_jobs)
 from diffusearch.experiments.store import ResultStore
 from diffusearch.experiments.tables import report
 
@@ -125,3 +126,23 @@ def test_hard_split_is_reproducible():
     short = road_scene([], steps=20 + 30)
     kept, n_short = select([short], None)
     assert kept == [] and n_short == 1
+
+
+def test_job_queue_hands_out_each_row_first_then_slowest_row_first():
+    """Longest-first scheduling: one job of every row before any row's second (unknown cost
+    counts as slowest), then the row with the larger mean runtime; ties keep the given order;
+    a job put back runs next within its row."""
+    jobs = [Job(p, "log", i, f"s{i}") for i in range(3) for p in ("fast", "slow")]
+    q = _JobQueue(jobs)
+    first = [q.pop(), q.pop()]
+    assert [(j.planner, j.scene_index) for j in first] == [("fast", 0), ("slow", 0)]
+    q.finished({"planner": "fast", "runtime_s": 1.0})
+    q.finished({"planner": "slow", "runtime_s": 9.0})
+    q.finished({"planner": "slow", "runtime_s": float("nan")})  # ignored: no usable time
+    order = [q.pop() for _ in range(2)]
+    assert [(j.planner, j.scene_index) for j in order] == [("slow", 1), ("slow", 2)]
+    q.push_front(order[1])
+    assert len(q) == 3 and q.pop() is order[1]
+    assert [j.planner for j in (q.pop(), q.pop())] == ["fast", "fast"]
+    with pytest.raises(IndexError):
+        q.pop()

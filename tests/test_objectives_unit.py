@@ -91,6 +91,15 @@ def test_shared_agent_prefilter_keeps_every_candidate_in_order(rng):
     assert 0 < bi.numel() < valid.sum() * ego.shape[0]  # some pairs near, most pruned
     for got, want in zip((bi, mi, ti), dense):
         assert torch.equal(got, want)
+    # agents given per call (guidance), [M, T] validity, and none at all
+    for boxes in (tctx.agent_boxes[None], tctx.agent_boxes[None, :0]):
+        valid = torch.ones(boxes.shape[1:3], dtype=torch.bool)
+        got = near_pairs(ego[:2], tctx.with_agents(boxes, valid), 1.5)
+        # the same agents given per trajectory take the dense form
+        want = near_pairs(ego[:2], tctx.with_agents(boxes.expand(2, -1, -1, -1), valid), 1.5)
+        assert got[0].numel() == want[0].numel() and (boxes.shape[1] == 0 or got[0].numel())
+        for g, w in zip(got, want):
+            assert torch.equal(g, w)
 
 
 def test_drivable_reward_equals_the_dense_footprint_lookup(rng):

@@ -367,6 +367,50 @@ class _Worker:
         self.conn.close()
 
 
+class _JobQueue:
+    """The jobs still to run, handed out slowest row first (longest processing time first, so
+    the last jobs of a parallel run are short ones and no worker idles long at the end).
+
+    Every row's first job goes first (the ETA sees each row early); then a row's cost is the
+    mean ``runtime_s`` of its finished jobs, a row with none finished yet counting as the
+    slowest. Ties keep the given order (scene-major within a row)."""
+
+    def __init__(self, jobs):
+        self._rows: dict[str, collections.deque] = {}
+        for j in jobs:
+            self._rows.setdefault(j.planner, collections.deque()).append(j)
+        self._time: dict[str, list[float]] = {}  # row -> [sum of runtime_s, finished jobs]
+        self._started: set[str] = set()
+
+    def __len__(self) -> int:
+        return sum(len(q) for q in self._rows.values())
+
+    def _cost(self, row: str) -> float:
+        total, n = self._time.get(row, (0.0, 0))
+        return total / n if n else math.inf
+
+    def pop(self) -> Job:
+        """The next job (IndexError when none is left)."""
+        live = [r for r, q in self._rows.items() if q]
+        if not live:
+            raise IndexError("no jobs left")
+        row = max(live, key=lambda r: (r not in self._started, self._cost(r)))  # first of ties
+        self._started.add(row)
+        return self._rows[row].popleft()
+
+    def push_front(self, job: Job) -> None:
+        """Run ``job`` next among its row's jobs (a job whose worker died before it began)."""
+        self._rows.setdefault(job.planner, collections.deque()).appendleft(job)
+
+    def finished(self, row: dict) -> None:
+        """Learn from a finished job's row (its ``runtime_s``)."""
+        rt = row.get("runtime_s")
+        if isinstance(rt, (int, float)) and math.isfinite(rt) and rt >= 0:
+            acc = self._time.setdefault(row["planner"], [0.0, 0])
+            acc[0] += float(rt)
+            acc[1] += 1
+
+
 def _run_pool(jobs, scenes, hard, cfg, workers: int,
               sim_timeout: float | None = None) -> Generator[dict, None, None]:
     """``workers`` spawned processes, one job at a time each.
@@ -380,7 +424,7 @@ def _run_pool(jobs, scenes, hard, cfg, workers: int,
     for k, v in _ONE_THREAD.items():  # read by the workers' numpy / torch at import
         os.environ.setdefault(k, v)
     ctx = mp.get_context("spawn")
-    todo = collections.deque(jobs)
+    todo = _JobQueue(jobs)
     payload = bytes(ForkingPickler.dumps(
         (scenes, hard, _registered_rows({j.planner for j in jobs}), cfg)))
     pool = [_Worker(ctx, payload) for _ in range(min(workers, len(todo)))]
@@ -388,7 +432,7 @@ def _run_pool(jobs, scenes, hard, cfg, workers: int,
     clean = False
     try:
         for w in pool:
-            w.give(todo.popleft())
+            w.give(todo.pop())
         while any(w.job is not None for w in pool):
             busy = [w for w in pool if w.job is not None]
             timeout = None
@@ -406,7 +450,8 @@ def _run_pool(jobs, scenes, hard, cfg, workers: int,
                     continue  # still running
                 if got is not None and got[0] == "row":
                     failed_starts = 0
-                    w.give(todo.popleft() if todo else None)
+                    todo.finished(got[1])
+                    w.give(todo.pop() if todo else None)
                     yield got[1]
                     continue
                 if got is None:  # over time
@@ -424,7 +469,7 @@ def _run_pool(jobs, scenes, hard, cfg, workers: int,
                             raise RuntimeError(f"benchmark pool workers die before they start a "
                                                f"simulation ({_exit_text(code)}); see their "
                                                "error output above")
-                        todo.appendleft(job)
+                        todo.push_front(job)
                         row = None
                     else:
                         failed_starts = 0
@@ -435,7 +480,7 @@ def _run_pool(jobs, scenes, hard, cfg, workers: int,
                 w.job = None
                 if todo:
                     pool[i] = _Worker(ctx, payload)
-                    pool[i].give(todo.popleft())
+                    pool[i].give(todo.pop())
                 if row is not None:
                     yield row
         clean = True
@@ -493,7 +538,7 @@ def _run_ray(jobs, scenes, hard, cfg, address: str | None, num_cpus: int | None,
         capacity = max(1, int(ray.cluster_resources().get("CPU", 1)))
         if sim_timeout is not None:  # a cold worker's imports must not count as the job's time
             ray.get([warm.remote() for _ in range(min(capacity, len(jobs)))])
-        queue = list(jobs)[::-1]
+        queue = _JobQueue(jobs)
         running: dict = {}  # ObjectRef -> (job, submit time)
         while queue or running:
             while queue and len(running) < capacity:
@@ -507,11 +552,14 @@ def _run_ray(jobs, scenes, hard, cfg, address: str | None, num_cpus: int | None,
             for ref in done:
                 j, t = running.pop(ref)
                 try:
-                    yield ray.get(ref)
+                    row = ray.get(ref)
                 except Exception as exc:  # noqa: BLE001 -- a failed task is a row, not the end
                     yield _error_row(j, scenes[j.scene_index], hard[j.scene_index],
                                      f"RayTaskFailed: {type(exc).__name__}: {exc}"[:500],
                                      time.perf_counter() - t)
+                    continue
+                queue.finished(row)
+                yield row
             if sim_timeout is None:
                 continue
             now = time.perf_counter()

@@ -125,7 +125,8 @@ def near_pairs(ego, tctx, radius_m: float):
                  + 0.5 * torch.hypot(tctx.ego_size[0], tctx.ego_size[1]).to(ego.dtype))
         if agents.shape[0] == 1:  # shared agents: drop the (agent, step) pairs first whose
             # centre is out of reach of the batch's bounding box of ego centres at that step
-            mi, ti = _reachable_pairs(ego_boxes, agents[0], valid[0], reach[0])
+            mi, ti = _reachable_pairs(ego_boxes, agents[0], valid.expand(agents.shape[:3])[0],
+                                      reach[0])
             dx = ego_boxes[:, ti, 0] - agents[0, mi, ti, 0]  # [B, P], P pairs in (m, t) order
             dy = ego_boxes[:, ti, 1] - agents[0, mi, ti, 1]
             r_p = reach[0, mi, ti]
