@@ -171,16 +171,21 @@ def track(state0: np.ndarray, plan: np.ndarray, vehicle: VehicleParams = Vehicle
     b_lon = n_h * dt_s
     out = np.zeros((bsz, steps, 4))
     out_a, out_d, out_r = (np.zeros((bsz, steps)) for _ in range(3))
+    # the references of every step at once: v_ref(t_i + N dt), kappa_ref(t_i + k dt), pose(t_i)
+    t_steps = np.arange(steps) * dt_s  # [S] t_i
+    v_refs = _interp_uniform(vel, t_steps + n_h * dt_s, dt_s)  # [B, S]
+    k_refs = _interp_uniform(kappa, (t_steps[:, None] + dt_s * np.arange(n_h)).ravel(),
+                             dt_s).reshape(bsz, steps, n_h)  # [B, S, N]
+    refs = poses[:, np.minimum(np.arange(steps), t_plan)]  # [B, S, 3]
+    ref_sin, ref_cos = np.sin(refs[..., 2]), np.cos(refs[..., 2])
     for i in range(steps):  # sequential axis: simulated time
-        t_i = i * dt_s
-        ref = poses[:, min(i, t_plan)]  # [B, 3] the plan's pose at t_i
+        ref = refs[:, i]  # [B, 3] the plan's pose at t_i
         ex, ey = x - ref[:, 0], y - ref[:, 1]
         # heading error wrapped: nuPlan subtracts raw headings, which only differ from this
         # when the two straddle +-pi (our plan headings are unwrapped, so it matters here)
         e_psi = wrap_angle(psi - ref[:, 2])
-        lat = np.stack([-ex * np.sin(ref[:, 2]) + ey * np.cos(ref[:, 2]), e_psi, delta], -1)
-        v_ref = _interp_uniform(vel, np.array([t_i + n_h * dt_s]), dt_s)[:, 0]
-        k_ref = _interp_uniform(kappa, t_i + dt_s * np.arange(n_h), dt_s)  # [B, N]
+        lat = np.stack([-ex * ref_sin[:, i] + ey * ref_cos[:, i], e_psi, delta], -1)
+        v_ref, k_ref = v_refs[:, i], k_refs[:, i]
         stop = (v_ref <= config.stopping_velocity_mps) & (v <= config.stopping_velocity_mps)
         a_lqr = (b_lon * config.q_longitudinal * (v_ref - v)
                  / (b_lon * config.q_longitudinal * b_lon + config.r_longitudinal))
