@@ -25,6 +25,7 @@ diffusearch_free_agents      on         mcts, the search's agents from the ungui
 diffusearch_free_prior       on         mcts, the search starts from the unguided ego plan (same seed)
 diffusearch_two_priors       on         mcts, searches from the guided and the unguided ego plan, best wins
 diffusearch_two_priors_late  on         mcts, as ``_two_priors`` with guidance only for t <= 0.25
+diffusearch_5_steps          on         mcts, 5 diffusion solver steps instead of 10 (3 of them guided)
 ============================ ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
@@ -89,6 +90,7 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusearch_two_priors": dict(guidance=True, refiner="mcts", unguided_sample="both"),
     "diffusearch_two_priors_late": dict(guidance=True, refiner="mcts", unguided_sample="both",
                                         guidance_options={"t_max": 0.25}),
+    "diffusearch_5_steps": dict(guidance=True, refiner="mcts", sampling_steps=5),
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"
@@ -146,7 +148,7 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
                  adding: tuple[str, ...] = (), params: dict[str, dict] | None = None,
                  margin_m: float = CLOSED_LOOP_DRIVABLE_MARGIN_M,
                  guidance_options: dict[str, Any] | None = None,
-                 unguided_sample: str | None = None):
+                 unguided_sample: str | None = None, sampling_steps: int | None = None):
     """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``;
     ``route_set``: PDM-Closed's proposal set as route priors instead of the centre line;
     ``cv_agents``: constant-velocity hypotheses of the agents ahead in the refiner's world;
@@ -154,13 +156,15 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
     ``params``: their parameters ({objective: {field: value}});
     ``margin_m``: the drivable objective's margin inside the road edge (not for ``paper``);
     ``guidance_options``: :class:`~diffusearch.model.guidance.GuidanceConfig` fields replacing
-    the shipped guidance's (not for ``paper``); ``unguided_sample``: see
-    :class:`~diffusearch.planner.PlannerConfig`."""
+    the shipped guidance's (not for ``paper``); ``unguided_sample``, ``sampling_steps`` (None:
+    the default): see :class:`~diffusearch.planner.PlannerConfig`."""
     objectives = ObjectiveSet.default().without(*without).including(*adding)
     if params:
         objectives = objectives.with_params(**params)
     options: dict[str, Any] = dict(guidance=guidance, max_offroad_m=CLOSED_LOOP_MAX_OFFROAD_M,
                                    unguided_sample=unguided_sample)
+    if sampling_steps is not None:
+        options["sampling_steps"] = sampling_steps
     if not paper:
         if "drivable" in objectives.names:  # the ablation without it has no margin to set
             objectives = objectives.with_params(

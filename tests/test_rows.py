@@ -139,6 +139,8 @@ def test_benchmark_rows_use_the_closed_loop_settings_and_the_paper_row_does_not(
     assert half == dataclasses.replace(ds.config.guidance_config, weight=0.5)
     assert late == dataclasses.replace(ds.config.guidance_config, t_max=0.25)
     assert ds.config.guidance_config.weight == 1.0 and ds.config.guidance_config.t_max == 0.5
+    five = rows.make_planner("diffusearch_5_steps").config
+    assert five == dataclasses.replace(ds.config, sampling_steps=5) and ds.config.sampling_steps == 10
 
 
 def test_every_row_builds_including_the_ablations():
