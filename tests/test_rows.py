@@ -130,16 +130,16 @@ def test_benchmark_rows_use_the_closed_loop_settings_and_the_paper_row_does_not(
         assert alt.route_speed_fractions == rows.CLOSED_LOOP_ROUTE_SPEED_FRACTIONS
     assert rows.make_planner("diffusearch_route_set").config.guidance_config == \
         ds.config.guidance_config
+    ten = rows.make_planner("diffusearch_10_steps").config
     wide = rows.make_planner("diffusearch_margin_1m")
     assert wide.objectives.params["drivable"].margin_m == 1.0 != rows.CLOSED_LOOP_DRIVABLE_MARGIN_M
     assert wide.guidance_objectives.params["drivable"].margin_m == 1.0
-    assert wide.config == rows.make_planner("diffusearch_10_steps").config
+    assert wide.config == ten
     half = rows.make_planner("diffusearch_half_guidance").config.guidance_config
     late = rows.make_planner("diffusearch_late_guidance").config.guidance_config
     assert half == dataclasses.replace(ds.config.guidance_config, weight=0.5)
     assert late == dataclasses.replace(ds.config.guidance_config, t_max=0.25)
     assert ds.config.guidance_config.weight == 1.0 and ds.config.guidance_config.t_max == 0.5
-    ten = rows.make_planner("diffusearch_10_steps").config
     assert ds.config == dataclasses.replace(ten, sampling_steps=rows.CLOSED_LOOP_SAMPLING_STEPS)
     assert ds.config.sampling_steps == 5 and ten.sampling_steps == 10
 

@@ -150,9 +150,7 @@ def _reachable_pairs(ego_boxes, agents, valid, reach):
     other pair can hold a candidate of :func:`near_pairs`."""
     lo, hi = ego_boxes[..., :2].amin(0), ego_boxes[..., :2].amax(0)  # [T, 2]
     gap = (lo - agents[..., :2]).clamp_min(0) + (agents[..., :2] - hi).clamp_min(0)  # [M, T, 2]
-    ok = valid & ((gap * gap).sum(-1) < reach * reach)
-    mi, ti = ok.nonzero(as_tuple=True)
-    return mi, ti
+    return (valid & ((gap * gap).sum(-1) < reach * reach)).nonzero(as_tuple=True)
 
 
 def near_signed_distances(ego, tctx, radius_m: float):

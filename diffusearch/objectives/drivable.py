@@ -59,17 +59,20 @@ def violation(ego, tctx, margin_m: float = 0.0):
     lookup = functools.partial(esdf_lookup_torch, tctx.esdf_quad.to(ego.dtype),
                                tuple(tctx.esdf_values.shape), tctx.esdf_origin.to(ego.dtype),
                                tctx.esdf_inv_res.to(ego.dtype))
+
+    def worst(states):  # [B, T, 4] -> [B, T]: the footprint's worst point, shrunk by the margin
+        return (lookup(footprint_points_torch(states, tctx.ego_size)).amax(-1)
+                + margin_m).clamp_min(0.0)
+
     if ego.requires_grad and torch.is_grad_enabled():
-        pts = footprint_points_torch(ego, tctx.ego_size)  # [B, T, 8, 2]
-        return (lookup(pts).amax(-1) + margin_m).clamp_min(0.0)
+        return worst(ego)
     half_diag = 0.5 * torch.hypot(tctx.ego_size[0], tctx.ego_size[1]).to(ego.dtype)
     near = lookup(ego[..., :2]) > -(margin_m + math.sqrt(2.0) * half_diag + 1e-3)  # [B, T]
     out = ego.new_zeros(ego.shape[:2])
     if not bool(near.any()):
         return out
     bi, ti = near.nonzero(as_tuple=True)
-    pts = footprint_points_torch(ego[bi, ti][None], tctx.ego_size)[0]  # [N, 8, 2]
-    return out.index_put((bi, ti), (lookup(pts).amax(-1) + margin_m).clamp_min(0.0))
+    return out.index_put((bi, ti), worst(ego[bi, ti][None])[0])
 
 
 @objective("drivable", weight=30.0, params=DrivableParams, casadi_rtol=0.25)
