@@ -26,6 +26,7 @@ diffusearch_free_prior       on         mcts, the search starts from the unguide
 diffusearch_two_priors       on         mcts, searches from the guided and the unguided ego plan, best wins
 diffusearch_two_priors_late  on         mcts, as ``_two_priors`` with guidance only for t <= 0.25
 diffusearch_10_steps         on         mcts, 10 diffusion solver steps (5 of them guided) instead of 5
+diffusearch_late_5_steps     on         mcts, as ``diffusearch`` (5 steps) with guidance only for t <= 0.25
 ============================ ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
@@ -94,6 +95,8 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusearch_two_priors_late": dict(guidance=True, refiner="mcts", unguided_sample="both",
                                         guidance_options={"t_max": 0.25}),
     "diffusearch_10_steps": dict(guidance=True, refiner="mcts"),
+    "diffusearch_late_5_steps": dict(guidance=True, refiner="mcts", guidance_options={"t_max": 0.25},
+                                     sampling_steps=CLOSED_LOOP_SAMPLING_STEPS),
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"
