@@ -299,14 +299,20 @@ def test_objective_set_derivations_and_errors():
 
 @pytest.mark.slow
 def test_compiled_reward_matches_eager():
-    """torch.compile'd MCTS evaluator (the fast path) agrees with eager to 1e-5 relative."""
-    objs = ob.ObjectiveSet.default().only("collision")
+    """torch.compile'd MCTS evaluator (the fast path, one graph with the candidate pairs' and
+    near-edge steps' data-dependent sizes traced) agrees with eager to 1e-5 relative, for the
+    collision term alone and the default set, with agents near, and with none at all (empty
+    candidate sets)."""
     rng = np.random.default_rng(0)
     batch = PRED.ego[None] + np.cumsum(rng.normal(0, 0.1, (64, 80, 4)), 1) * [1, 1, 0.02, 0.2]
-    eager = ob.mcts_reward(objs, CTX, compile=False)(batch)
-    fast = ob.mcts_reward(objs, CTX, compile=True)(batch)
-    assert (eager < 0).any()
-    np.testing.assert_allclose(fast, eager, rtol=1e-5, atol=1e-6)
+    tctx = ob.torch_context(CTX)
+    no_agents = tctx.with_agents(torch.zeros((0, 80, 5)), torch.zeros((0, 80), dtype=bool))
+    for objs in (ob.ObjectiveSet.default().only("collision"), ob.ObjectiveSet.default()):
+        for ctx in (tctx, no_agents):
+            eager = ob.mcts_reward(objs, ctx, compile=False)(batch)
+            fast = ob.mcts_reward(objs, ctx, compile=True)(batch)
+            assert (eager < 0).any() or (ctx is no_agents and len(objs) == 1)
+            np.testing.assert_allclose(fast, eager, rtol=1e-5, atol=1e-6)
 
 
 def test_collision_overlaps_agree_with_python_fcl(rng):

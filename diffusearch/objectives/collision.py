@@ -137,8 +137,6 @@ def near_pairs(ego, tctx, radius_m: float):
             dy = ego_boxes[:, None, :, 1] - agents[..., 1]
             cand = valid & (dx * dx + dy * dy < reach * reach)
             bi, mi, ti = cand.nonzero(as_tuple=True)
-    if bi.numel() == 0:
-        return bi, mi, ti, ego.new_zeros(0)
     d = box_signed_distance_fast(ego_boxes[bi, ti],
                                  agents[bi if agents.shape[0] > 1 else 0 * bi, mi, ti])
     return bi, mi, ti, d
@@ -165,8 +163,6 @@ def near_signed_distances(ego, tctx, radius_m: float):
 def collision(ego, tctx, p: CollisionParams):
     """Proximity/overlap penalty against valid agents (eq:guidance_collision) -> [B] >= 0."""
     bi, _, _, d = near_pairs(ego, tctx, p.radius_m)  # only these pairs can have D < r
-    if d.numel() == 0:  # no agent within reach of any trajectory
-        return ego.new_zeros(ego.shape[0])
     phi = psi1_torch(p.gain * (1.0 - d / p.radius_m).clamp_min(0.0))
     near = ((d > 0) & (d < p.radius_m)).to(d.dtype)
     hit = (d <= 0).to(d.dtype)

@@ -256,7 +256,15 @@ def _compiled_terms(key: tuple, items: tuple):
             limit = _POLICY.dynamo_cache_size_limit
             torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit,
                                                         limit)
-            _COMPILED[key] = torch.compile(functools.partial(_terms, items), dynamic=True)
+            compiled = torch.compile(functools.partial(_terms, items), dynamic=True)
+
+            def run(ego, tctx, _compiled=compiled):
+                # nonzero's data-dependent size traced into the graph (one graph per set
+                # instead of a graph break at every candidate-pair or near-edge lookup)
+                with torch._dynamo.config.patch(capture_dynamic_output_shape_ops=True):
+                    return _compiled(ego, tctx)
+
+            _COMPILED[key] = run
         except Exception as e:  # pragma: no cover - platform without a compiler
             log.warning("torch.compile unavailable (%s); MCTS reward stays eager", e)
             _COMPILED[key] = None

@@ -69,8 +69,6 @@ def violation(ego, tctx, margin_m: float = 0.0):
     half_diag = 0.5 * torch.hypot(tctx.ego_size[0], tctx.ego_size[1]).to(ego.dtype)
     near = lookup(ego[..., :2]) > -(margin_m + math.sqrt(2.0) * half_diag + 1e-3)  # [B, T]
     out = ego.new_zeros(ego.shape[:2])
-    if not bool(near.any()):
-        return out
     bi, ti = near.nonzero(as_tuple=True)
     return out.index_put((bi, ti), worst(ego[bi, ti][None])[0])
 
