@@ -25,14 +25,15 @@ diffusearch_free_agents      on         mcts, the search's agents from the ungui
 diffusearch_free_prior       on         mcts, the search starts from the unguided ego plan (same seed)
 diffusearch_two_priors       on         mcts, searches from the guided and the unguided ego plan, best wins
 diffusearch_two_priors_late  on         mcts, as ``_two_priors`` with guidance only for t <= 0.25
-diffusearch_10_steps         on         mcts, 10 diffusion solver steps (5 of them guided) instead of 5
-diffusearch_late_5_steps     on         mcts, as ``diffusearch`` (5 steps) with guidance only for t <= 0.25
+diffusearch_10_steps         on         mcts, 10 diffusion solver steps, guidance for t <= 0.5 (5 of them)
+diffusearch_shipped_schedule on         mcts, as ``diffusearch`` with the shipped guidance range t <= 0.5
 ============================ ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
 departures from the library's paper-literal defaults (docs/CLOSED_LOOP.md), and ``diffusearch``
-a fourth: ``CLOSED_LOOP_SAMPLING_STEPS`` diffusion solver steps instead of 10 (the variant rows
-``diffusearch_<variant>`` keep 10, as they were measured):
+two more: ``CLOSED_LOOP_SAMPLING_STEPS`` diffusion solver steps instead of 10 and guidance only
+for t <= ``CLOSED_LOOP_GUIDANCE_T_MAX`` instead of the shipped 0.5 (the variant rows
+``diffusearch_<variant>`` keep 10 steps and the shipped range, as they were measured):
 ``CLOSED_LOOP_DRIVABLE_MARGIN_M`` (the drivable objective starts this far inside the road edge,
 in guidance and MCTS alike), ``CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2`` (guidance may not move the
 plan's point k steps ahead by more than a * (k dt)^2 / 2) and, for the MCTS rows, a
@@ -69,12 +70,14 @@ from diffusearch.planner import Planner, PlannerConfig
 BASELINES = ("expert", "idm", "pdm_closed", "cv_mcts")
 PEERS = ("reactive_planner",)
 CLOSED_LOOP_SAMPLING_STEPS = 5  # the diffusearch row's solver steps (PlannerConfig's default: 10)
+CLOSED_LOOP_GUIDANCE_T_MAX = 0.25  # the diffusearch row guides for t <= this (shipped: 0.5)
 # DiffuSearch row -> the options of _diffusearch that make it (the module docstring's table)
 _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusion_only": dict(guidance=False, refiner="none"),
     "diffusion_guidance": dict(guidance=True, refiner="none"),
     "diffusion_mcts": dict(guidance=False, refiner="mcts"),
-    "diffusearch": dict(guidance=True, refiner="mcts", sampling_steps=CLOSED_LOOP_SAMPLING_STEPS),
+    "diffusearch": dict(guidance=True, refiner="mcts", sampling_steps=CLOSED_LOOP_SAMPLING_STEPS,
+                        guidance_options={"t_max": CLOSED_LOOP_GUIDANCE_T_MAX}),
     "diffusearch_paper": dict(guidance=True, refiner="mcts", paper=True),
     "diffusion_mcts_route_set": dict(guidance=False, refiner="mcts", route_set=True),
     "diffusearch_route_set": dict(guidance=True, refiner="mcts", route_set=True),
@@ -95,8 +98,8 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusearch_two_priors_late": dict(guidance=True, refiner="mcts", unguided_sample="both",
                                         guidance_options={"t_max": 0.25}),
     "diffusearch_10_steps": dict(guidance=True, refiner="mcts"),
-    "diffusearch_late_5_steps": dict(guidance=True, refiner="mcts", guidance_options={"t_max": 0.25},
-                                     sampling_steps=CLOSED_LOOP_SAMPLING_STEPS),
+    "diffusearch_shipped_schedule": dict(guidance=True, refiner="mcts",
+                                         sampling_steps=CLOSED_LOOP_SAMPLING_STEPS),
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"

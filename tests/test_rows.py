@@ -128,8 +128,9 @@ def test_benchmark_rows_use_the_closed_loop_settings_and_the_paper_row_does_not(
         alt = rows.make_planner(name).config
         assert alt.route_proposal and alt.route_offsets_m == rows.CLOSED_LOOP_ROUTE_OFFSETS_M
         assert alt.route_speed_fractions == rows.CLOSED_LOOP_ROUTE_SPEED_FRACTIONS
+    shipped = rows.make_planner("diffusearch_shipped_schedule").config
     assert rows.make_planner("diffusearch_route_set").config.guidance_config == \
-        ds.config.guidance_config
+        shipped.guidance_config
     ten = rows.make_planner("diffusearch_10_steps").config
     wide = rows.make_planner("diffusearch_margin_1m")
     assert wide.objectives.params["drivable"].margin_m == 1.0 != rows.CLOSED_LOOP_DRIVABLE_MARGIN_M
@@ -137,11 +138,15 @@ def test_benchmark_rows_use_the_closed_loop_settings_and_the_paper_row_does_not(
     assert wide.config == ten
     half = rows.make_planner("diffusearch_half_guidance").config.guidance_config
     late = rows.make_planner("diffusearch_late_guidance").config.guidance_config
-    assert half == dataclasses.replace(ds.config.guidance_config, weight=0.5)
-    assert late == dataclasses.replace(ds.config.guidance_config, t_max=0.25)
-    assert ds.config.guidance_config.weight == 1.0 and ds.config.guidance_config.t_max == 0.5
-    assert ds.config == dataclasses.replace(ten, sampling_steps=rows.CLOSED_LOOP_SAMPLING_STEPS)
+    assert half == dataclasses.replace(shipped.guidance_config, weight=0.5)
+    assert late == dataclasses.replace(shipped.guidance_config, t_max=0.25)
+    assert shipped.guidance_config.weight == 1.0 and shipped.guidance_config.t_max == 0.5
+    # diffusearch = the 10-step row with 5 steps and guidance for t <= 0.25 only
+    assert shipped == dataclasses.replace(ten, sampling_steps=rows.CLOSED_LOOP_SAMPLING_STEPS)
+    assert ds.config == dataclasses.replace(shipped, guidance_config=dataclasses.replace(
+        shipped.guidance_config, t_max=rows.CLOSED_LOOP_GUIDANCE_T_MAX))
     assert ds.config.sampling_steps == 5 and ten.sampling_steps == 10
+    assert ds.config.guidance_config.t_max == 0.25 == late.t_max
 
 
 def test_every_row_builds_including_the_ablations():
