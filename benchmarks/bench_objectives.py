@@ -19,6 +19,7 @@ import datetime
 import os
 import platform
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -169,10 +170,10 @@ def main() -> int:
 
     when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     load = os.getloadavg()[0]
-    lines = [f"Measured {when} by `python benchmarks/bench_objectives.py` on "
+    cmd = " ".join(["python benchmarks/bench_objectives.py", *sys.argv[1:]])
+    lines = [f"Measured {when} by `{cmd}` on "
              f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch "
-             f"{torch.__version__}, 1 thread; load average at the end {load:.1f} "
-             f"(other jobs shared the machine).", "",
+             f"{torch.__version__}, 1 thread; load average at the end {load:.1f}.", "",
              "| workload | evaluator | median ms | box pairs / s |", "|---|---|---|---|"]
     lines += [f"| {w} | {k} | {v:.2f} | {r:.2e} |" for w, k, v, r in rows]
     lines += [""] + [f"- {n}" for n in notes]
