@@ -311,7 +311,10 @@ def test_compiled_reward_matches_eager():
         for ctx in (tctx, no_agents):
             eager = ob.mcts_reward(objs, ctx, compile=False)(batch)
             fast = ob.mcts_reward(objs, ctx, compile=True)(batch)
-            assert (eager < 0).any() or (ctx is no_agents and len(objs) == 1)
+            if ctx is no_agents and len(objs) == 1:
+                assert (eager == 0).all()  # no agent: no collision cost anywhere
+            else:
+                assert (eager < 0).any()
             np.testing.assert_allclose(fast, eager, rtol=1e-5, atol=1e-6)
 
 
