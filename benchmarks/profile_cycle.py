@@ -29,7 +29,7 @@ from diffusearch.provenance import code_version, machine_line, write_section
 # its category; markers are "function (file" prefixes of py-spy's frame names
 CATEGORIES = (
     ("proposal", "DiffusionModel.propose (diffusearch/model/diffusion.py"),
-    ("route priors", "Planner._best_prior (diffusearch/planner.py"),
+    ("route priors", "Planner._best_route (diffusearch/planner.py"),
     ("context", "planning_context (diffusearch/objectives/context.py"),
     ("reward", "_Search.score (diffusearch/refiners/mcts/search.py"),
     ("rollouts", "_Search.rollout_paths (diffusearch/refiners/mcts/search.py"),

@@ -105,6 +105,10 @@ class PlannerConfig:
             IDM target speeds as fractions of the route's speed limit (each in (0, 2]) times
             lateral offsets of the centre line [m] (left > 0), as PDM-Closed's proposal set;
             default one, the centre line at the limit. Stored as tuples of floats.
+        route_search: with ``route_proposal``, the refiner runs from the diffusion proposal
+            AND from the best route proposal, each with an equal share of the budget, and the
+            plan with the higher reward wins (ties keep the diffusion one); False: it runs
+            once, from whichever of the two the objectives rate best.
         guidance_config: the model's guidance settings for this planner (None: those shipped
             with the weights).
         unguided_sample: with guidance and the model, also draw the unguided sample (same
@@ -129,6 +133,7 @@ class PlannerConfig:
     route_proposal: bool = False
     route_speed_fractions: tuple[float, ...] = (1.0,)
     route_offsets_m: tuple[float, ...] = (0.0,)
+    route_search: bool = False
     guidance_config: GuidanceConfig | None = None
     unguided_sample: str | None = None
 
@@ -251,12 +256,16 @@ class Planner:
         ctx = (obj.with_prediction(base, world, esdf_resolution_m=cfg.esdf_resolution_m)
                if base is not None
                else obj.planning_context(scene, world, esdf_resolution_m=cfg.esdf_resolution_m))
-        if cfg.route_proposal:
-            prediction = self._best_prior(scene, prediction, ctx)
-        clock.lap("context")
-        # 3. Refine: search around the proposal with the SAME objectives as a reward, in what
-        #    is left of the deadline (which covers the whole cycle)
         priors = [prediction] + ([] if free_ego is None else [free_ego])
+        if cfg.route_proposal:
+            route, route_better = self._best_route(scene, prediction, ctx)
+            if cfg.route_search:
+                priors.append(route)
+            elif route_better:
+                priors[0] = prediction = route
+        clock.lap("context")
+        # 3. Refine: search around the proposal(s) with the SAME objectives as a reward, in what
+        #    is left of the deadline (which covers the whole cycle)
         prediction, ref = self._refine_priors(priors, ctx, clock)
         clock.lap("refine")
         # 4. Emergency brake (the only brake stage) if the plan collides with the predicted
@@ -333,8 +342,10 @@ class Planner:
         free_ego = dataclasses.replace(guided, ego=free.ego, source=guided.source + "+free_ego")
         return (guided, free_ego) if part == "both" else (free_ego, None)
 
-    def _best_prior(self, scene: Scene, prediction: Prediction, ctx) -> Prediction:
-        """The diffusion proposal, or the best route-following one if it scores strictly better.
+    def _best_route(self, scene: Scene, prediction: Prediction,
+                    ctx) -> tuple[Prediction, bool]:
+        """The best route-following proposal (as ``prediction`` with its ego plan) and whether
+        the shared objectives rate it strictly better than the diffusion proposal.
 
         The route proposals are IDM along the route's centre line (at each of
         ``route_speed_fractions`` of the speed limit and each of ``route_offsets_m`` beside it),
@@ -349,10 +360,9 @@ class Planner:
         reward = obj.mcts_reward(self.objectives, ctx)(np.concatenate([prediction.ego[None],
                                                                         routes]))
         best = int(np.argmax(reward[1:]))
-        if reward[1 + best] > reward[0] + 1e-6:
-            return dataclasses.replace(prediction, ego=routes[best],
-                                       source=prediction.source + "+route")
-        return prediction
+        route = dataclasses.replace(prediction, ego=routes[best],
+                                    source=prediction.source + "+route")
+        return route, bool(reward[1 + best] > reward[0] + 1e-6)
 
     def check_scene(self, scene: Scene) -> None:
         """Raise ValueError for a malformed scene, a non-finite ego state or an off-map ego."""

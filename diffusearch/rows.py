@@ -27,6 +27,8 @@ diffusearch_two_priors       on         mcts, searches from the guided and the u
 diffusearch_two_priors_late  on         mcts, as ``_two_priors`` with guidance only for t <= 0.25
 diffusearch_10_steps         on         mcts, 10 diffusion solver steps, guidance for t <= 0.5 (5 of them)
 diffusearch_shipped_schedule on         mcts, as ``diffusearch`` with the shipped guidance range t <= 0.5
+diffusearch_route_search     on         mcts, as ``diffusearch``, searched from the route prior as well (below)
+diffusearch_compiled         on         mcts, as ``diffusearch`` with the search's reward torch.compile'd
 ============================ ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
@@ -48,6 +50,10 @@ options are one :class:`~diffusearch.planner.PlannerConfig` (the guidance cap in
 The ``_cv_agents`` rows add to the refiner's world a constant-velocity future of every agent
 not behind the ego (``PlannerConfig(cv_agents=True)``): the plan is scored against agents that
 do not yield as well as against the joint prediction, which assumes they react.
+``diffusearch_route_search`` is ``diffusearch`` whose refiner runs twice, from the diffusion
+proposal and from the route prior, with half the simulations each; the higher reward wins
+(``PlannerConfig(route_search=True)``): the search can then brake or yield along the lane
+instead of only modifying the diffusion plan.
 The ``_route_keeping`` rows add the registered ``route_keeping`` objective (the ego centre
 within ``margin_m`` of the route's centre line, :mod:`diffusearch.objectives.route`) to the
 paper's four, in guidance and MCTS alike.
@@ -100,6 +106,12 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusearch_10_steps": dict(guidance=True, refiner="mcts"),
     "diffusearch_shipped_schedule": dict(guidance=True, refiner="mcts",
                                          sampling_steps=CLOSED_LOOP_SAMPLING_STEPS),
+    "diffusearch_route_search": dict(guidance=True, refiner="mcts", route_search=True,
+                                     sampling_steps=CLOSED_LOOP_SAMPLING_STEPS,
+                                     guidance_options={"t_max": CLOSED_LOOP_GUIDANCE_T_MAX}),
+    "diffusearch_compiled": dict(guidance=True, refiner="mcts", compile_reward=True,
+                                 sampling_steps=CLOSED_LOOP_SAMPLING_STEPS,
+                                 guidance_options={"t_max": CLOSED_LOOP_GUIDANCE_T_MAX}),
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"
@@ -157,7 +169,8 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
                  adding: tuple[str, ...] = (), params: dict[str, dict] | None = None,
                  margin_m: float = CLOSED_LOOP_DRIVABLE_MARGIN_M,
                  guidance_options: dict[str, Any] | None = None,
-                 unguided_sample: str | None = None, sampling_steps: int | None = None):
+                 unguided_sample: str | None = None, sampling_steps: int | None = None,
+                 route_search: bool = False, compile_reward: bool | None = None):
     """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``;
     ``route_set``: PDM-Closed's proposal set as route priors instead of the centre line;
     ``cv_agents``: constant-velocity hypotheses of the agents ahead in the refiner's world;
@@ -166,7 +179,8 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
     ``margin_m``: the drivable objective's margin inside the road edge (not for ``paper``);
     ``guidance_options``: :class:`~diffusearch.model.guidance.GuidanceConfig` fields replacing
     the shipped guidance's (not for ``paper``); ``unguided_sample``, ``sampling_steps`` (None:
-    the default): see :class:`~diffusearch.planner.PlannerConfig`."""
+    the default), ``route_search``: see :class:`~diffusearch.planner.PlannerConfig`;
+    ``compile_reward``: the MCTS refiner's option (None: the process's compile policy)."""
     objectives = ObjectiveSet.default().without(*without).including(*adding)
     if params:
         objectives = objectives.with_params(**params)
@@ -180,6 +194,7 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
                 drivable={"margin_m": margin_m})
         if refiner != "none":
             options["route_proposal"] = True
+            options["route_search"] = route_search
             if route_set:
                 options.update(route_speed_fractions=CLOSED_LOOP_ROUTE_SPEED_FRACTIONS,
                                route_offsets_m=CLOSED_LOOP_ROUTE_OFFSETS_M)
@@ -192,8 +207,9 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
         options["guidance_config"] = dataclasses.replace(
             model.guidance, accel_cap_mps2=CLOSED_LOOP_GUIDANCE_ACCEL_CAP_MPS2,
             **(guidance_options or {}))
+    refiner_config = None if compile_reward is None else {"compile_reward": compile_reward}
     return Planner(refiner=refiner, objectives=objectives, proposal="model", model=model,
-                   config=PlannerConfig(**options))
+                   config=PlannerConfig(**options), refiner_config=refiner_config)
 
 
 def names(include_ablations: bool = True) -> tuple[str, ...]:

@@ -81,6 +81,26 @@ def test_route_prior_replaces_a_proposal_that_leaves_the_road():
     assert keep.proposal_source == "constant_velocity"
 
 
+def test_route_search_keeps_the_better_of_the_two_half_budget_searches():
+    scene = road_scene([])
+    kw = dict(refiner="mcts", proposal=_drifting, route_proposal=True)
+    diffusion = Planner(budget=Budget(simulations=8), **kw).plan(scene)  # route rated better
+    assert diffusion.proposal_source == "drifting+route"
+    plain = Planner(budget=Budget(simulations=8), refiner="mcts", proposal=_drifting).plan(scene)
+    both = Planner(route_search=True, budget=Budget(simulations=16), **kw).plan(scene)
+    rewards = (plain.refinement.reward, diffusion.refinement.reward)
+    assert both.refinement.reward == max(rewards)
+    winner = plain if rewards[0] >= rewards[1] else diffusion
+    assert both.proposal_source == winner.proposal_source == "drifting+route"
+    np.testing.assert_array_equal(both.refinement.trajectory, winner.refinement.trajectory)
+    # a route no better than the diffusion plan: the tie keeps the diffusion search's plan
+    cv = dict(refiner="mcts", proposal="constant_velocity", route_proposal=True)
+    tie = Planner(route_search=True, budget=Budget(simulations=16), **cv).plan(scene)
+    assert tie.proposal_source == "constant_velocity"
+    assert rows.make_planner("diffusearch_route_search").config.route_search
+    assert not rows.make_planner("diffusearch").config.route_search
+
+
 def test_route_proposal_set_reaches_idm_and_the_best_candidate_is_taken():
     scene = road_scene([])
 
