@@ -152,6 +152,31 @@ def test_header_names_the_commit_of_rows_resumed_with_newer_code():
     assert "diffusearch abc1234 + def5678" in _row_commits(both, ["diffusearch"], first)
 
 
+def test_timing_table_takes_step_medians_and_pairs_them_by_simulation(tmp_path):
+    rows = []
+    for i, (base, variant) in enumerate([(100.0, 80.0), (120.0, 90.0), (90.0, 99.0)]):
+        rows.append(dict(_row("diffusearch", f"s{i}", 1.0), planner_ms_median=base))
+        rows.append(dict(_row("diffusearch_fast", f"s{i}", 1.0), planner_ms_median=variant))
+    rows.append(dict(_row("diffusearch_fast", "only_here", 1.0), planner_ms_median=1.0))
+    # a row stored before planner_ms_median existed: read from its rollout, first step left out
+    old = _row("pdm_closed", "s0", 1.0)
+    stem = decision.rollout_path(tmp_path, old["key"])
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    stem.with_suffix(".json").write_text(json.dumps({"info": {"planner_runtime_s": [9.0, 0.02,
+                                                                                   0.01, 0.03]}}))
+    rows.append(old)
+    header, table = decision.timing_table(rows, ["pdm_closed", "diffusearch", "diffusearch_fast"],
+                                          [("diffusearch_fast", "diffusearch"),
+                                           ("diffusearch", "pdm_closed")], tmp_path)
+    by = {r[0]: dict(zip(header, r)) for r in table}
+    assert by["pdm_closed"]["median ms per step"] == "20.0"
+    assert by["diffusearch"]["simulations"] == "3" and by["diffusearch"]["median ms per step"] == "100.0"
+    ratio = by["diffusearch_fast"]["paired ratio"]  # 0.8, 0.75, 1.1 over the 3 shared scenes
+    assert ratio.startswith("/ diffusearch: 0.80 [") and ratio.endswith("(3)")
+    assert by["diffusearch"]["paired ratio"].startswith("/ pdm_closed: 5.00 ")
+    assert decision.step_ms(_row("idm", "x", 1.0)) is None  # no median, no rollout dir
+
+
 def test_every_variant_row_is_paired_with_its_base():
     rows = ["pdm_closed", "diffusion_mcts", "diffusearch", "diffusearch_direction",
             "diffusion_mcts_route_set", "diffusearch_no_comfort", "idm"]

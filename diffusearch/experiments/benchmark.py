@@ -50,6 +50,7 @@ from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -153,7 +154,8 @@ def _run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
             row["score"] = _finite(float(scenario_score(m)))
         rt = ro.info["planner_runtime_s"]
         row.update(steps=ro.info["steps"], duration_s=ro.info["duration_s"],
-                   planner_ms_mean=1e3 * sum(rt) / len(rt), planner_ms_max=1e3 * max(rt))
+                   planner_ms_mean=1e3 * sum(rt) / len(rt), planner_ms_max=1e3 * max(rt),
+                   planner_ms_median=_steady_median_ms(rt))
         if cfg.rollout_dir:
             save_rollout(ro, rollout_path(cfg.rollout_dir, job.key))
     except Exception as e:  # noqa: BLE001 - recorded, the run goes on
@@ -223,6 +225,13 @@ def _run_serial(jobs, scenes, hard, cfg) -> Generator[dict, None, None]:
     _init_worker(scenes, hard)
     for j in jobs:
         yield _pool_job(j, cfg)
+
+
+def _steady_median_ms(runtime_s) -> float:
+    """Median planner time per step [ms] after the first step (which carries a scene's map
+    work and any compile)."""
+    rt = list(runtime_s)
+    return 1e3 * float(np.median(rt[1:] if len(rt) > 1 else rt))
 
 
 def _error_row(job: Job, scene: Scene, hard: str | None, error: str, runtime_s: float) -> dict:

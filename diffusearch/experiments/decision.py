@@ -11,6 +11,8 @@ SinD and exiD), and writes beside the usual benchmark tables:
 * the failure taxonomy: for every row and agent mode, how many scenes each multiplier zeroed or
   cut (at-fault collisions by type, drivable area, driving direction, no progress), and the CLS
   points lost to each metric (an exact additive split of ``100 - CLS``, see :func:`losses`);
+* the planner time per step of every row (:func:`timing_table`), with the paired ratio of each
+  variant row to its base and of the MCTS rows to ``pdm_closed``;
 * ``worst/<row>/<k>_<scene>_<mode>.gif|png``: renders of the ``render_worst`` lowest-scoring
   simulations of every row (``diffusearch render`` on the saved rollouts).
 
@@ -153,6 +155,55 @@ def paired_table(rows, groups, modes, pairs):
     return header, out
 
 
+def step_ms(row, rollout_dir: Path | None = None) -> float | None:
+    """A simulation's median planner time per step after the first [ms]: the row's
+    ``planner_ms_median``, else from its saved rollout's step times, else None."""
+    if row.get("planner_ms_median") is not None:
+        return float(row["planner_ms_median"])
+    if rollout_dir is None:
+        return None
+    src = Path(f"{rollout_path(rollout_dir, row['key'])}.json")
+    try:
+        rt = json.loads(src.read_text())["info"]["planner_runtime_s"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return 1e3 * float(np.median(rt[1:] if len(rt) > 1 else rt)) if rt else None
+
+
+def _step_ms(rows, planner: str, rollout_dir: Path | None) -> dict[tuple[str, str], float]:
+    """{(agents, scenario): median step time [ms]} of one row's finished simulations."""
+    out = {}
+    for r in rows:
+        if r["planner"] == planner and not r.get("error"):
+            t = step_ms(r, rollout_dir)
+            if t is not None:
+                out[(r["agents"], r["scenario"])] = t
+    return out
+
+
+def timing_table(rows, planners, pairs, rollout_dir: Path | None = None):
+    """Planner time per closed-loop step: per row the median and p90 over its simulations of
+    each one's median step time after the first step (:func:`step_ms`); per pair a / b the
+    median [p10, p90] of their ratio over the simulations both ran (same scene and agents;
+    the rows ran at different times of the run, so the machine is shared only roughly)."""
+    header = ["row", "simulations", "median ms per step", "p90 ms per step", "paired ratio"]
+    ratio = {}
+    for a, b in pairs:
+        ta, tb = _step_ms(rows, a, rollout_dir), _step_ms(rows, b, rollout_dir)
+        q = [ta[k] / tb[k] for k in sorted(set(ta) & set(tb)) if tb[k] > 0]
+        if q:
+            lo, med, hi = np.quantile(q, [0.1, 0.5, 0.9])
+            ratio.setdefault(a, []).append(f"/ {b}: {med:.2f} [{lo:.2f}, {hi:.2f}] ({len(q)})")
+    out = []
+    for p in planners:
+        t = list(_step_ms(rows, p, rollout_dir).values())
+        if not t:
+            continue
+        out.append([p, str(len(t)), f"{np.median(t):.1f}", f"{np.quantile(t, 0.9):.1f}",
+                    "; ".join(ratio.get(p, [])) or "-"])
+    return header, out
+
+
 def losses(metrics: dict[str, float]) -> dict[str, float]:
     """Exact split of ``1 - score`` into the share lost to each metric.
 
@@ -228,14 +279,20 @@ def worst(rows, planner: str, k: int) -> list[dict]:
     return sorted(sel, key=lambda r: (r["score"], r["scenario"], r["agents"]))[:k]
 
 
-def report(rows, datasets, planners, modes, render_paths: dict | None = None) -> str:
-    """The decision tables as markdown (see the module docstring)."""
+def report(rows, datasets, planners, modes, render_paths: dict | None = None,
+           rollout_dir: Path | None = None) -> str:
+    """The decision tables as markdown (see the module docstring); ``rollout_dir``: where the
+    step times of rows stored without ``planner_ms_median`` are read."""
     groups = list(datasets) + ["hard", "all"]
     h1, r1 = cls_ci_table(rows, groups, modes, planners)
     pairs = [(p, "pdm_closed") for p in planners if p != "pdm_closed" and "pdm_closed" in planners]
     pairs += variant_pairs(planners)
     h2, r2 = paired_table(rows, groups, modes, pairs)
     h3, r3 = taxonomy_table(rows, planners, modes)
+    h4, r4 = timing_table(rows, planners, [pr for pr in pairs if pr[1] != "pdm_closed"]
+                          + [(p, "pdm_closed") for p in planners
+                             if p in ("diffusearch", "diffusion_mcts") and "pdm_closed" in planners],
+                          rollout_dir)
     md = ("#### Closed-loop score: 100 x mean CLS [95 % bootstrap interval over scenes] "
           "(scenes)\n\n" + markdown(h1, r1))
     if r2:
@@ -244,6 +301,10 @@ def report(rows, datasets, planners, modes, render_paths: dict | None = None) ->
                + markdown(h2, r2))
     md += ("\n#### Failure taxonomy (scenes cut by each multiplier; CLS points lost to each "
            "metric, summing to 100 - CLS)\n\n" + markdown(h3, r3))
+    if r4:
+        md += ("\n#### Planner time per step (median and p90 over simulations of each one's "
+               "median step time after the first step; the workers share the machine)\n\n"
+               + markdown(h4, r4))
     lines = []
     for p in planners:
         for r in worst(rows, p, 5):
@@ -414,7 +475,7 @@ def _run(args: argparse.Namespace, benchmark) -> int:
                if args.render_worst > 0 else {})
     datasets = (["synthetic"] if args.split == "synthetic"
                 else [d for d in DATASETS if any(s.dataset == d for s in scenes)])
-    md = report(rows, datasets, planners, modes, renders)
+    md = report(rows, datasets, planners, modes, renders, out / "rollouts")
     n_hard = sum(1 for s in {r["scenario"]: r.get("hard") for r in rows}.values() if s)
     head = (f"Command: `{command_line(args)}`  \n"
             f"Tabulated: {started:%Y-%m-%d %H:%M} UTC  \n"

@@ -9,6 +9,7 @@ skipped with a warning naming the file and line, so a damaged file never blocks 
 A row: ``key`` (planner|agents|scenario|seed), ``planner``, ``agents``, ``scenario``,
 ``dataset``, ``hard`` (reason or null), ``seed``, ``metrics`` {name: value}, ``score``,
 ``runtime_s`` (wall time of the simulation), ``planner_ms_mean``/``planner_ms_max``,
+``planner_ms_median`` (per step after the first),
 ``steps``, ``error`` (null or "Type: message") and ``traceback``.
 """
 
