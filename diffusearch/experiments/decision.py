@@ -187,7 +187,7 @@ def timing_table(rows, planners, pairs, rollout_dir: Path | None = None):
     median [p10, p90] of their ratio over the simulations both ran (same scene and agents;
     the rows ran at different times of the run, so the machine is shared only roughly)."""
     header = ["row", "simulations", "median ms per step", "p90 ms per step", "paired ratio"]
-    ratio = {}
+    ratio: dict[str, list[str]] = {}
     for a, b in pairs:
         ta, tb = _step_ms(rows, a, rollout_dir), _step_ms(rows, b, rollout_dir)
         q = [ta[k] / tb[k] for k in sorted(set(ta) & set(tb)) if tb[k] > 0]
