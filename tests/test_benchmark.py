@@ -41,6 +41,7 @@ def test_store_streams_and_resumes(tmp_path):
         assert r["error"] is None, r["traceback"]
         assert 0.0 <= r["score"] <= 1.0 and "no_ego_at_fault_collisions" in r["metrics"]
         assert r["runtime_s"] > 0 and r["planner_ms_mean"] > 0 and r["steps"] == 20
+        assert 0 < r["planner_ms_median"] <= r["planner_ms_max"]
     assert run_jobs(jobs, scenes, store, CFG, workers=0, progress=False)["done"] == 0
 
 

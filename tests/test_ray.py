@@ -10,7 +10,7 @@ from diffusearch.experiments.store import ResultStore
 ray = pytest.importorskip("ray")
 
 CFG = RunConfig(duration_s=2.0, min_duration_s=2.0)
-_VOLATILE = ("runtime_s", "planner_ms_mean", "planner_ms_max")
+_VOLATILE = ("runtime_s", "planner_ms_mean", "planner_ms_max", "planner_ms_median")
 
 
 def _strip(rows):
