@@ -262,7 +262,7 @@ class Planner:
             if cfg.route_search:
                 priors.append(route)
             elif route_better:
-                priors[0] = prediction = route
+                priors[0] = route
         clock.lap("context")
         # 3. Refine: search around the proposal(s) with the SAME objectives as a reward, in what
         #    is left of the deadline (which covers the whole cycle)

@@ -77,13 +77,16 @@ BASELINES = ("expert", "idm", "pdm_closed", "cv_mcts")
 PEERS = ("reactive_planner",)
 CLOSED_LOOP_SAMPLING_STEPS = 5  # the diffusearch row's solver steps (PlannerConfig's default: 10)
 CLOSED_LOOP_GUIDANCE_T_MAX = 0.25  # the diffusearch row guides for t <= this (shipped: 0.5)
+# the diffusearch row's options; the "as ``diffusearch``" rows add one option to them
+_FULL_METHOD: dict[str, Any] = dict(guidance=True, refiner="mcts",
+                                    sampling_steps=CLOSED_LOOP_SAMPLING_STEPS,
+                                    guidance_options={"t_max": CLOSED_LOOP_GUIDANCE_T_MAX})
 # DiffuSearch row -> the options of _diffusearch that make it (the module docstring's table)
 _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusion_only": dict(guidance=False, refiner="none"),
     "diffusion_guidance": dict(guidance=True, refiner="none"),
     "diffusion_mcts": dict(guidance=False, refiner="mcts"),
-    "diffusearch": dict(guidance=True, refiner="mcts", sampling_steps=CLOSED_LOOP_SAMPLING_STEPS,
-                        guidance_options={"t_max": CLOSED_LOOP_GUIDANCE_T_MAX}),
+    "diffusearch": _FULL_METHOD,
     "diffusearch_paper": dict(guidance=True, refiner="mcts", paper=True),
     "diffusion_mcts_route_set": dict(guidance=False, refiner="mcts", route_set=True),
     "diffusearch_route_set": dict(guidance=True, refiner="mcts", route_set=True),
@@ -106,12 +109,8 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusearch_10_steps": dict(guidance=True, refiner="mcts"),
     "diffusearch_shipped_schedule": dict(guidance=True, refiner="mcts",
                                          sampling_steps=CLOSED_LOOP_SAMPLING_STEPS),
-    "diffusearch_route_search": dict(guidance=True, refiner="mcts", route_search=True,
-                                     sampling_steps=CLOSED_LOOP_SAMPLING_STEPS,
-                                     guidance_options={"t_max": CLOSED_LOOP_GUIDANCE_T_MAX}),
-    "diffusearch_compiled": dict(guidance=True, refiner="mcts", compile_reward=True,
-                                 sampling_steps=CLOSED_LOOP_SAMPLING_STEPS,
-                                 guidance_options={"t_max": CLOSED_LOOP_GUIDANCE_T_MAX}),
+    "diffusearch_route_search": {**_FULL_METHOD, "route_search": True},
+    "diffusearch_compiled": {**_FULL_METHOD, "compile_reward": True},
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"

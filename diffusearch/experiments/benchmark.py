@@ -155,7 +155,7 @@ def _run_job(job: Job, scene: Scene, hard: str | None, cfg: RunConfig) -> dict:
         rt = ro.info["planner_runtime_s"]
         row.update(steps=ro.info["steps"], duration_s=ro.info["duration_s"],
                    planner_ms_mean=1e3 * sum(rt) / len(rt), planner_ms_max=1e3 * max(rt),
-                   planner_ms_median=_steady_median_ms(rt))
+                   planner_ms_median=steady_median_ms(rt))
         if cfg.rollout_dir:
             save_rollout(ro, rollout_path(cfg.rollout_dir, job.key))
     except Exception as e:  # noqa: BLE001 - recorded, the run goes on
@@ -227,9 +227,9 @@ def _run_serial(jobs, scenes, hard, cfg) -> Generator[dict, None, None]:
         yield _pool_job(j, cfg)
 
 
-def _steady_median_ms(runtime_s) -> float:
-    """Median planner time per step [ms] after the first step (which carries a scene's map
-    work and any compile)."""
+def steady_median_ms(runtime_s) -> float:
+    """Median planner time per step [ms] of ``runtime_s`` [s] after the first step (which
+    carries a scene's map work and any compile); the first alone if it is the only one."""
     rt = list(runtime_s)
     return 1e3 * float(np.median(rt[1:] if len(rt) > 1 else rt))
 

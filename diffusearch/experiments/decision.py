@@ -167,7 +167,7 @@ def step_ms(row, rollout_dir: Path | None = None) -> float | None:
         rt = json.loads(src.read_text())["info"]["planner_runtime_s"]
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    return 1e3 * float(np.median(rt[1:] if len(rt) > 1 else rt)) if rt else None
+    return benchmark.steady_median_ms(rt) if rt else None
 
 
 def _step_ms(rows, planner: str, rollout_dir: Path | None) -> dict[tuple[str, str], float]:
@@ -187,16 +187,18 @@ def timing_table(rows, planners, pairs, rollout_dir: Path | None = None):
     median [p10, p90] of their ratio over the simulations both ran (same scene and agents;
     the rows ran at different times of the run, so the machine is shared only roughly)."""
     header = ["row", "simulations", "median ms per step", "p90 ms per step", "paired ratio"]
+    times = {p: _step_ms(rows, p, rollout_dir)
+             for p in dict.fromkeys([*planners, *(p for pair in pairs for p in pair)])}
     ratio: dict[str, list[str]] = {}
     for a, b in pairs:
-        ta, tb = _step_ms(rows, a, rollout_dir), _step_ms(rows, b, rollout_dir)
+        ta, tb = times[a], times[b]
         q = [ta[k] / tb[k] for k in sorted(set(ta) & set(tb)) if tb[k] > 0]
         if q:
             lo, med, hi = np.quantile(q, [0.1, 0.5, 0.9])
             ratio.setdefault(a, []).append(f"/ {b}: {med:.2f} [{lo:.2f}, {hi:.2f}] ({len(q)})")
     out = []
     for p in planners:
-        t = list(_step_ms(rows, p, rollout_dir).values())
+        t = list(times[p].values())
         if not t:
             continue
         out.append([p, str(len(t)), f"{np.median(t):.1f}", f"{np.quantile(t, 0.9):.1f}",
