@@ -160,7 +160,9 @@ def esdf_grid(drivable_area, center_xy: np.ndarray, size_m: float, resolution_m:
     return EsdfGrid(origin_xy=origin, resolution_m=float(resolution_m), values=values)
 
 
-_ESDF_BLOCK = 16  # grid points per block side in signed_distance_grid
+_ESDF_BLOCK = 16  # grid points per block side in signed_distance_grid (first pruning level)
+_ESDF_SUBBLOCK = 4  # ... and per sub-block side (second level); divides _ESDF_BLOCK
+_ESDF_SLACK_M = 1e-6  # added to the pruning radii against rounding (float64 at 1e6 m: 1e-10 m)
 
 
 def _boundary_segments(area) -> np.ndarray:
@@ -171,16 +173,47 @@ def _boundary_segments(area) -> np.ndarray:
     return np.stack([xy[:-1][same], xy[1:][same]], axis=1)
 
 
-def _point_segment_distance(px: np.ndarray, py: np.ndarray, seg: np.ndarray) -> np.ndarray:
-    """Distance ``[P]`` of points ``[P]`` to the nearest of segments ``[S, 2, 2]``."""
+def _segment_terms(seg: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per-segment (ax, ay, dx, dy, 1 / |d|^2 or 0) of segments ``[S, 2, 2]``."""
     ax, ay = seg[:, 0, 0], seg[:, 0, 1]
     dx, dy = seg[:, 1, 0] - ax, seg[:, 1, 1] - ay
     ll = dx * dx + dy * dy
-    inv = np.where(ll > 0, 1.0 / np.where(ll > 0, ll, 1.0), 0.0)
-    rx, ry = px[:, None] - ax, py[:, None] - ay  # [P, S]
-    t = np.clip((rx * dx + ry * dy) * inv, 0.0, 1.0)
-    ex, ey = rx - t * dx, ry - t * dy
-    return np.sqrt((ex * ex + ey * ey).min(axis=1))
+    return ax, ay, dx, dy, np.where(ll > 0, 1.0 / np.where(ll > 0, ll, 1.0), 0.0)
+
+
+def _pair_sq_distance(px: np.ndarray, py: np.ndarray, terms: tuple, s: np.ndarray) -> np.ndarray:
+    """Squared distance ``[N]`` of points ``[N]`` to segments ``s [N]`` (indices into ``terms``)."""
+    ax, ay, dx, dy, inv = terms
+    sdx, sdy = dx[s], dy[s]
+    rx, ry = px - ax[s], py - ay[s]
+    t = np.clip((rx * sdx + ry * sdy) * inv[s], 0.0, 1.0)
+    ex, ey = rx - t * sdx, ry - t * sdy
+    return ex * ex + ey * ey
+
+
+_ESDF_CHUNK_PAIRS = 1 << 18  # (point, segment) pairs per numpy pass (bounds the temporaries)
+
+
+def _nearest_sq(px, py, owner, first, count, cand, terms):
+    """Squared distance of each point to the nearest of its owner's candidate segments
+    ``cand[first[owner]:][:count[owner]]``, and every pair (point, segment, squared distance)."""
+    per = count[owner]
+    ends = np.cumsum(per)
+    cuts = np.searchsorted(ends, np.arange(_ESDF_CHUNK_PAIRS, ends[-1], _ESDF_CHUNK_PAIRS))
+    bounds = np.unique(np.concatenate([[0], cuts + 1, [len(per)]]).clip(0, len(per)))
+    out, points, segs, sqs = [], [], [], []
+    for a, b in zip(bounds[:-1], bounds[1:]):  # chunks of whole points
+        n = per[a:b]
+        starts = np.cumsum(n) - n
+        point = np.repeat(np.arange(a, b), n)
+        s = cand[np.repeat(first[owner[a:b]] - starts, n) + np.arange(int(n.sum()))]
+        sq = _pair_sq_distance(np.repeat(px[a:b], n), np.repeat(py[a:b], n), terms, s)
+        out.append(np.minimum.reduceat(sq, starts))
+        points.append(point)
+        segs.append(s)
+        sqs.append(sq)
+    return (np.concatenate(out), np.concatenate(points), np.concatenate(segs),
+            np.concatenate(sqs))
 
 
 def signed_distance_grid(drivable_area, origin_xy: np.ndarray, shape: tuple[int, int],
@@ -188,41 +221,64 @@ def signed_distance_grid(drivable_area, origin_xy: np.ndarray, shape: tuple[int,
     """Exact signed distance ``[H, W]`` float32 (negative inside) to the boundary of a shapely
     area at ``origin + res * (j, i)``.
 
-    Same values as ``shapely.distance(area.boundary, points)`` (to float rounding), but each
-    block of ``_ESDF_BLOCK``^2 points is measured (numpy) only against the boundary segments
-    that can hold a block point's nearest boundary point: with ``d_c`` the distance of the
-    block centre and ``r`` its half diagonal, that point lies within ``d_c + 2 r`` of the
-    centre (triangle inequality), so segments whose bounding box misses that square are
-    skipped. ~10-50x faster than one shapely distance per point on a long boundary.
+    Same values as ``shapely.distance(area.boundary, points)`` (to float rounding): each point's
+    distance is the minimum over boundary segments of one closed form, taken only over segments
+    that can hold its nearest boundary point. For a square of points with centre ``c`` at
+    distance ``d_c`` and half diagonal ``r``, every point's nearest boundary point lies within
+    ``d_c + 2 r`` of ``c`` (triangle inequality). Blocks of ``_ESDF_BLOCK``^2 points keep the
+    segments whose bounding box meets that square; sub-blocks of ``_ESDF_SUBBLOCK``^2 points
+    measure their centre against the block's list and keep the segments within that disc;
+    the points are measured against their sub-block's list. All pairs of a level are one numpy
+    computation, so a tile costs a few dozen array operations whatever its size.
     """
     h, w = int(shape[0]), int(shape[1])
     o = np.asarray(origin_xy, np.float64)
     res = float(resolution_m)
-    xs = o[0] + res * np.arange(w)
-    ys = o[1] + res * np.arange(h)
+    k1, k2 = _ESDF_BLOCK, _ESDF_SUBBLOCK
+    m = k1 // k2
+    nbi, nbj = -(-h // k1), -(-w // k1)  # blocks on the grid padded to whole blocks
+    xs = o[0] + res * np.arange(nbj * k1)
+    ys = o[1] + res * np.arange(nbi * k1)
     boundary = drivable_area.boundary
     shapely.prepare(boundary)
     shapely.prepare(drivable_area)
     seg = _boundary_segments(drivable_area)
-    smin, smax = seg.min(axis=1), seg.max(axis=1)  # [S, 2] segment bounding boxes
-    k = _ESDF_BLOCK
-    bi, bj = np.arange(0, h, k), np.arange(0, w, k)  # block starts (rows, cols)
-    i1, j1 = np.minimum(bi + k, h) - 1, np.minimum(bj + k, w) - 1
-    cy, cx = 0.5 * (ys[bi] + ys[i1]), 0.5 * (xs[bj] + xs[j1])  # block centres
-    ry, rx = 0.5 * (ys[i1] - ys[bi]), 0.5 * (xs[j1] - xs[bj])
-    cxx, cyy = np.meshgrid(cx, cy)  # [nbi, nbj]
-    r = np.hypot(*np.meshgrid(rx, ry))
-    dc = shapely.distance(boundary, shapely.points(cxx.ravel(), cyy.ravel())).reshape(cxx.shape)
-    half = dc + 2.0 * r + res  # + res: margin against rounding at the box border
-    d = np.empty((h, w), np.float64)
-    for a in range(len(bi)):  # loop over blocks (~15 x 15 for a 120 m grid at 0.25 m)
-        for b in range(len(bj)):
-            c, hb = np.array([cxx[a, b], cyy[a, b]]), half[a, b]
-            near = np.all((smax >= c - hb) & (smin <= c + hb), axis=1)
-            s = seg[near] if near.any() else seg
-            px, py = np.meshgrid(xs[bj[b]:j1[b] + 1], ys[bi[a]:i1[a] + 1])
-            d[bi[a]:i1[a] + 1, bj[b]:j1[b] + 1] = _point_segment_distance(
-                px.ravel(), py.ravel(), s).reshape(px.shape)
-    gx, gy = np.meshgrid(xs, ys)
+    terms = _segment_terms(seg)
+    # level 1: blocks, candidates by bounding box against the square around the centre
+    c1x, c1y = (a.ravel() for a in np.meshgrid(0.5 * (xs[0::k1] + xs[k1 - 1::k1]),
+                                               0.5 * (ys[0::k1] + ys[k1 - 1::k1])))
+    half = (shapely.distance(boundary, shapely.points(c1x, c1y))
+            + res * (k1 - 1) * np.sqrt(2.0) + _ESDF_SLACK_M)[:, None]  # d_c + 2 r
+    smin, smax = seg.min(axis=1), seg.max(axis=1)
+    near = ((smax[:, 0] >= c1x[:, None] - half) & (smin[:, 0] <= c1x[:, None] + half)
+            & (smax[:, 1] >= c1y[:, None] - half) & (smin[:, 1] <= c1y[:, None] + half))
+    near[~near.any(1)] = True
+    n1 = near.sum(1)
+    cand1 = np.nonzero(near)[1]  # block-major
+    # level 2: sub-block centres (block row, block col, sub row, sub col) against their block
+    off = res * k2 * (np.arange(m) - 0.5 * (m - 1))
+    c2x = (c1x.reshape(nbi, nbj)[:, :, None, None] + off[None, None, None, :]
+           + 0.0 * off[:, None]).reshape(-1)
+    c2y = (c1y.reshape(nbi, nbj)[:, :, None, None] + off[None, None, :, None]
+           + 0.0 * off[None, :]).reshape(-1)
+    dc2, group, s, sq = _nearest_sq(c2x, c2y, np.repeat(np.arange(nbi * nbj), m * m),
+                                    np.cumsum(n1) - n1, n1, cand1, terms)
+    reach = np.sqrt(dc2) + res * (k2 - 1) * np.sqrt(2.0) + _ESDF_SLACK_M
+    keep = sq <= (reach * reach)[group]
+    n2 = np.bincount(group[keep], minlength=len(c2x))  # >= 1: the centre's nearest is kept
+    # level 3: every point (sub-block-major order) against its sub-block's list
+    jj = (np.arange(nbj)[:, None, None] * k1 + np.arange(m)[None, :, None] * k2
+          + np.arange(k2)[None, None, :])  # [nbj, m, k2] column index
+    ii = (np.arange(nbi)[:, None, None] * k1 + np.arange(m)[None, :, None] * k2
+          + np.arange(k2)[None, None, :])  # [nbi, m, k2] row index
+    order = (slice(None), None, slice(None), None, slice(None), None)
+    cols = np.broadcast_to(jj[None, :, None, :, None, :], (nbi, nbj, m, m, k2, k2)).reshape(-1)
+    rows = np.broadcast_to(ii[order], (nbi, nbj, m, m, k2, k2)).reshape(-1)
+    d_sq = _nearest_sq(xs[cols], ys[rows], np.repeat(np.arange(len(c2x)), k2 * k2),
+                       np.cumsum(n2) - n2, n2, s[keep], terms)[0]
+    d = np.empty((nbi * k1, nbj * k1))
+    d[rows, cols] = np.sqrt(d_sq)
+    d = d[:h, :w]
+    gx, gy = np.meshgrid(xs[:w], ys[:h])
     inside = shapely.contains_xy(drivable_area, gx, gy)
     return np.where(inside, -d, d).astype(np.float32)

@@ -29,6 +29,7 @@ diffusearch_10_steps         on         mcts, 10 diffusion solver steps, guidanc
 diffusearch_shipped_schedule on         mcts, as ``diffusearch`` with the shipped guidance range t <= 0.5
 diffusearch_route_search     on         mcts, as ``diffusearch``, searched from the route prior as well (below)
 diffusearch_compiled         on         mcts, as ``diffusearch`` with the search's reward torch.compile'd
+diffusearch_at_fault         on         mcts, as ``diffusearch``, collision term without agents behind (below)
 ============================ ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
@@ -54,6 +55,10 @@ do not yield as well as against the joint prediction, which assumes they react.
 proposal and from the route prior, with half the simulations each; the higher reward wins
 (``PlannerConfig(route_search=True)``): the search can then brake or yield along the lane
 instead of only modifying the diffusion plan.
+``diffusearch_at_fault`` leaves the agents behind the ego out of the collision term
+(``CollisionParams(ignore_behind=True)``, in guidance and MCTS alike): nuPlan does not count a
+collision from behind against the ego, while the paper's term makes a plan that slows in front
+of a faster follower cost as much as one that drives into the car ahead.
 The ``_route_keeping`` rows add the registered ``route_keeping`` objective (the ego centre
 within ``margin_m`` of the route's centre line, :mod:`diffusearch.objectives.route`) to the
 paper's four, in guidance and MCTS alike.
@@ -111,6 +116,7 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
                                          sampling_steps=CLOSED_LOOP_SAMPLING_STEPS),
     "diffusearch_route_search": {**_FULL_METHOD, "route_search": True},
     "diffusearch_compiled": {**_FULL_METHOD, "compile_reward": True},
+    "diffusearch_at_fault": {**_FULL_METHOD, "params": {"collision": {"ignore_behind": True}}},
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"

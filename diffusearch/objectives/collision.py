@@ -35,13 +35,20 @@ from diffusearch.objectives.registry import ObjectiveParams, objective
 class CollisionParams(ObjectiveParams):
     """Args: radius_m: sensitivity radius r [m]; gain: g inside Psi [-];
     eps: zero-division guard; casadi_sharpness_per_m: smooth-min sharpness k of the CasADi
-    disc approximation [1/m]; casadi_count_sharpness_per_m: sigmoid slope of its soft counts."""
+    disc approximation [1/m]; casadi_count_sharpness_per_m: sigmoid slope of its soft counts;
+    ignore_behind: leave out the pairs whose agent follows the ego (:func:`behind`), and an
+    agent's pairs from a first contact from behind on (nuPlan does not count those collisions
+    against the ego); a departure from the paper's term. The CasADi twin leaves out the
+    following pairs only (a smooth mask);
+    casadi_behind_sharpness: slope of that test's sigmoids in the CasADi twin [1/m]."""
 
     radius_m: float = 1.5
     gain: float = 2.0
     eps: float = 1e-6
     casadi_sharpness_per_m: float = 20.0
     casadi_count_sharpness_per_m: float = 20.0
+    ignore_behind: bool = False
+    casadi_behind_sharpness: float = 5.0
 
     def validate(self) -> None:
         super().validate()
@@ -159,13 +166,51 @@ def near_signed_distances(ego, tctx, radius_m: float):
     return full.index_put((bi, mi, ti), d), valid
 
 
+REAR_AXLE_FRACTION = 0.3  # rear axle behind the box centre by this share of the length
+
+
+def behind(ego_box, agent_box):
+    """Is the agent following the ego? ``[...]`` bool, boxes ``[..., 5]`` (torch): its centre
+    is behind the ego's rear axle and within the two half widths of the ego's centre line,
+    where nuPlan classes a collision as ACTIVE_REAR, or ACTIVE_LATERAL with the ego in its
+    lane: not the ego's fault."""
+    c, s = torch.cos(ego_box[..., 2]), torch.sin(ego_box[..., 2])
+    rx, ry = agent_box[..., 0] - ego_box[..., 0], agent_box[..., 1] - ego_box[..., 1]
+    lon, lat = rx * c + ry * s, -rx * s + ry * c
+    return ((lon < -REAR_AXLE_FRACTION * ego_box[..., 3])
+            & (lat.abs() < 0.5 * (ego_box[..., 4] + agent_box[..., 4])))
+
+
+def _after_rear_contact(bi, mi, ti, d, follows, b: int, m: int, t: int):
+    """Pairs ``[N]`` to leave out: the agent follows the ego (``follows``), or it touched the
+    ego first from behind and this step is at or after that contact (nuPlan classes a
+    collision by its first contact with the agent and counts it once)."""
+    key = bi * m + mi
+    hit = d <= 0
+    first = torch.full((b * m,), t, dtype=ti.dtype, device=ti.device).scatter_reduce(
+        0, key[hit], ti[hit], reduce="amin")
+    at_first = hit & (ti == first[key])  # one pair per (trajectory, agent)
+    rear = torch.zeros(b * m, dtype=torch.bool, device=ti.device).index_put(
+        (key[at_first],), follows[at_first])
+    return follows | (rear[key] & (ti >= first[key]))
+
+
 @objective("collision", weight=100.0, params=CollisionParams, casadi_rtol=1.0)
 def collision(ego, tctx, p: CollisionParams):
     """Proximity/overlap penalty against valid agents (eq:guidance_collision) -> [B] >= 0."""
-    bi, _, _, d = near_pairs(ego, tctx, p.radius_m)  # only these pairs can have D < r
+    bi, mi, ti, d = near_pairs(ego, tctx, p.radius_m)  # only these pairs can have D < r
     phi = psi1_torch(p.gain * (1.0 - d / p.radius_m).clamp_min(0.0))
     near = ((d > 0) & (d < p.radius_m)).to(d.dtype)
     hit = (d <= 0).to(d.dtype)
+    if p.ignore_behind:
+        with torch.no_grad():
+            boxes = tctx.agent_boxes
+            agent = (boxes[mi, ti] if boxes.dim() == 3 else boxes[bi, mi, ti]).to(ego.dtype)
+            ego_box = torch.cat([ego[bi, ti, :3].detach(),
+                                 tctx.ego_size.to(ego.dtype).expand(len(bi), 2)], -1)
+            keep = (~_after_rear_contact(bi, mi, ti, d, behind(ego_box, agent), ego.shape[0],
+                                         boxes.shape[-3], ego.shape[1])).to(d.dtype)
+        near, hit = near * keep, hit * keep
     z = ego.new_zeros(ego.shape[0])
     near_cost = z.index_add(0, bi, phi * near) / (z.index_add(0, bi, near) + p.eps)
     hit_cost = z.index_add(0, bi, phi * hit) / (z.index_add(0, bi, hit) + p.eps)
@@ -218,6 +263,16 @@ def _collision_casadi(ego, cctx, p: CollisionParams):
     valid = cctx.agent_valid
     phi = psi1_casadi(p.gain * ca.fmax(1.0 - d / p.radius_m, 0.0))
     ks = p.casadi_count_sharpness_per_m
+    if p.ignore_behind:  # soft "not following", as `behind`
+        ec = ca.mtimes(ca.cos(ego[:, 2]), ca.DM.ones(1, cctx.max_agents))  # [T, M]
+        es = ca.mtimes(ca.sin(ego[:, 2]), ca.DM.ones(1, cctx.max_agents))
+        rx = cctx.agent_x - ca.mtimes(ego[:, 0], ca.DM.ones(1, cctx.max_agents))
+        ry = cctx.agent_y - ca.mtimes(ego[:, 1], ca.DM.ones(1, cctx.max_agents))
+        lon, lat = rx * ec + ry * es, -rx * es + ry * ec
+        k = p.casadi_behind_sharpness
+        follows = (_sigmoid(-k * (lon + REAR_AXLE_FRACTION * cctx.ego_size[0]))
+                   * _sigmoid(k * (0.5 * (cctx.ego_size[1] + cctx.agent_wid) - ca.fabs(lat))))
+        valid = valid * (1.0 - follows)
     w_near = valid * _sigmoid(ks * d) * _sigmoid(ks * (p.radius_m - d))
     w_hit = valid * _sigmoid(-ks * d)
     return (ca.sum1(ca.sum2(w_near * phi)) / (ca.sum1(ca.sum2(w_near)) + p.eps)
