@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import shapely
 
-from diffusearch import map_index
+from diffusearch import geometry, map_index
 from diffusearch.synthetic.maps import curve_road, intersection, on_ramp, straight_road
 
 MAPS = {"straight": lambda: straight_road(3), "curve": lambda: curve_road(2, 60.0, 1.4),
@@ -95,3 +95,21 @@ def test_esdf_continues_the_road_past_a_cut_end_only():
     after = taper.centerline[-1] + np.array([30.0, 0.0])  # straight on from the taper's end
     g = map_index.esdf(ramp, after, size_m=120.0, resolution_m=0.25)
     assert g.lookup(after[None])[0] > 0.5  # not continued: the ego must merge
+
+
+@pytest.mark.parametrize("name", sorted(MAPS))
+@pytest.mark.parametrize("shape,res,offset", [((121, 121), 0.25, (0.0, 0.0)),
+                                              ((37, 53), 0.5, (-30.0, 40.0)),
+                                              ((1, 1), 0.25, (3.0, 1.0)),
+                                              ((17, 200), 0.4, (0.0, 60.0))])
+def test_signed_distance_grid_is_exact_at_every_node(name, shape, res, offset, monkeypatch):
+    """The pruned, chunked kernel gives shapely's signed distance at every node, for grids
+    that are no whole number of blocks, far off the road, and in small numpy passes."""
+    monkeypatch.setattr(geometry, "_ESDF_CHUNK_PAIRS", 5_000)
+    area = MAPS[name]().map.drivable_area
+    origin = np.asarray(CENTERS[name]) + np.asarray(offset) - 0.5 * res * np.asarray(shape[::-1])
+    got = geometry.signed_distance_grid(area, origin, shape, res)
+    assert got.shape == shape and got.dtype == np.float32
+    jj, ii = np.meshgrid(np.arange(shape[1]), np.arange(shape[0]))
+    nodes = np.c_[origin[0] + res * jj.ravel(), origin[1] + res * ii.ravel()]
+    np.testing.assert_allclose(got.ravel(), _exact(area, nodes), atol=1e-5)

@@ -16,7 +16,7 @@ from diffusearch.geometry import box_signed_distance_torch, esdf_grid
 from diffusearch.objectives._ops import esdf_corners, esdf_lookup_torch, footprint_points_torch
 from diffusearch.objectives.casadi_context import cubic_bspline
 from diffusearch.objectives.collision import _boxes as collision_boxes
-from diffusearch.objectives.collision import (box_signed_distance_fast, casadi_signed_distances,
+from diffusearch.objectives.collision import (behind, box_signed_distance_fast, casadi_signed_distances,
                                               disc_cover, near_pairs, near_signed_distances,
                                               signed_distances)
 from diffusearch.objectives.drivable import violation as drivable_violation
@@ -479,3 +479,57 @@ def test_driving_direction_heading_form_is_not_escaped_by_stopping():
         np.testing.assert_allclose(cost, [1.0], atol=1e-4)
     _, ctx, ego = _two_way_scene(3.5, np.pi / 2, 5.0)  # across the lane: not against it
     assert ob.breakdown(objs, ctx, ego[None, :5])["driving_direction"][0] == pytest.approx(0.0, abs=1e-6)
+
+
+# ----------------------------------------------------------------------------- followers
+def _lane_prediction(agents_xv):
+    """PRED with its agents replaced by cars driving along y = 0 from ``(x0, v)`` each."""
+    k = np.arange(1, 81) * 0.1
+    agents = np.stack([np.stack([x0 + v * k, 0 * k, 0 * k, v + 0 * k], -1) for x0, v in agents_xv])
+    n = len(agents_xv)
+    return dataclasses.replace(PRED, agents=agents, agent_ids=np.arange(1, n + 1),
+                               agent_size=np.repeat(PRED.agent_size[:1], n, 0),
+                               agent_type=np.repeat(PRED.agent_type[:1], n, 0),
+                               agent_valid=np.ones((n, 80), bool))
+
+
+def _ego_at(speed):
+    x0 = SCENE.ego_state[0]
+    k = np.arange(1, 81) * 0.1
+    return np.stack([x0 + speed * k, 0 * k, 0 * k, speed + 0 * k], -1)
+
+
+def test_behind_is_a_follower_in_the_ego_lane():
+    ego = torch.tensor([[0.0, 0.0, 0.3, 4.5, 1.9]]).expand(5, 5)
+    c, s = math.cos(0.3), math.sin(0.3)
+    rel = [(-6.0, 0.0), (-6.0, 1.5), (-6.0, 3.5), (-1.0, 0.0), (6.0, 0.0)]  # (lon, lat)
+    agents = torch.tensor([[lo * c - la * s, lo * s + la * c, 0.3, 4.5, 1.9] for lo, la in rel])
+    assert behind(ego, agents).tolist() == [True, True, False, False, False]
+
+
+def test_collision_without_followers_leaves_out_a_rear_end_only():
+    """A faster car from behind runs into (and through) a slow ego plan: the paper's term
+    prices it, ``ignore_behind`` leaves out every pair of it, from the approach to the pass;
+    a car ahead that the ego runs into costs the same with and without the option (while it
+    is not behind the ego after the contact)."""
+    paper = ob.ObjectiveSet.from_names(["collision"])
+    at_fault = paper.with_params(collision={"ignore_behind": True})
+    x0 = SCENE.ego_state[0]
+    follower = ob.planning_context(SCENE, _lane_prediction([(x0 - 12.0, 10.0)]))
+    slow = _ego_at(5.0)[None]
+    assert ob.breakdown(paper, follower, slow)["collision"][0] > 1.0
+    assert ob.breakdown(at_fault, follower, slow)["collision"][0] == 0.0
+    leader = ob.planning_context(SCENE, _lane_prediction([(x0 + 40.0, 5.0)]))
+    fast = _ego_at(10.0)[None]
+    want = ob.breakdown(paper, leader, fast)["collision"][0]
+    assert want > 1.0 and ob.breakdown(at_fault, leader, fast)["collision"][0] == want
+    # both at once: only the leader's pairs count (the paper's term averages in the follower)
+    both = ob.planning_context(SCENE, _lane_prediction([(x0 + 40.0, 5.0), (x0 - 30.0, 25.0)]))
+    assert ob.breakdown(at_fault, both, fast)["collision"][0] == pytest.approx(want, rel=1e-6)
+    assert ob.breakdown(paper, both, fast)["collision"][0] != pytest.approx(want, rel=1e-3)
+    # the CasADi twin leaves out the tailgating pairs (a follower 1 m behind, no contact)
+    close = ob.planning_context(SCENE, _lane_prediction([(x0 - 5.6, 5.0)]))
+    plan = _ego_at(5.0)
+    assert ob.casadi_breakdown(paper, close, plan)["collision"] > 0.1
+    assert ob.casadi_breakdown(at_fault, close, plan)["collision"] < \
+        0.1 * ob.casadi_breakdown(paper, close, plan)["collision"]

@@ -48,7 +48,7 @@ class CollisionParams(ObjectiveParams):
     casadi_sharpness_per_m: float = 20.0
     casadi_count_sharpness_per_m: float = 20.0
     ignore_behind: bool = False
-    casadi_behind_sharpness: float = 5.0
+    casadi_behind_sharpness: float = 50.0
 
     def validate(self) -> None:
         super().validate()
