@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import statistics
+import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -112,10 +113,7 @@ def main() -> int:
         cells += [f"{e:.0f}", f"{e / k:.0f}", f"{er:.1e}"]
         lines.append("| " + " | ".join(cells) + " |")
     date = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    cmd = "python benchmarks/bench_esdf.py " + " ".join(
-        f"--{k} {v}" for k, v in (("maps", args.maps), ("tiles", args.tiles),
-                                   ("repeats", args.repeats), ("reference", args.reference))
-        if v is not None)
+    cmd = "python " + " ".join(sys.argv)
     md = "\n".join([f"Command: `{cmd}`  ", f"Date: {date}; commit {code_version()}; machine: "
                     f"{machine_line()}  ", f"{n} x {n} nodes per tile ({TILE_M:.0f} m at "
                     f"{RES_M} m); median ms per tile over its {args.repeats} repeats, then "
