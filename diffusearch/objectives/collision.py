@@ -181,7 +181,7 @@ def behind(ego_box, agent_box):
             & (lat.abs() < 0.5 * (ego_box[..., 4] + agent_box[..., 4])))
 
 
-def _after_rear_contact(bi, mi, ti, d, follows, b: int, m: int, t: int):
+def _follower_pairs(bi, mi, ti, d, follows, b: int, m: int, t: int):
     """Pairs ``[N]`` to leave out: the agent follows the ego (``follows``), or it touched the
     ego first from behind and this step is at or after that contact (nuPlan classes a
     collision by its first contact with the agent and counts it once)."""
@@ -208,7 +208,7 @@ def collision(ego, tctx, p: CollisionParams):
             agent = (boxes[mi, ti] if boxes.dim() == 3 else boxes[bi, mi, ti]).to(ego.dtype)
             ego_box = torch.cat([ego[bi, ti, :3].detach(),
                                  tctx.ego_size.to(ego.dtype).expand(len(bi), 2)], -1)
-            keep = (~_after_rear_contact(bi, mi, ti, d, behind(ego_box, agent), ego.shape[0],
+            keep = (~_follower_pairs(bi, mi, ti, d, behind(ego_box, agent), ego.shape[0],
                                          boxes.shape[-3], ego.shape[1])).to(d.dtype)
         near, hit = near * keep, hit * keep
     z = ego.new_zeros(ego.shape[0])
