@@ -109,6 +109,10 @@ class PlannerConfig:
             AND from the best route proposal, each with an equal share of the budget, and the
             plan with the higher reward wins (ties keep the diffusion one); False: it runs
             once, from whichever of the two the objectives rate best.
+        route_choice_ignores_followers: with ``route_proposal``, the choice between the
+            diffusion and the route proposal leaves agents that follow the ego out of the
+            collision term (``CollisionParams(ignore_behind=True)``); the search keeps the
+            objectives as they are.
         guidance_config: the model's guidance settings for this planner (None: those shipped
             with the weights).
         unguided_sample: with guidance and the model, also draw the unguided sample (same
@@ -134,6 +138,7 @@ class PlannerConfig:
     route_speed_fractions: tuple[float, ...] = (1.0,)
     route_offsets_m: tuple[float, ...] = (0.0,)
     route_search: bool = False
+    route_choice_ignores_followers: bool = False
     guidance_config: GuidanceConfig | None = None
     unguided_sample: str | None = None
 
@@ -357,8 +362,10 @@ class Planner:
         lines = proposal_set(scene, path, v, np.asarray(self.config.route_speed_fractions),
                              np.asarray(self.config.route_offsets_m), prediction.ego.shape[0])
         routes = track_from_current(scene, lines)
-        reward = obj.mcts_reward(self.objectives, ctx)(np.concatenate([prediction.ego[None],
-                                                                        routes]))
+        choice = self.objectives
+        if self.config.route_choice_ignores_followers and "collision" in choice.names:
+            choice = choice.with_params(collision={"ignore_behind": True})
+        reward = obj.mcts_reward(choice, ctx)(np.concatenate([prediction.ego[None], routes]))
         best = int(np.argmax(reward[1:]))
         route = dataclasses.replace(prediction, ego=routes[best],
                                     source=prediction.source + "+route")

@@ -30,6 +30,7 @@ diffusearch_shipped_schedule on         mcts, as ``diffusearch`` with the shippe
 diffusearch_route_search     on         mcts, as ``diffusearch``, searched from the route prior as well (below)
 diffusearch_compiled         on         mcts, as ``diffusearch`` with the search's reward torch.compile'd
 diffusearch_at_fault         on         mcts, as ``diffusearch``, collision term without agents behind (below)
+diffusearch_route_choice     on         mcts, as ``diffusearch``, followers left out only when choosing the prior
 ============================ ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
@@ -117,6 +118,7 @@ _DIFFUSEARCH_OPTIONS: dict[str, dict[str, Any]] = {
     "diffusearch_route_search": {**_FULL_METHOD, "route_search": True},
     "diffusearch_compiled": {**_FULL_METHOD, "compile_reward": True},
     "diffusearch_at_fault": {**_FULL_METHOD, "params": {"collision": {"ignore_behind": True}}},
+    "diffusearch_route_choice": {**_FULL_METHOD, "route_choice_ignores_followers": True},
 }
 DIFFUSEARCH_ROWS = tuple(_DIFFUSEARCH_OPTIONS)
 _ABLATION_PREFIX = "diffusearch_no_"
@@ -175,7 +177,8 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
                  margin_m: float = CLOSED_LOOP_DRIVABLE_MARGIN_M,
                  guidance_options: dict[str, Any] | None = None,
                  unguided_sample: str | None = None, sampling_steps: int | None = None,
-                 route_search: bool = False, compile_reward: bool | None = None):
+                 route_search: bool = False, compile_reward: bool | None = None,
+                 route_choice_ignores_followers: bool = False):
     """A DiffuSearch row: closed-loop settings (module docstring) unless ``paper``;
     ``route_set``: PDM-Closed's proposal set as route priors instead of the centre line;
     ``cv_agents``: constant-velocity hypotheses of the agents ahead in the refiner's world;
@@ -184,7 +187,8 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
     ``margin_m``: the drivable objective's margin inside the road edge (not for ``paper``);
     ``guidance_options``: :class:`~diffusearch.model.guidance.GuidanceConfig` fields replacing
     the shipped guidance's (not for ``paper``); ``unguided_sample``, ``sampling_steps`` (None:
-    the default), ``route_search``: see :class:`~diffusearch.planner.PlannerConfig`;
+    the default), ``route_search``, ``route_choice_ignores_followers``: see
+    :class:`~diffusearch.planner.PlannerConfig`;
     ``compile_reward``: the MCTS refiner's option (None: the process's compile policy)."""
     objectives = ObjectiveSet.default().without(*without).including(*adding)
     if params:
@@ -200,6 +204,7 @@ def _diffusearch(guidance: bool, refiner: str, without: tuple[str, ...] = (),
         if refiner != "none":
             options["route_proposal"] = True
             options["route_search"] = route_search
+            options["route_choice_ignores_followers"] = route_choice_ignores_followers
             if route_set:
                 options.update(route_speed_fractions=CLOSED_LOOP_ROUTE_SPEED_FRACTIONS,
                                route_offsets_m=CLOSED_LOOP_ROUTE_OFFSETS_M)
