@@ -183,3 +183,28 @@ def test_every_row_builds_including_the_ablations():
         if term != "drivable":
             assert ablated.objectives.params["drivable"].margin_m == \
                 rows.CLOSED_LOOP_DRIVABLE_MARGIN_M
+
+
+def _straddling(sc):
+    """A proposal that moves onto the lane line (y = 2.0), beside a faster follower's path."""
+    pred = constant_velocity_prediction(sc)
+    ego = pred.ego.copy()
+    ego[:, 1] = np.minimum(np.linspace(0.1, 4.0, ego.shape[0]), 2.0)
+    return dataclasses.replace(pred, ego=ego, source="straddling")
+
+
+def test_route_choice_can_leave_out_a_follower_that_would_run_into_the_route():
+    """A car 12 m behind at 20 m/s runs into the route prior from behind, and passes close
+    beside the straddling proposal: the paper's term keeps the proposal, the choice without
+    followers takes the route (and the row that sets it is registered)."""
+    n = 20 + 1 + 230
+    follower = np.stack([-12.0 + 20.0 * DT_S * (np.arange(n) - 20), np.zeros(n), np.zeros(n),
+                         np.full(n, 20.0)], -1)
+    scene = road_scene([follower])
+    kw = dict(refiner="none", proposal=_straddling, route_proposal=True)
+    paper = Planner(**kw).plan(scene)
+    choice = Planner(route_choice_ignores_followers=True, **kw).plan(scene)
+    assert paper.proposal_source == "straddling"
+    assert choice.proposal_source == "straddling+route"
+    assert rows.make_planner("diffusearch_route_choice").config.route_choice_ignores_followers
+    assert not rows.make_planner("diffusearch").config.route_choice_ignores_followers
