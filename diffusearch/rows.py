@@ -30,7 +30,7 @@ diffusearch_shipped_schedule on         mcts, as ``diffusearch`` with the shippe
 diffusearch_route_search     on         mcts, as ``diffusearch``, searched from the route prior as well (below)
 diffusearch_compiled         on         mcts, as ``diffusearch`` with the search's reward torch.compile'd
 diffusearch_at_fault         on         mcts, as ``diffusearch``, collision term without agents behind (below)
-diffusearch_route_choice     on         mcts, as ``diffusearch``, followers left out only when choosing the prior
+diffusearch_route_choice     on         mcts, as ``diffusearch``, followers left out only when choosing the prior (below)
 ============================ ========== =========
 
 The closed-loop rows (all but ``diffusion_only`` and ``diffusearch_paper``) use three measured
@@ -60,6 +60,9 @@ instead of only modifying the diffusion plan.
 (``CollisionParams(ignore_behind=True)``, in guidance and MCTS alike): nuPlan does not count a
 collision from behind against the ego, while the paper's term makes a plan that slows in front
 of a faster follower cost as much as one that drives into the car ahead.
+``diffusearch_route_choice`` leaves them out only where the route prior is weighed against the
+diffusion proposal (``PlannerConfig(route_choice_ignores_followers=True)``); guidance and the
+search keep the paper's term.
 The ``_route_keeping`` rows add the registered ``route_keeping`` objective (the ego centre
 within ``margin_m`` of the route's centre line, :mod:`diffusearch.objectives.route`) to the
 paper's four, in guidance and MCTS alike.
