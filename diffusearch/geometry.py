@@ -216,6 +216,13 @@ def _nearest_sq(px, py, owner, first, count, cand, terms):
             np.concatenate(sqs))
 
 
+def _block_major(n_blocks: int, k1: int, k2: int) -> np.ndarray:
+    """Grid index ``[n_blocks, k1 // k2, k2]`` along one axis of each node, by (block,
+    sub-block, node) of blocks of ``k1`` and sub-blocks of ``k2`` nodes."""
+    return (np.arange(n_blocks)[:, None, None] * k1 + np.arange(k1 // k2)[None, :, None] * k2
+            + np.arange(k2))
+
+
 def signed_distance_grid(drivable_area, origin_xy: np.ndarray, shape: tuple[int, int],
                          resolution_m: float) -> np.ndarray:
     """Exact signed distance ``[H, W]`` float32 (negative inside) to the boundary of a shapely
@@ -257,23 +264,18 @@ def signed_distance_grid(drivable_area, origin_xy: np.ndarray, shape: tuple[int,
     cand1 = np.nonzero(near)[1]  # block-major
     # level 2: sub-block centres (block row, block col, sub row, sub col) against their block
     off = res * k2 * (np.arange(m) - 0.5 * (m - 1))
-    c2x = (c1x.reshape(nbi, nbj)[:, :, None, None] + off[None, None, None, :]
-           + 0.0 * off[:, None]).reshape(-1)
-    c2y = (c1y.reshape(nbi, nbj)[:, :, None, None] + off[None, None, :, None]
-           + 0.0 * off[None, :]).reshape(-1)
+    sub = (nbi, nbj, m, m)
+    c2x = np.broadcast_to(c1x.reshape(nbi, nbj)[:, :, None, None] + off, sub).reshape(-1)
+    c2y = np.broadcast_to(c1y.reshape(nbi, nbj)[:, :, None, None] + off[:, None], sub).reshape(-1)
     dc2, group, s, sq = _nearest_sq(c2x, c2y, np.repeat(np.arange(nbi * nbj), m * m),
                                     np.cumsum(n1) - n1, n1, cand1, terms)
     reach = np.sqrt(dc2) + res * (k2 - 1) * np.sqrt(2.0) + _ESDF_SLACK_M
     keep = sq <= (reach * reach)[group]
     n2 = np.bincount(group[keep], minlength=len(c2x))  # >= 1: the centre's nearest is kept
     # level 3: every point (sub-block-major order) against its sub-block's list
-    jj = (np.arange(nbj)[:, None, None] * k1 + np.arange(m)[None, :, None] * k2
-          + np.arange(k2)[None, None, :])  # [nbj, m, k2] column index
-    ii = (np.arange(nbi)[:, None, None] * k1 + np.arange(m)[None, :, None] * k2
-          + np.arange(k2)[None, None, :])  # [nbi, m, k2] row index
-    order = (slice(None), None, slice(None), None, slice(None), None)
-    cols = np.broadcast_to(jj[None, :, None, :, None, :], (nbi, nbj, m, m, k2, k2)).reshape(-1)
-    rows = np.broadcast_to(ii[order], (nbi, nbj, m, m, k2, k2)).reshape(-1)
+    nodes = (*sub, k2, k2)
+    cols = np.broadcast_to(_block_major(nbj, k1, k2)[None, :, None, :, None, :], nodes).reshape(-1)
+    rows = np.broadcast_to(_block_major(nbi, k1, k2)[:, None, :, None, :, None], nodes).reshape(-1)
     d_sq = _nearest_sq(xs[cols], ys[rows], np.repeat(np.arange(len(c2x)), k2 * k2),
                        np.cumsum(n2) - n2, n2, s[keep], terms)[0]
     d = np.empty((nbi * k1, nbj * k1))

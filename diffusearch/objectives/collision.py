@@ -264,10 +264,11 @@ def _collision_casadi(ego, cctx, p: CollisionParams):
     phi = psi1_casadi(p.gain * ca.fmax(1.0 - d / p.radius_m, 0.0))
     ks = p.casadi_count_sharpness_per_m
     if p.ignore_behind:  # soft "not following", as `behind`
-        ec = ca.mtimes(ca.cos(ego[:, 2]), ca.DM.ones(1, cctx.max_agents))  # [T, M]
-        es = ca.mtimes(ca.sin(ego[:, 2]), ca.DM.ones(1, cctx.max_agents))
-        rx = cctx.agent_x - ca.mtimes(ego[:, 0], ca.DM.ones(1, cctx.max_agents))
-        ry = cctx.agent_y - ca.mtimes(ego[:, 1], ca.DM.ones(1, cctx.max_agents))
+        ones_m = ca.DM.ones(1, cctx.max_agents)
+        ec = ca.mtimes(ca.cos(ego[:, 2]), ones_m)  # [T, M]
+        es = ca.mtimes(ca.sin(ego[:, 2]), ones_m)
+        rx = cctx.agent_x - ca.mtimes(ego[:, 0], ones_m)
+        ry = cctx.agent_y - ca.mtimes(ego[:, 1], ones_m)
         lon, lat = rx * ec + ry * es, -rx * es + ry * ec
         k = p.casadi_behind_sharpness
         follows = (_sigmoid(-k * (lon + REAR_AXLE_FRACTION * cctx.ego_size[0]))
